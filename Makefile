@@ -1,0 +1,72 @@
+# impact_sim_ros: development set-up without a ROS installation.
+#
+#   make venv    .venv/ with ROS 2 Jazzy wheels, the pinned tools and this package (editable)
+#   make test    the whole test suite (pytest test/)
+#   make lint    only the linter tests (flake8, pep257)
+#   make run     one simulation: runs/case3.csv and runs/case3.png
+#   make bench   benchmarks/run_all.py
+#   make clean   build and run artefacts; `make distclean` also removes .venv/
+
+SHELL := /bin/bash
+.DEFAULT_GOAL := help
+
+PYTHON ?= python3.11
+VENV := .venv
+VENV_PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+SHARE := $(VENV)/share/impact_sim_ros
+PYTEST_ARGS ?=
+
+# ament_index_python (rclpy, our data files) looks packages up in AMENT_PREFIX_PATH: the venv is
+# the prefix the ROS wheels and this package's share/ files are installed into.
+VENV_ENV := AMENT_PREFIX_PATH=$(CURDIR)/$(VENV)
+
+# Re-install when a dependency list or the packaging changes (config/ and launch/ are linked
+# whole into the venv, so editing their files needs no re-install; creating them does).
+INSTALL_INPUTS := requirements/ros-jazzy.txt requirements/dev.txt setup.py setup.cfg package.xml \
+	resource/impact_sim_ros $(wildcard config) $(wildcard launch)
+
+.PHONY: help venv test lint run bench clean distclean
+
+help:
+	@sed -n 's/^#   //p' Makefile
+
+venv: $(STAMP)
+
+$(STAMP): $(INSTALL_INPUTS)
+	@test -x $(VENV_PY) || $(PYTHON) -m venv $(VENV)
+	@# colcon must not take the venv's contents for packages of a workspace.
+	@touch $(VENV)/COLCON_IGNORE
+	$(VENV_PY) -m pip install --quiet -r requirements/ros-jazzy.txt -r requirements/dev.txt
+	@# --use-pep517: an editable wheel (console scripts in .venv/bin) instead of
+	@# `setup.py develop`, which would honour setup.cfg's [develop] script_dir (ROS layout).
+	$(VENV_PY) -m pip install --quiet --no-deps --no-build-isolation --use-pep517 -e .
+	@# An editable wheel leaves out setup.py's data_files: lay out the ament index entry and
+	@# share/impact_sim_ros/ by hand, as symlinks (like `colcon build --symlink-install`).
+	@mkdir -p $(VENV)/share/ament_index/resource_index/packages $(SHARE)
+	@touch $(VENV)/share/ament_index/resource_index/packages/impact_sim_ros
+	@ln -sfn $(CURDIR)/package.xml $(SHARE)/package.xml
+	@for dir in config launch; do \
+	  if [ -d $$dir ]; then ln -sfn $(CURDIR)/$$dir $(SHARE)/$$dir; else rm -f $(SHARE)/$$dir; fi; \
+	done
+	@touch $@
+
+test: $(STAMP)
+	$(VENV_ENV) $(VENV_PY) -m pytest test/ -q -rfEs $(PYTEST_ARGS)
+
+lint: $(STAMP)
+	$(VENV_ENV) $(VENV_PY) -m pytest test/ -q -rfE -m linter $(PYTEST_ARGS)
+
+run: $(STAMP)
+	@mkdir -p runs
+	$(VENV_ENV) $(VENV)/bin/impact-sim simulate --case 3 --out runs/case3.csv --plot runs/case3.png
+
+bench: $(STAMP)
+	$(VENV_ENV) $(VENV_PY) benchmarks/run_all.py
+
+clean:
+	rm -rf runs build install log bench-results.json .pytest_cache .hypothesis *.egg-info
+	find . -path ./$(VENV) -prune -o -name __pycache__ -type d -prune -exec rm -rf {} +
+
+distclean: clean
+	rm -rf $(VENV)

@@ -1,0 +1,60 @@
+"""Setup script of the ament_python package impact_sim_ros (colcon and pip both use it)."""
+
+from glob import glob
+import os
+
+from setuptools import find_packages, setup
+
+package_name = 'impact_sim_ros'
+
+
+def _share_files(directory, pattern='*'):
+    """Return the regular files in ``directory`` matching ``pattern`` ([] if none or missing)."""
+    return sorted(path for path in glob(os.path.join(directory, pattern)) if os.path.isfile(path))
+
+
+data_files = [
+    ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
+    ('share/' + package_name, ['package.xml']),
+]
+for directory, pattern in (('config', '*.yaml'), ('launch', '*')):
+    files = _share_files(directory, pattern)
+    if files:
+        data_files.append((os.path.join('share', package_name, directory), files))
+
+console_scripts = [
+    # Offline command-line front end (no ROS needed at run time).
+    'impact-sim = impact_sim_ros.cli.main:main',
+    # ROS 2 executables (`ros2 run impact_sim_ros <name>`) go here when the nodes exist, e.g.
+    # 'plant = impact_sim_ros.nodes.plant:main',
+    # 'controller = impact_sim_ros.nodes.controller:main',
+    # 'recorder = impact_sim_ros.nodes.recorder:main',
+]
+
+setup(
+    name=package_name,
+    version='0.1.0',
+    # As the ament_python template, plus benchmarks/ (scripts, never a package to install).
+    packages=find_packages(exclude=['test', 'test.*', 'benchmarks', 'benchmarks.*']),
+    data_files=data_files,
+    # Only the pure-Python dependencies: the ROS 2 ones (rclpy, the message packages) come from
+    # the ROS installation or from requirements/ros-jazzy.txt, never from this list.
+    install_requires=[
+        'setuptools',
+        'numpy',
+        'scipy',
+        'mcap',
+        'mcap-ros2-support',
+        'matplotlib',
+        'pyyaml',
+    ],
+    zip_safe=True,
+    maintainer='impact_sim_ros maintainers',
+    maintainer_email='maintainers@users.noreply.example',
+    description='Simulation of a robot manipulator striking a deformable wall, with ROS 2 nodes.',
+    license='Apache-2.0',
+    tests_require=['pytest'],
+    entry_points={
+        'console_scripts': console_scripts,
+    },
+)
