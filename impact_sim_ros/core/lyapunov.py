@@ -1,0 +1,488 @@
+"""
+Lyapunov function (8)-(11) of the closed loop, its derivative (14)/(20) and checks on logs.
+
+V is twice the mechanical energy (kinetic, springs k1 and k2, the controller's virtual spring Kp
+and the Hertz potential ``Phi(u) = (2/5) H u^(5/2)`` while in contact) measured from the
+equilibrium. For ``xd = 0`` the equilibrium is the origin and V is the paper's
+
+    V = (k1+Kp) x1^2 + m1 x1'^2 + k2 x2^2 + m2 x2'^2 + (4/5) H u^(5/2) [contact];
+
+for ``xd != 0`` it is the shifted V of MODEL.md. Both satisfy ``V' = -total`` of
+``dissipation`` inside a contact or noncontact phase, and V jumps down by ``2 Phi(u)`` where
+contact ends by the velocity condition (Appendix 2).
+
+The functions here are numpy-vectorised and meant for analysis of logged or computed
+trajectories; the integrator has its own scalar contact law.
+"""
+
+from dataclasses import dataclass
+import math
+from typing import List, Optional, Tuple
+
+import numpy as np
+from scipy.optimize import brentq
+
+from impact_sim_ros.core.params import ControllerGains, PlantParams, require_real
+
+# The weight a of the Hertz term in V; (21) forces a = 4/5.
+HERTZ_WEIGHT = 4.0 / 5.0
+
+_EPS = float(np.finfo(float).eps)
+_RTOL = 4.0 * _EPS
+_XTOL = 1e-300
+# Rounding budget of the default atol of check_decrease, in units of eps * max|V|.
+_ROUNDING_ULPS = 64.0
+
+
+@dataclass(frozen=True)
+class Equilibrium:
+    """
+    Rest state of the closed loop: (k1+Kp) x1 + fw = Kp xd, k2 x2 = fw, fw = H u^(3/2).
+
+    Attributes
+    ----------
+    x1, x2 : float
+        Rest positions of manipulator and wall [m].
+    fw : float
+        Contact force at rest [N]; 0 when the set-point does not press into the wall.
+    u : float
+        ``x1 - x2`` [m]; <= 0 without contact.
+
+    """
+
+    x1: float
+    x2: float
+    fw: float
+    u: float
+
+    @property
+    def contact(self) -> bool:
+        """Whether the manipulator rests pressed into the wall (fw > 0)."""
+        return self.fw > 0.0
+
+
+@dataclass(frozen=True)
+class Dissipation:
+    """
+    The four non-negative (when (15), (18), (22) hold) terms of -V', (14) and (20).
+
+    Attributes
+    ----------
+    damping_manipulator : numpy.ndarray
+        ``2 (c1 + Kv) x1'^2`` [W].
+    damping_wall : numpy.ndarray
+        ``2 c2 x2'^2`` [W].
+    contact_loss : numpy.ndarray
+        ``2 p H u^(3/2) u'^2`` in contact, else 0 [W].
+    impact_control : numpy.ndarray
+        ``2 Kf fw x1'^2`` [W].
+
+    """
+
+    damping_manipulator: np.ndarray
+    damping_wall: np.ndarray
+    contact_loss: np.ndarray
+    impact_control: np.ndarray
+
+    @property
+    def total(self) -> np.ndarray:
+        """Sum of the four terms; ``V' = -total``."""
+        return (self.damping_manipulator + self.damping_wall + self.contact_loss
+                + self.impact_control)
+
+
+@dataclass(frozen=True)
+class DecreaseCheck:
+    """
+    Verdict of ``check_decrease`` on a sampled V(t).
+
+    Attributes
+    ----------
+    verdict : str
+        ``'decrease'`` if no sample-to-sample increase exceeds ``tolerance``, else
+        ``'violated'``.
+    tolerance : float
+        Largest increase of V between two samples that is accepted [same unit as V].
+    violations : list of (float, float)
+        ``(t[k+1], V[k+1] - V[k])`` for every increase above ``tolerance``.
+    max_increase : (float, float)
+        ``(t[k+1], V[k+1] - V[k])`` of the largest difference, violation or not (negative when
+        V decreases at every sample).
+    jumps_down : list of float
+        ``t[k+1]`` where contact ends while ``u > 0`` at both samples: the velocity condition
+        ended it and V may drop by the Hertz term (Appendix 2). Empty without ``contact``/``u``.
+    jumps_up : list of float
+        ``t[k+1]`` where contact starts while ``u > 0`` at both samples: a return into contact
+        at positive penetration, which the paper argues never happens. Reported, but a
+        violation only if the increase exceeds ``tolerance``.
+
+    """
+
+    verdict: str
+    tolerance: float
+    violations: List[Tuple[float, float]]
+    max_increase: Tuple[float, float]
+    jumps_down: List[float]
+    jumps_up: List[float]
+
+    @property
+    def ok(self) -> bool:
+        """Whether the verdict is ``'decrease'``."""
+        return self.verdict == 'decrease'
+
+
+def _stiffness(plant: PlantParams, gains: ControllerGains) -> float:
+    stiffness = plant.k1 + gains.Kp
+    if not stiffness > 0.0:
+        raise ValueError(
+            f'k1 + Kp = {stiffness!r} must be > 0 (condition (13)): otherwise V is not '
+            'positive definite and there is no Lyapunov function')
+    return stiffness
+
+
+def _output(value: np.ndarray):
+    """Plain Python scalar for 0-d results, the array otherwise."""
+    return value.item() if value.ndim == 0 else value
+
+
+def equilibrium(plant: PlantParams, gains: ControllerGains) -> Equilibrium:
+    """
+    Rest state of the closed loop (MODEL.md, "Non-zero set-point").
+
+    Solves ``(k1+Kp) x1 + fw = Kp xd``, ``k2 x2 = fw``, ``fw = H (x1 - x2)^(3/2)`` if
+    ``x1 > x2`` else 0, for the penetration ``u = x1 - x2`` with brentq to machine precision.
+
+    Parameters
+    ----------
+    plant : PlantParams
+        Manipulator, wall and contact parameters.
+    gains : ControllerGains
+        Controller gains and set-point ``xd``.
+
+    Returns
+    -------
+    Equilibrium
+        With ``Kp xd <= 0`` there is no contact: ``x1 = Kp xd / (k1+Kp)``, ``x2 = 0``,
+        ``fw = 0``. With ``k2 == 0`` the wall cannot hold a force, so ``fw = 0`` and
+        ``x2 = max(x1, 0)``: the wall rests at its origin or, if the set-point pushes, touching
+        the manipulator at zero force (with ``x2 = 0`` there V would be negative at u = 0).
+
+    Raises
+    ------
+    ValueError
+        If ``k1 + Kp <= 0`` (condition (13)).
+
+    """
+    stiffness = _stiffness(plant, gains)
+    push = gains.Kp * gains.xd
+    if push <= 0.0:
+        x1 = push / stiffness
+        return Equilibrium(x1=x1, x2=0.0, fw=0.0, u=x1)
+    if plant.k2 == 0.0:
+        x1 = push / stiffness
+        return Equilibrium(x1=x1, x2=x1, fw=0.0, u=0.0)
+    # Eliminating x1 and x2: F(u) = (k1+Kp) u + H (1 + (k1+Kp)/k2) u^(3/2) - Kp xd = 0,
+    # increasing in u >= 0. Each term alone reaches Kp xd at u_lin or u_hertz, so the root lies
+    # in [min/2, min] and F has a clear sign at min/4 and 2 min.
+    hertz = plant.H * (1.0 + stiffness / plant.k2)
+    scale = min(push / stiffness, (push / hertz) ** (2.0 / 3.0))
+
+    def residual(u: float) -> float:
+        return stiffness * u + hertz * u ** 1.5 - push
+    root = brentq(residual, 0.25 * scale, 2.0 * scale, xtol=_XTOL, rtol=_RTOL, maxiter=200)
+    fw = plant.H * root ** 1.5
+    x2 = fw / plant.k2
+    # Not (Kp xd - fw) / (k1+Kp): that difference cancels when the contact carries most of the
+    # push, and x1 - x2 would then lose u* in the noise.
+    x1 = x2 + root
+    # u is stored as the rounded x1 - x2 so that V vanishes exactly at the equilibrium state.
+    return Equilibrium(x1=x1, x2=x2, fw=fw, u=x1 - x2)
+
+
+def contact_state(x1, v1, x2, v2, p: float):
+    """
+    Contact condition (7): ``u >= 0`` and ``u' >= -1/p`` (for ``p = 0``: ``u >= 0``).
+
+    The velocity condition is evaluated as ``1 + p u' >= 0``, the sign of the force factor,
+    which needs no division and is void for ``p = 0``.
+
+    Parameters
+    ----------
+    x1, v1, x2, v2 : array_like
+        States (broadcast together) [m, m/s, m, m/s].
+    p : float
+        Energy-loss parameter [s/m], >= 0.
+
+    Returns
+    -------
+    numpy.ndarray of bool or bool
+        True in contact.
+
+    """
+    p = require_real('p', p)
+    if p < 0.0:
+        raise ValueError(f'p = {p!r} must be >= 0')
+    u = np.asarray(x1, dtype=float) - np.asarray(x2, dtype=float)
+    du = np.asarray(v1, dtype=float) - np.asarray(v2, dtype=float)
+    return _output((u >= 0.0) & (1.0 + p * du >= 0.0))
+
+
+def contact_force(x1, v1, x2, v2, plant: PlantParams):
+    """
+    Contact force (4): ``H u^(3/2) (1 + p u')`` in contact (7), else 0 [N].
+
+    Parameters
+    ----------
+    x1, v1, x2, v2 : array_like
+        States (broadcast together) [m, m/s, m, m/s].
+    plant : PlantParams
+        Supplies H and p.
+
+    Returns
+    -------
+    numpy.ndarray or float
+        fw >= 0.
+
+    """
+    u = np.asarray(x1, dtype=float) - np.asarray(x2, dtype=float)
+    du = np.asarray(v1, dtype=float) - np.asarray(v2, dtype=float)
+    contact = np.asarray(contact_state(x1, v1, x2, v2, plant.p))
+    force = plant.H * np.maximum(u, 0.0) ** 1.5 * (1.0 + plant.p * du)
+    return _output(np.where(contact, force, 0.0))
+
+
+def _hertz_bracket(u: np.ndarray, contact: np.ndarray, hertz: float, rest: float) -> np.ndarray:
+    """
+    ``Phi(u) [contact] - Phi(u*) - fw* (u - u*)`` for u* = ``rest`` > 0, without cancellation.
+
+    With ``a = sqrt(u)``, ``b = sqrt(u*)`` and ``fw* = H b^3`` the contact branch factors as
+    ``H (a - b)^2 (2 a^3 + 4 a^2 b + 6 a b^2 + 3 b^3) / 5`` (>= 0: Phi is convex), and without
+    the Hertz term it is ``H b^3 (3/5 b^2 - u)``. Evaluated naively, the difference of the three
+    terms near u* would lose every digit and could even come out negative.
+    """
+    b = math.sqrt(rest)
+    in_contact = contact & (u > 0.0)
+    a = np.sqrt(np.where(in_contact, u, 0.0))
+    gap = (u - rest) / (a + b)
+    pressed = hertz * gap ** 2 * (((2.0 * a + 4.0 * b) * a + 6.0 * b * b) * a + 3.0 * b ** 3) / 5.0
+    released = hertz * b ** 3 * (0.6 * b * b - u)
+    return np.where(in_contact, pressed, released)
+
+
+def lyapunov(x1, v1, x2, v2, contact, plant: PlantParams, gains: ControllerGains,
+             equilibrium: Optional[Equilibrium] = None):
+    """
+    Lyapunov function V, (8)-(11) with a = 4/5, shifted to the equilibrium for xd != 0.
+
+    ``V = (k1+Kp)(x1-x1*)^2 + m1 v1^2 + k2 (x2-x2*)^2 + m2 v2^2
+    + 2 [Phi(u) [contact] - Phi(u*) - fw* (u - u*)]`` with ``Phi(u) = (2/5) H max(u, 0)^(5/2)``.
+    Only ``Phi(u)`` carries the contact flag: the other two terms of the bracket come from the
+    springs' pre-load at the equilibrium and are there in both phases. Without contact at rest
+    (``fw* = 0``, e.g. ``xd = 0``) this is the paper's V evaluated term by term.
+
+    Parameters
+    ----------
+    x1, v1, x2, v2 : array_like
+        States (broadcast together) [m, m/s, m, m/s].
+    contact : array_like of bool
+        Contact flag of each state, as the simulation had it (see ``contact_state``); it
+        matters only where ``u > 0``.
+    plant : PlantParams
+        Plant parameters.
+    gains : ControllerGains
+        Controller gains and set-point.
+    equilibrium : Equilibrium, optional
+        Precomputed ``equilibrium(plant, gains)``; computed when omitted.
+
+    Returns
+    -------
+    numpy.ndarray or float
+        V [J, twice the energy], a float for scalar inputs.
+
+    Raises
+    ------
+    ValueError
+        If ``k1 + Kp <= 0`` (condition (13)).
+
+    Notes
+    -----
+    V >= 0 in contact and wherever ``u <= 0``. With ``fw* > 0`` and a velocity-ended contact
+    (``u > 0``, ``u' < -1/p``) V is bounded below by
+    ``m1 m2 / (m1 + m2) / p^2 - fw*^2 (1/(k1+Kp) + 1/k2) - 2 Phi(u*)``, positive unless the
+    set-point presses very hard.
+
+    """
+    stiffness = _stiffness(plant, gains)
+    rest = _equilibrium_of(plant, gains) if equilibrium is None else equilibrium
+    x1 = np.asarray(x1, dtype=float)
+    v1 = np.asarray(v1, dtype=float)
+    x2 = np.asarray(x2, dtype=float)
+    v2 = np.asarray(v2, dtype=float)
+    contact = np.asarray(contact, dtype=bool)
+    u = x1 - x2
+    quadratic = (stiffness * (x1 - rest.x1) ** 2 + plant.m1 * v1 ** 2
+                 + plant.k2 * (x2 - rest.x2) ** 2 + plant.m2 * v2 ** 2)
+    if rest.fw > 0.0:
+        hertz = 2.0 * _hertz_bracket(u, contact, plant.H, rest.u)
+    else:
+        # u* <= 0 and fw* = 0: the bracket is Phi(u) alone, as in the paper.
+        hertz = np.where(contact, HERTZ_WEIGHT * plant.H * np.maximum(u, 0.0) ** 2.5, 0.0)
+    return _output(quadratic + hertz)
+
+
+def dissipation(v1, v2, u, du, fw, contact, plant: PlantParams,
+                gains: ControllerGains) -> Dissipation:
+    """
+    Terms of ``-V'`` along a trajectory, (14) noncontact and (20) contact.
+
+    Parameters
+    ----------
+    v1, v2 : array_like
+        Velocities x1', x2' [m/s].
+    u, du : array_like
+        Penetration ``x1 - x2`` [m] and its rate [m/s].
+    fw : array_like
+        Contact force as the controller saw it [N] (0 outside contact).
+    contact : array_like of bool
+        Contact flag.
+    plant : PlantParams
+        Plant parameters.
+    gains : ControllerGains
+        Controller gains.
+
+    Returns
+    -------
+    Dissipation
+        Arrays broadcast from the inputs; ``V' = -Dissipation.total``.
+
+    """
+    v1 = np.asarray(v1, dtype=float)
+    v2 = np.asarray(v2, dtype=float)
+    u = np.asarray(u, dtype=float)
+    du = np.asarray(du, dtype=float)
+    fw = np.asarray(fw, dtype=float)
+    contact = np.asarray(contact, dtype=bool)
+    loss = 2.0 * plant.p * plant.H * np.maximum(u, 0.0) ** 1.5 * du ** 2
+    return Dissipation(
+        damping_manipulator=np.asarray(2.0 * (plant.c1 + gains.Kv) * v1 ** 2),
+        damping_wall=np.asarray(2.0 * plant.c2 * v2 ** 2),
+        contact_loss=np.asarray(np.where(contact, loss, 0.0)),
+        impact_control=np.asarray(2.0 * gains.Kf * fw * v1 ** 2))
+
+
+def _samples(name: str, values, length: Optional[int] = None) -> np.ndarray:
+    try:
+        array = np.asarray(values, dtype=float)
+    except (TypeError, ValueError):
+        raise ValueError(f'{name} must be a 1-D array of real numbers') from None
+    if array.ndim != 1:
+        raise ValueError(f'{name} must be 1-D, got shape {array.shape}')
+    if length is None and array.size < 2:
+        raise ValueError(f'{name} must have at least 2 samples, got {array.size}')
+    if length is not None and array.size != length:
+        raise ValueError(f'{name} must have the same length as t ({length}), got {array.size}')
+    if not np.all(np.isfinite(array)):
+        bad = int(np.flatnonzero(~np.isfinite(array))[0])
+        raise ValueError(f'{name} must be finite, got {array[bad]!r} at index {bad}')
+    return array
+
+
+def _flags(name: str, values, length: int) -> np.ndarray:
+    array = np.asarray(values)
+    if array.ndim != 1 or array.size != length:
+        raise ValueError(
+            f'{name} must be 1-D with the same length as t ({length}), got shape {array.shape}')
+    if array.dtype != bool:
+        if not np.all((array == 0) | (array == 1)):
+            raise ValueError(f'{name} must hold booleans (or 0/1)')
+        array = array.astype(bool)
+    return array
+
+
+def check_decrease(t, V, *, rtol: float = 1e-9, atol: Optional[float] = None,
+                   contact=None, u=None) -> DecreaseCheck:
+    """
+    Check that a sampled V(t) never increases by more than a tolerance.
+
+    Every ``dV = V[k+1] - V[k] > tol`` is a violation, with ``tol = atol + rtol * |V[0]|``.
+
+    Parameters
+    ----------
+    t : array_like
+        Sample times [s], 1-D, non-decreasing, at least 2 samples, finite.
+    V : array_like
+        V at ``t``, same length, finite.
+    rtol : float, optional
+        Accepted increase per sample relative to ``|V[0]|``; covers the integrator's
+        truncation error (a 1e-12 rtol integrator drifts far less than 1e-9 V(0) per sample).
+    atol : float, optional
+        Absolute part of the tolerance. Default ``64 eps max|V|``: one V sample is a sum of
+        five non-negative terms, each from a square of a state that is itself rounded, so it
+        carries a rounding error of about ``10 eps max|V|``; a difference of two samples twice
+        that. 64 leaves a factor ~3 of headroom and is still ~1e-14 relative, far below any
+        physical increase.
+    contact : array_like of bool, optional
+        Contact flag at each sample; with ``u``, enables the jump report.
+    u : array_like, optional
+        Penetration ``x1 - x2`` at each sample [m].
+
+    Returns
+    -------
+    DecreaseCheck
+        Verdict, tolerance, violations, largest increase and Appendix-2 jumps.
+
+    Raises
+    ------
+    ValueError
+        On malformed input (the message names the argument), or if only one of ``contact``
+        and ``u`` is given.
+
+    """
+    t = _samples('t', t)
+    V = _samples('V', V, length=t.size)
+    if np.any(np.diff(t) < 0.0):
+        bad = int(np.flatnonzero(np.diff(t) < 0.0)[0])
+        raise ValueError(f't must be non-decreasing: t[{bad + 1}] = {t[bad + 1]!r} < '
+                         f't[{bad}] = {t[bad]!r}')
+    rtol = require_real('rtol', rtol)
+    if rtol < 0.0:
+        raise ValueError(f'rtol = {rtol!r} must be >= 0')
+    if atol is None:
+        atol = _ROUNDING_ULPS * _EPS * float(np.max(np.abs(V)))
+    else:
+        atol = require_real('atol', atol)
+        if atol < 0.0:
+            raise ValueError(f'atol = {atol!r} must be >= 0')
+    tolerance = atol + rtol * abs(float(V[0]))
+
+    increase = np.diff(V)
+    violations = [(float(t[k + 1]), float(increase[k]))
+                  for k in np.flatnonzero(increase > tolerance)]
+    largest = int(np.argmax(increase))
+    max_increase = (float(t[largest + 1]), float(increase[largest]))
+
+    if (contact is None) != (u is None):
+        missing = 'u' if u is None else 'contact'
+        raise ValueError(f'{missing} must be given too: the jump report needs contact and u')
+    jumps_down: List[float] = []
+    jumps_up: List[float] = []
+    if contact is not None:
+        contact = _flags('contact', contact, t.size)
+        u = _samples('u', u, length=t.size)
+        # Both samples at u > 0: a switch there cannot be the geometric one at u = 0.
+        penetrated = (u[:-1] > 0.0) & (u[1:] > 0.0)
+        left = contact[:-1] & ~contact[1:] & penetrated
+        entered = ~contact[:-1] & contact[1:] & penetrated
+        jumps_down = [float(t[k + 1]) for k in np.flatnonzero(left)]
+        jumps_up = [float(t[k + 1]) for k in np.flatnonzero(entered)]
+
+    return DecreaseCheck(
+        verdict='violated' if violations else 'decrease',
+        tolerance=tolerance,
+        violations=violations,
+        max_increase=max_increase,
+        jumps_down=jumps_down,
+        jumps_up=jumps_up)
+
+
+_equilibrium_of = equilibrium
