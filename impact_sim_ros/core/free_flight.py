@@ -1,0 +1,229 @@
+"""
+Exact propagation of the noncontact dynamics, which are linear.
+
+Without contact the two bodies decouple into two damped oscillators, the manipulator's with a
+constant force F0 (see ``contact_stepper``). Over an interval tau the state maps as
+``x(tau) = Phi(tau) x + Gamma(tau) F0`` with the matrix exponential of the 5 x 5 augmented
+system; the matrices for the few interval lengths the integrator uses are cached. Inside one
+interval the solution is an entire function whose Taylor polynomial converges fast when the
+interval is short against the oscillators' time scales; that polynomial locates contact to
+machine precision without any numerical integration.
+"""
+
+from typing import Dict, Optional, Sequence, Tuple
+
+import numpy as np
+from scipy.linalg import expm
+
+from impact_sim_ros.core.contact_stepper import StepConstants
+
+State = Tuple[float, float, float, float]
+
+# With |lambda| tau <= 0.5 the Taylor remainder after this many terms is below 1e-24.
+TAYLOR_TERMS = 20
+# Fraction of the oscillators' shortest time scale that one free-flight interval may span.
+INTERVAL_PHASE = 0.5
+
+
+def linear_key(c: StepConstants) -> Tuple[float, ...]:
+    """The constants that fix the linear part (everything except the force F0)."""
+    return (c.K1, c.C1, c.inv_m1, c.k2, c.c2, c.inv_m2)
+
+
+class FreeFlight:
+    """Exact solutions of the noncontact dynamics for one set of linear constants."""
+
+    def __init__(self, c: StepConstants):
+        self.key = linear_key(c)
+        a = np.zeros((5, 5))
+        a[0, 1] = 1.0
+        a[1, 0] = -c.K1 * c.inv_m1
+        a[1, 1] = -c.C1 * c.inv_m1
+        a[1, 4] = c.inv_m1  # the augmented fifth state is F0 itself, constant
+        a[2, 3] = 1.0
+        a[3, 2] = -c.k2 * c.inv_m2
+        a[3, 3] = -c.c2 * c.inv_m2
+        self.augmented = a
+        rates = np.abs(np.linalg.eigvals(a[:4, :4]))
+        # Also bound by the damping rates so that non-normal (overdamped) blocks stay accurate.
+        scale = max(float(rates.max()), c.C1 * c.inv_m1, c.c2 * c.inv_m2, 1e-9)
+        self.max_interval = INTERVAL_PHASE / scale
+        self._cache: Dict[float, Tuple[float, ...]] = {}
+
+    def transition(self, tau: float) -> Tuple[float, ...]:
+        """The non-zero entries of the augmented transition matrix over ``tau`` seconds."""
+        entries = self._cache.get(tau)
+        if entries is None:
+            m = expm(self.augmented * tau)
+            entries = (m[0, 0], m[0, 1], m[0, 4], m[1, 0], m[1, 1], m[1, 4],
+                       m[2, 2], m[2, 3], m[3, 2], m[3, 3])
+            if len(self._cache) > 64:
+                self._cache.clear()
+            self._cache[tau] = entries
+        return entries
+
+    def propagate(self, x: Sequence[float], F0: float, tau: float) -> State:
+        """The exact state ``tau`` seconds after ``x``."""
+        a00, a01, a04, a10, a11, a14, b22, b23, b32, b33 = self.transition(tau)
+        x1, v1, x2, v2 = x
+        return (a00 * x1 + a01 * v1 + a04 * F0, a10 * x1 + a11 * v1 + a14 * F0,
+                b22 * x2 + b23 * v2, b32 * x2 + b33 * v2)
+
+    def taylor(self, x: Sequence[float], F0: float) -> np.ndarray:
+        """
+        Taylor coefficients of the solution from ``x``: row n holds x^(n)(0) / n!.
+
+        Returns
+        -------
+        numpy.ndarray
+            Shape (TAYLOR_TERMS, 4), columns x1, x1', x2, x2'.
+
+        """
+        a = self.augmented
+        coefficients = np.empty((TAYLOR_TERMS, 4))
+        y = np.array([x[0], x[1], x[2], x[3], F0], dtype=float)
+        coefficients[0] = y[:4]
+        for n in range(1, TAYLOR_TERMS):
+            y = (a @ y) / n
+            y[4] = 0.0  # F0 is constant: its derivatives vanish
+            coefficients[n] = y[:4]
+        return coefficients
+
+    def sample(self, x: Sequence[float], F0: float, offsets: np.ndarray) -> np.ndarray:
+        """
+        Exact states at ``offsets`` seconds (increasing, >= 0) after ``x``, vectorised.
+
+        Uniformly spaced offsets are computed with powers of one transition matrix (log2 of
+        their number of matrix products); others one by one.
+        """
+        offsets = np.asarray(offsets, dtype=float)
+        out = np.empty((len(offsets), 4))
+        if len(offsets) == 0:
+            return out
+        first = self.propagate(x, F0, float(offsets[0]))
+        if len(offsets) == 1:
+            out[0] = first
+            return out
+        spacing = np.diff(offsets)
+        delta = float(spacing.mean())
+        if np.max(np.abs(spacing - delta)) > 1e-9 * max(delta, 1e-300):
+            for i, offset in enumerate(offsets):
+                out[i] = self.propagate(x, F0, float(offset))
+            return out
+        power = expm(self.augmented * delta).T
+        ys = np.empty((len(offsets), 5))
+        ys[0, :4] = first
+        ys[0, 4] = F0
+        done = 1
+        while done < len(offsets):
+            count = min(done, len(offsets) - done)
+            ys[done:done + count] = ys[:count] @ power
+            done += count
+            if done < len(offsets):
+                power = power @ power
+        return ys[:, :4]
+
+
+def _polyval(coefficients: np.ndarray, s):
+    # Horner over rows (lowest order first), vectorised over s.
+    result = np.zeros_like(np.asarray(s, dtype=float)) + coefficients[-1]
+    for row in coefficients[-2::-1]:
+        result = result * s + row
+    return result
+
+
+def first_contact(coefficients: np.ndarray, p: float, tau: float,
+                  samples: int = 32) -> Optional[float]:
+    """
+    The first time in (0, tau] at which the contact condition (7) starts to hold.
+
+    ``coefficients`` are ``FreeFlight.taylor``'s. Contact needs u >= 0 and 1 + p u' >= 0; the
+    polynomial is sampled to find the first sample where both hold after one where they do not,
+    and the last of the two conditions to switch there is solved to machine precision.
+
+    Returns
+    -------
+    float or None
+        The offset of contact, or None if the condition never starts to hold in (0, tau].
+
+    """
+    # np.polyval wants the highest order first.
+    u_poly = (coefficients[:, 0] - coefficients[:, 2])[::-1]
+    du_poly = (coefficients[:, 1] - coefficients[:, 3])[::-1]
+    s = np.linspace(0.0, tau, samples + 1)
+    u = np.polyval(u_poly, s)
+    g2 = 1.0 + p * np.polyval(du_poly, s)
+    holds = (u >= 0.0) & (g2 >= 0.0)
+    # The interval starts in noncontact by construction, even if rounding says otherwise at 0.
+    holds[0] = False
+    hits = np.flatnonzero(holds)
+    if len(hits) == 0:
+        return None
+    k = int(hits[0])
+    lo, hi = float(s[k - 1]), float(s[k])
+    root = lo
+    if u[k - 1] < 0.0:
+        root = max(root, _first_root(u_poly, lo, hi, 0.0))
+    if g2[k - 1] < 0.0:
+        root = max(root, _first_root(du_poly * p, lo, hi, 1.0))
+    return root
+
+
+def _first_root(poly: np.ndarray, lo: float, hi: float, offset: float) -> float:
+    """
+    The s in [lo, hi] where offset + poly(s) turns >= 0, given it is < 0 at lo and >= 0 at hi.
+
+    Safeguarded Newton, then the last ulps by bisection so that the result is on the side
+    where the condition holds.
+    """
+    values = [float(a) for a in poly]
+    slopes = [float(a) for a in np.polyder(poly)]
+
+    def horner(coefficients, s):
+        result = 0.0
+        for coefficient in coefficients:
+            result = result * s + coefficient
+        return result
+
+    def g(s):
+        return offset + horner(values, s)
+
+    s = hi
+    for _ in range(50):
+        value = g(s)
+        if value >= 0.0:
+            hi = s
+        else:
+            lo = s
+        slope = horner(slopes, s)
+        candidate = s - value / slope if slope > 0.0 else 0.5 * (lo + hi)
+        if not lo < candidate < hi:
+            candidate = 0.5 * (lo + hi)
+        if abs(candidate - s) <= 4.0 * np.spacing(s):
+            break
+        s = candidate
+    # Newton closes in from one side: bracket its result tightly before the last bisections.
+    width = 8.0 * np.spacing(max(abs(s), 1e-300))
+    if lo < s - width and s + width < hi and g(s - width) < 0.0 <= g(s + width):
+        lo, hi = s - width, s + width
+    while True:
+        mid = 0.5 * (lo + hi)
+        if mid <= lo or mid >= hi:
+            return hi
+        if g(mid) >= 0.0:
+            hi = mid
+        else:
+            lo = mid
+
+
+def evaluate(coefficients: np.ndarray, s: float) -> State:
+    """State at offset ``s`` from a Taylor expansion."""
+    value = _polyval(coefficients, s)
+    return (float(value[0]), float(value[1]), float(value[2]), float(value[3]))
+
+
+def taylor_is_accurate(coefficients: np.ndarray, exact: Sequence[float], tau: float) -> bool:
+    """Whether the expansion at ``tau`` agrees with the exact transition to rounding."""
+    approx = _polyval(coefficients, tau)
+    scale = max(1e-300, float(np.max(np.abs(coefficients[0]))), float(np.max(np.abs(exact))))
+    return float(np.max(np.abs(approx - np.asarray(exact)))) <= 1e-12 * scale + 1e-300

@@ -1,0 +1,241 @@
+"""
+Offline closed-loop simulations: continuous control (the paper's) and sampled control.
+
+``simulate`` returns a ``SimulationResult`` with named arrays on a uniform output grid (or at
+the integrator's own step ends) and the exact contact intervals.
+"""
+
+import csv
+from dataclasses import dataclass, field
+import math
+import os
+from typing import List, Optional, Tuple
+
+import numpy as np
+
+from impact_sim_ros.core.integrator import (
+    ContactEvent, continuous_constants, in_contact, Integrator, IntegratorStats, OutputSink,
+    sampled_constants)
+from impact_sim_ros.core.lyapunov import contact_force, lyapunov
+from impact_sim_ros.core.params import ControllerGains
+from impact_sim_ros.core.scenario import Scenario
+
+CONTROL_MODES = ('continuous', 'sampled')
+CSV_COLUMNS = ('t', 'x1', 'v1', 'x2', 'v2', 'fw', 'f', 'V')
+
+
+def control_force(x1: float, v1: float, fw: float, gains: ControllerGains) -> float:
+    """The control law (3): f = -Kp (x1 - xd) - Kv x1' - Kf fw x1'."""
+    return -gains.Kp * (x1 - gains.xd) - gains.Kv * v1 - gains.Kf * fw * v1
+
+
+@dataclass(frozen=True)
+class ContactInterval:
+    """One contact, from its first to its last instant [s]."""
+
+    start: float
+    end: float
+    ongoing: bool = False  # still in contact when the simulation ended
+
+    @property
+    def duration(self) -> float:
+        return self.end - self.start
+
+
+@dataclass(frozen=True)
+class SimulationResult:
+    """
+    A simulated trajectory.
+
+    Attributes
+    ----------
+    t, x1, v1, x2, v2 : numpy.ndarray
+        Time [s] and state [m, m/s].
+    fw, f : numpy.ndarray
+        Contact force (4) [N] and input force [N] (for sampled control, the force held from
+        that instant on).
+    V : numpy.ndarray
+        The Lyapunov function (8)-(11) [J x 2], shifted for xd != 0.
+    contact : numpy.ndarray of bool
+        The contact condition (7) at each sample.
+    contact_intervals : tuple of ContactInterval
+        Contact intervals with their exact event times.
+
+    """
+
+    t: np.ndarray
+    x1: np.ndarray
+    v1: np.ndarray
+    x2: np.ndarray
+    v2: np.ndarray
+    fw: np.ndarray
+    f: np.ndarray
+    V: np.ndarray
+    contact: np.ndarray
+    contact_intervals: Tuple[ContactInterval, ...]
+    scenario: Scenario
+    control: str
+    sample_rate: Optional[float]
+    events: Tuple[ContactEvent, ...] = field(default=(), repr=False)
+    stats: IntegratorStats = field(default_factory=IntegratorStats, repr=False)
+
+    @property
+    def final_state(self) -> Tuple[float, float, float, float]:
+        return (float(self.x1[-1]), float(self.v1[-1]), float(self.x2[-1]), float(self.v2[-1]))
+
+    @property
+    def permanent_contact_since(self) -> Optional[float]:
+        """Start of the last contact if it lasts to the end, else None."""
+        if self.contact_intervals and self.contact_intervals[-1].ongoing:
+            return self.contact_intervals[-1].start
+        return None
+
+    def columns(self) -> np.ndarray:
+        """The CSV columns as one (samples, 8) array."""
+        return np.column_stack([getattr(self, name) for name in CSV_COLUMNS])
+
+    def to_csv(self, path: str) -> None:
+        """Write ``t,x1,v1,x2,v2,fw,f,V``, one row per sample, full float precision."""
+        directory = os.path.dirname(os.path.abspath(path))
+        os.makedirs(directory, exist_ok=True)
+        with open(path, 'w', newline='', encoding='utf-8') as stream:
+            writer = csv.writer(stream)
+            writer.writerow(CSV_COLUMNS)
+            writer.writerows(self.columns().tolist())
+
+
+def _positive(name: str, value, *, allow_none: bool = False) -> Optional[float]:
+    if value is None and allow_none:
+        return None
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ValueError(f'{name} = {value!r} must be a number')
+    if not (math.isfinite(value) and value > 0.0):
+        raise ValueError(f'{name} = {value!r} must be finite and > 0')
+    return float(value)
+
+
+def output_grid(duration: float, rate: float) -> np.ndarray:
+    """Times k / rate for k = 0, 1, ... up to ``duration``, plus ``duration`` if it falls between."""
+    count = int(math.floor(duration * rate * (1.0 + 1e-12)))
+    times = np.arange(count + 1) / rate
+    if duration - times[-1] > 1e-9 / rate:
+        times = np.append(times, duration)
+    else:
+        times[-1] = duration
+    return times
+
+
+def simulate(scenario: Scenario, duration: float = 20.0, control: str = 'continuous',
+             sample_rate: float = 1000.0, output_rate: Optional[float] = 1000.0,
+             rtol: float = 1e-10, atol: float = 1e-13) -> SimulationResult:
+    """
+    Simulate the closed loop of ``scenario``.
+
+    Parameters
+    ----------
+    duration : float
+        Simulated time [s], > 0.
+    control : {'continuous', 'sampled'}
+        Continuous-time control law (3), or the law sampled at ``sample_rate`` with the force
+        held between samples (what the ROS loop does).
+    sample_rate : float
+        Controller rate [Hz] for sampled control.
+    output_rate : float or None
+        Rate of the output samples [Hz]; None returns the integrator's own step ends and event
+        points instead (the cheapest output).
+    rtol, atol : float
+        The contact integrator's tolerances (``Integrator``).
+
+    Returns
+    -------
+    SimulationResult
+
+    """
+    duration = _positive('duration', duration)
+    if control not in CONTROL_MODES:
+        raise ValueError(f'control = {control!r} must be one of {", ".join(CONTROL_MODES)}')
+    sample_rate = _positive('sample_rate', sample_rate)
+    output_rate = _positive('output_rate', output_rate, allow_none=True)
+    integrator = Integrator(rtol=rtol, atol=atol)
+    plant, gains = scenario.plant, scenario.gains
+    x0 = scenario.initial.as_tuple()
+    contact0 = in_contact(x0, plant.p)
+    events: List[ContactEvent] = []
+    sink = trace = None
+    if output_rate is not None:
+        times = output_grid(duration, output_rate)
+        sink = OutputSink(times[1:])
+    else:
+        trace = []
+    if control == 'continuous':
+        integrator.advance(x0, contact0, 0.0, duration, continuous_constants(plant, gains),
+                           sink, events, trace)
+        forces = None
+    else:
+        forces = _run_sampled(integrator, scenario, duration, sample_rate, sink, events, trace)
+
+    if sink is not None:
+        states = np.vstack([np.asarray(x0)[None, :], sink.states])
+        contact = np.concatenate([[contact0], sink.contact])
+    else:
+        times = np.array([0.0] + [entry[0] for entry in trace])
+        states = np.array([x0] + [entry[1] for entry in trace])
+        contact = np.array([contact0] + [entry[2] for entry in trace], dtype=bool)
+    x1, v1, x2, v2 = states.T
+    fw = np.where(contact, contact_force(x1, v1, x2, v2, plant), 0.0)
+    if forces is None:
+        f = -gains.Kp * (x1 - gains.xd) - gains.Kv * v1 - gains.Kf * fw * v1
+    else:
+        ticks, tick_forces = forces
+        index = np.clip(np.searchsorted(ticks, times * (1.0 + 1e-12) + 1e-15, side='right') - 1,
+                        0, len(tick_forces) - 1)
+        f = tick_forces[index]
+    V = lyapunov(x1, v1, x2, v2, contact, plant, gains)
+    return SimulationResult(
+        t=times, x1=x1, v1=v1, x2=x2, v2=v2, fw=fw, f=np.asarray(f, dtype=float),
+        V=np.asarray(V, dtype=float), contact=contact,
+        contact_intervals=contact_intervals(events, contact0, duration),
+        scenario=scenario, control=control,
+        sample_rate=sample_rate if control == 'sampled' else None,
+        events=tuple(events), stats=integrator.stats)
+
+
+def _run_sampled(integrator: Integrator, scenario: Scenario, duration: float,
+                 sample_rate: float, sink, events, trace):
+    """Zero-order-hold loop; returns the tick times and the force held from each."""
+    plant, gains = scenario.plant, scenario.gains
+    ticks = int(math.ceil(duration * sample_rate * (1.0 - 1e-12)))
+    tick_times = np.minimum(np.arange(ticks + 1) / sample_rate, duration)
+    forces = np.empty(ticks + 1)
+    x = scenario.initial.as_tuple()
+    contact = in_contact(x, plant.p)
+    for k in range(ticks):
+        fw = _contact_force(x, plant) if contact else 0.0
+        forces[k] = control_force(x[0], x[1], fw, gains)
+        x, contact = integrator.advance(x, contact, tick_times[k], tick_times[k + 1],
+                                        sampled_constants(plant, forces[k]), sink, events, trace)
+    fw = _contact_force(x, plant) if contact else 0.0
+    forces[ticks] = control_force(x[0], x[1], fw, gains)
+    return tick_times, forces
+
+
+def _contact_force(x, plant) -> float:
+    u = x[0] - x[2]
+    if u <= 0.0:
+        return 0.0
+    return max(0.0, plant.H * u * math.sqrt(u) * (1.0 + plant.p * (x[1] - x[3])))
+
+
+def contact_intervals(events, contact0: bool, duration: float) -> Tuple[ContactInterval, ...]:
+    """Pair entering and leaving events into intervals (open ones end at ``duration``)."""
+    intervals = []
+    start = 0.0 if contact0 else None
+    for event in events:
+        if event.entering:
+            start = event.t
+        elif start is not None:
+            intervals.append(ContactInterval(start=start, end=event.t))
+            start = None
+    if start is not None:
+        intervals.append(ContactInterval(start=start, end=duration, ongoing=True))
+    return tuple(intervals)
