@@ -1,0 +1,136 @@
+"""
+Command-line front end ``impact-sim`` (no ROS needed at run time).
+
+Each verb lives in its own module ``impact_sim_ros.cli.<verb>`` exposing
+
+``add_parser(subparsers) -> argparse.ArgumentParser``
+    Add the verb's sub-parser (``subparsers.add_parser(...)``) and return it.
+``run(args) -> int``
+    Carry out the verb and return the exit code; raise ``CommandError`` for a bad argument
+    value or file, which ``main`` prints as one line ``impact-sim <verb>: error: ...`` and turns
+    into exit code 2 (as argparse does for its own errors).
+
+This package module holds what the verbs share: the error type, argument types with units and
+output-path checks. It imports no verb, so ``python -m impact_sim_ros.cli.main`` runs cleanly.
+"""
+
+import argparse
+import math
+import os
+
+# argparse's exit code for a usage error; file and value errors use it too.
+USAGE_ERROR = 2
+
+
+class CommandError(Exception):
+    """A bad argument value or input/output file, reported as one line and exit code 2."""
+
+
+class UsageError(Exception):
+    """An argparse error, raised instead of printing usage and exiting (see ``ArgumentParser``)."""
+
+    def __init__(self, prog: str, message: str):
+        super().__init__(message)
+        self.prog = prog
+        self.message = message
+
+
+class ArgumentParser(argparse.ArgumentParser):
+    """
+    An ``argparse.ArgumentParser`` whose errors raise ``UsageError``.
+
+    argparse prints the usage block and exits from inside ``parse_args``; ``main`` wants one
+    error line on stderr and to return the exit code, so that it can be called in-process.
+    """
+
+    def error(self, message):
+        raise UsageError(self.prog, message)
+
+
+def one_line(message) -> str:
+    """Return ``message`` as a single line (error texts from YAML or OSError may wrap)."""
+    return ' '.join(str(message).split())
+
+
+def _real(text: str) -> float:
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f'{text!r} is not a number') from None
+
+
+def positive_float(unit: str):
+    """
+    Return an argparse type accepting a finite number > 0; errors name the unit.
+
+    Parameters
+    ----------
+    unit : str
+        Unit for the error message, e.g. ``'s'`` or ``'Hz'``.
+
+    Returns
+    -------
+    callable
+        ``str -> float``, raising ``argparse.ArgumentTypeError``.
+
+    """
+    def convert(text: str) -> float:
+        value = _real(text)
+        # float() accepts 'nan' and 'inf'; neither is a duration or a rate.
+        if not (math.isfinite(value) and value > 0.0):
+            raise argparse.ArgumentTypeError(
+                f'must be a finite number > 0 [{unit}], got {text!r}')
+        return value
+    convert.__name__ = f'number [{unit}]'
+    return convert
+
+
+def prepare_output(path: str, option: str, suffix: str = None) -> str:
+    """
+    Check that ``path`` can be written and create its parent directories.
+
+    Called before any long computation, so that a typo in an output path fails at once.
+
+    Parameters
+    ----------
+    path : str
+        Output file.
+    option : str
+        Option name for messages, e.g. ``'--out'``.
+    suffix : str, optional
+        Required file name ending, e.g. ``'.png'`` (case-insensitive).
+
+    Returns
+    -------
+    str
+        ``path`` unchanged.
+
+    Raises
+    ------
+    CommandError
+        If the suffix is wrong, the path is a directory, a parent cannot be created or the
+        directory is not writable.
+
+    """
+    if not path:
+        raise CommandError(f'{option}: empty file name')
+    if suffix and not path.lower().endswith(suffix):
+        raise CommandError(f'{option} {path}: the file name must end in {suffix}')
+    if os.path.isdir(path):
+        raise CommandError(f'{option} {path}: is a directory')
+    directory = os.path.dirname(os.path.abspath(path))
+    # makedirs would say 'File exists' for a regular file on the way; name the culprit.
+    ancestor = directory
+    while not os.path.lexists(ancestor) and os.path.dirname(ancestor) != ancestor:
+        ancestor = os.path.dirname(ancestor)
+    if os.path.lexists(ancestor) and not os.path.isdir(ancestor):
+        raise CommandError(f'{option} {path}: {ancestor} is not a directory')
+    try:
+        os.makedirs(directory, exist_ok=True)
+    except OSError as error:
+        reason = error.strerror or str(error)
+        raise CommandError(f'{option} {path}: cannot create directory {directory}: '
+                           f'{reason}') from None
+    if not os.access(directory, os.W_OK | os.X_OK):
+        raise CommandError(f'{option} {path}: directory {directory} is not writable')
+    return path
