@@ -4,14 +4,13 @@ import math
 
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
-import numpy as np
-import pytest
-from scipy.integrate import solve_ivp
-
 from impact_sim_ros.core.lyapunov import (
     check_decrease, contact_force, contact_state, dissipation, Equilibrium, equilibrium,
     lyapunov)
 from impact_sim_ros.core.params import ControllerGains, PlantParams
+import numpy as np
+import pytest
+from scipy.integrate import solve_ivp
 
 EPS = float(np.finfo(float).eps)
 # Table 1, case 3 (case 5 is the same with xd = 0.3).

@@ -3,12 +3,11 @@
 from decimal import Decimal, localcontext
 import math
 
+from impact_sim_ros.core.restitution import (
+    loss_parameter, loss_parameters, restitution_coefficient, restitution_coefficients)
 import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
-
-from impact_sim_ros.core.restitution import (
-    loss_parameter, loss_parameters, restitution_coefficient, restitution_coefficients)
 
 EPS = float(np.finfo(float).eps)
 A15_PRODUCTS = [1e-9, 1e-3, 0.1, 1.0, 10.0, 100.0]

@@ -14,6 +14,11 @@ Both control modes share one right-hand side with different constants:
 Sampled control holds f: F0 = f, K1 = k1, C1 = c1, Kf = 0. Continuous control closes the loop
 (3): F0 = Kp xd, K1 = k1 + Kp, C1 = c1 + Kv, Kf = Kf.
 
+The steppers integrate the contact phase only, with fw = H u^(3/2) (1 + p u') not cut off at
+u' = -1/p: the velocity condition is an event that the integrator locates, and a right-hand
+side that stays smooth across it keeps every trial step, including those that overshoot the
+event, smooth in its length, so that the root finder converges (discontinuity locking).
+
 Two steppers:
 
 - ``step`` integrates in time t, with fw the contact law (4), (7).
@@ -52,18 +57,13 @@ _FORCES = """\
 
 _TIME_RHS = """\
     u = X1 - X2
-    if u > 0.0:
-        lf = 1.0 + p * (V1 - V2)
-        fw = H * u * sqrt(u) * lf if lf > 0.0 else 0.0
-    else:
-        fw = 0.0
+    fw = H * u * sqrt(u) * (1.0 + p * (V1 - V2)) if u > 0.0 else 0.0
 """ + _FORCES
 
 _SQRT_RHS = """\
     du = V1 - V2
     J = 2.0 * W / du
-    lf = 1.0 + p * du
-    fw = H * W * W * W * lf if lf > 0.0 else 0.0
+    fw = H * W * W * W * (1.0 + p * du)
 """ + _FORCES
 
 
@@ -223,11 +223,7 @@ def derivative(x1, v1, x2, v2, c: StepConstants):
     """The time derivative at one state: ``(x1', x1'', x2', x2'')``."""
     F0, K1, C1, Kf, inv_m1, k2, c2, inv_m2, H, p = c
     u = x1 - x2
-    if u > 0.0:
-        lf = 1.0 + p * (v1 - v2)
-        fw = H * u * math.sqrt(u) * lf if lf > 0.0 else 0.0
-    else:
-        fw = 0.0
+    fw = H * u * math.sqrt(u) * (1.0 + p * (v1 - v2)) if u > 0.0 else 0.0
     return (v1, (F0 - K1 * x1 - C1 * v1 - fw * (1.0 + Kf * v1)) * inv_m1,
             v2, (fw - k2 * x2 - c2 * v2) * inv_m2)
 
@@ -237,8 +233,7 @@ def derivative_w(x1, v1, x2, v2, w, c: StepConstants):
     F0, K1, C1, Kf, inv_m1, k2, c2, inv_m2, H, p = c
     du = v1 - v2
     jacobian = 2.0 * w / du
-    lf = 1.0 + p * du
-    fw = H * w * w * w * lf if lf > 0.0 else 0.0
+    fw = H * w * w * w * (1.0 + p * du)
     a1 = (F0 - K1 * x1 - C1 * v1 - fw * (1.0 + Kf * v1)) * inv_m1
     a2 = (fw - k2 * x2 - c2 * v2) * inv_m2
     return (v1 * jacobian, a1 * jacobian, v2 * jacobian, a2 * jacobian, jacobian)

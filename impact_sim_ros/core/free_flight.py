@@ -69,25 +69,23 @@ class FreeFlight:
         return (a00 * x1 + a01 * v1 + a04 * F0, a10 * x1 + a11 * v1 + a14 * F0,
                 b22 * x2 + b23 * v2, b32 * x2 + b33 * v2)
 
-    def taylor(self, x: Sequence[float], F0: float) -> np.ndarray:
-        """
-        Taylor coefficients of the solution from ``x``: row n holds x^(n)(0) / n!.
-
-        Returns
-        -------
-        numpy.ndarray
-            Shape (TAYLOR_TERMS, 4), columns x1, x1', x2, x2'.
-
-        """
+    def taylor(self, x: Sequence[float], F0: float) -> 'Expansion':
+        """Taylor expansion of the exact solution from ``x`` (see ``Expansion``)."""
         a = self.augmented
-        coefficients = np.empty((TAYLOR_TERMS, 4))
-        y = np.array([x[0], x[1], x[2], x[3], F0], dtype=float)
-        coefficients[0] = y[:4]
+        p10, p11, q = a[1, 0], a[1, 1], a[1, 4] * F0
+        r32, r33 = a[3, 2], a[3, 3]
+        x1, v1, x2, v2 = (float(value) for value in x)
+        columns = ([x1], [v1], [x2], [v2])
+        # The recurrence a_(n+1) = A a_n / (n + 1) per body; the force enters at n = 0 only.
         for n in range(1, TAYLOR_TERMS):
-            y = (a @ y) / n
-            y[4] = 0.0  # F0 is constant: its derivatives vanish
-            coefficients[n] = y[:4]
-        return coefficients
+            x1, v1, x2, v2 = (v1 / n, (p10 * x1 + p11 * v1 + q) / n,
+                              v2 / n, (r32 * x2 + r33 * v2) / n)
+            q = 0.0
+            columns[0].append(x1)
+            columns[1].append(v1)
+            columns[2].append(x2)
+            columns[3].append(v2)
+        return Expansion(columns)
 
     def sample(self, x: Sequence[float], F0: float, offsets: np.ndarray) -> np.ndarray:
         """
@@ -124,22 +122,49 @@ class FreeFlight:
         return ys[:, :4]
 
 
-def _polyval(coefficients: np.ndarray, s):
-    # Horner over rows (lowest order first), vectorised over s.
-    result = np.zeros_like(np.asarray(s, dtype=float)) + coefficients[-1]
-    for row in coefficients[-2::-1]:
-        result = result * s + row
+def _horner(coefficients, s: float) -> float:
+    """Polynomial with coefficients lowest order first, at ``s``."""
+    result = 0.0
+    for coefficient in reversed(coefficients):
+        result = result * s + coefficient
     return result
 
 
-def first_contact(coefficients: np.ndarray, p: float, tau: float,
-                  samples: int = 32) -> Optional[float]:
+class Expansion:
+    """
+    Taylor polynomials of the four state components, lowest order first.
+
+    Within one free-flight interval (a phase of at most ``INTERVAL_PHASE`` of the fastest
+    oscillator) every component has at most one extremum, which is what ``first_contact``
+    relies on.
+    """
+
+    def __init__(self, columns):
+        self.columns = columns
+        self.u = [a - b for a, b in zip(columns[0], columns[2])]
+        self.du = [a - b for a, b in zip(columns[1], columns[3])]
+
+    def state(self, s: float) -> State:
+        """The state at offset ``s``."""
+        return tuple(_horner(column, s) for column in self.columns)
+
+    def is_accurate(self, exact: Sequence[float], tau: float) -> bool:
+        """Whether the expansion at ``tau`` agrees with the exact transition to rounding."""
+        approx = self.state(tau)
+        scale = max(max(abs(column[0]) for column in self.columns),
+                    max(abs(value) for value in exact), 1e-300)
+        error = max(abs(a - b) for a, b in zip(approx, exact))
+        return error <= 1e-12 * scale
+
+
+def first_contact(expansion: Expansion, p: float, tau: float) -> Optional[float]:
     """
     The first time in (0, tau] at which the contact condition (7) starts to hold.
 
-    ``coefficients`` are ``FreeFlight.taylor``'s. Contact needs u >= 0 and 1 + p u' >= 0; the
-    polynomial is sampled to find the first sample where both hold after one where they do not,
-    and the last of the two conditions to switch there is solved to machine precision.
+    Contact needs u >= 0 and 1 + p u' >= 0. From outside the wall (u < 0 at the start) the
+    first root of u is the answer, if u reaches zero in the interval at its end or at its one
+    maximum; there u' >= 0, so the velocity condition holds. A free flight inside the wall
+    (after a velocity-condition exit) is sampled for both conditions.
 
     Returns
     -------
@@ -147,46 +172,51 @@ def first_contact(coefficients: np.ndarray, p: float, tau: float,
         The offset of contact, or None if the condition never starts to hold in (0, tau].
 
     """
-    # np.polyval wants the highest order first.
-    u_poly = (coefficients[:, 0] - coefficients[:, 2])[::-1]
-    du_poly = (coefficients[:, 1] - coefficients[:, 3])[::-1]
+    u_poly, du_poly = expansion.u, expansion.du
+    u_start, u_end = u_poly[0], _horner(u_poly, tau)
+    if u_start < 0.0:
+        if u_end >= 0.0:
+            return _first_root(u_poly, 0.0, tau, 0.0)
+        if du_poly[0] > 0.0 and _horner(du_poly, tau) < 0.0:
+            peak = _first_root([-a for a in du_poly], 0.0, tau, 0.0)
+            if _horner(u_poly, peak) >= 0.0:
+                return _first_root(u_poly, 0.0, peak, 0.0)
+        return None
+    return _first_contact_inside(expansion, p, tau)
+
+
+def _first_contact_inside(expansion: Expansion, p: float, tau: float,
+                          samples: int = 64) -> Optional[float]:
     s = np.linspace(0.0, tau, samples + 1)
-    u = np.polyval(u_poly, s)
-    g2 = 1.0 + p * np.polyval(du_poly, s)
+    u = np.polyval(expansion.u[::-1], s)
+    g2 = 1.0 + p * np.polyval(expansion.du[::-1], s)
     holds = (u >= 0.0) & (g2 >= 0.0)
     # The interval starts in noncontact by construction, even if rounding says otherwise at 0.
     holds[0] = False
     hits = np.flatnonzero(holds)
-    if len(hits) == 0:
+    if not len(hits):
         return None
     k = int(hits[0])
     lo, hi = float(s[k - 1]), float(s[k])
     root = lo
     if u[k - 1] < 0.0:
-        root = max(root, _first_root(u_poly, lo, hi, 0.0))
+        root = max(root, _first_root(expansion.u, lo, hi, 0.0))
     if g2[k - 1] < 0.0:
-        root = max(root, _first_root(du_poly * p, lo, hi, 1.0))
+        root = max(root, _first_root([p * a for a in expansion.du], lo, hi, 1.0))
     return root
 
 
-def _first_root(poly: np.ndarray, lo: float, hi: float, offset: float) -> float:
+def _first_root(poly, lo: float, hi: float, offset: float) -> float:
     """
     The s in [lo, hi] where offset + poly(s) turns >= 0, given it is < 0 at lo and >= 0 at hi.
 
     Safeguarded Newton, then the last ulps by bisection so that the result is on the side
     where the condition holds.
     """
-    values = [float(a) for a in poly]
-    slopes = [float(a) for a in np.polyder(poly)]
-
-    def horner(coefficients, s):
-        result = 0.0
-        for coefficient in coefficients:
-            result = result * s + coefficient
-        return result
+    slopes = [n * a for n, a in enumerate(poly)][1:]
 
     def g(s):
-        return offset + horner(values, s)
+        return offset + _horner(poly, s)
 
     s = hi
     for _ in range(50):
@@ -195,7 +225,7 @@ def _first_root(poly: np.ndarray, lo: float, hi: float, offset: float) -> float:
             hi = s
         else:
             lo = s
-        slope = horner(slopes, s)
+        slope = _horner(slopes, s)
         candidate = s - value / slope if slope > 0.0 else 0.5 * (lo + hi)
         if not lo < candidate < hi:
             candidate = 0.5 * (lo + hi)
@@ -214,16 +244,3 @@ def _first_root(poly: np.ndarray, lo: float, hi: float, offset: float) -> float:
             hi = mid
         else:
             lo = mid
-
-
-def evaluate(coefficients: np.ndarray, s: float) -> State:
-    """State at offset ``s`` from a Taylor expansion."""
-    value = _polyval(coefficients, s)
-    return (float(value[0]), float(value[1]), float(value[2]), float(value[3]))
-
-
-def taylor_is_accurate(coefficients: np.ndarray, exact: Sequence[float], tau: float) -> bool:
-    """Whether the expansion at ``tau`` agrees with the exact transition to rounding."""
-    approx = _polyval(coefficients, tau)
-    scale = max(1e-300, float(np.max(np.abs(coefficients[0]))), float(np.max(np.abs(exact))))
-    return float(np.max(np.abs(approx - np.asarray(exact)))) <= 1e-12 * scale + 1e-300

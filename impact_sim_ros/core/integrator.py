@@ -19,8 +19,7 @@ import numpy as np
 
 from impact_sim_ros.core.contact_stepper import (
     dense, dense_w, derivative, derivative_w, step, step_w, StepConstants)
-from impact_sim_ros.core.free_flight import (
-    evaluate, first_contact, FreeFlight, linear_key, taylor_is_accurate)
+from impact_sim_ros.core.free_flight import first_contact, FreeFlight, linear_key
 from impact_sim_ros.core.params import ControllerGains, PlantParams
 
 State = Tuple[float, float, float, float]
@@ -30,7 +29,7 @@ _SAFETY, _MIN_FACTOR, _MAX_FACTOR = 0.9, 0.2, 10.0
 _ERROR_EXPONENT = -1.0 / 8.0  # DOP853's error estimator is of order 7
 _MAX_STEPS_PER_CALL = 10_000_000
 # The w stepper crosses the part of a contact with u below this fraction of its peak.
-LAYER_FRACTION = 0.25
+LAYER_FRACTION = 0.1
 
 
 @dataclass(frozen=True)
@@ -250,14 +249,14 @@ class Integrator:
             to_end = tau == t1 - t
             new = flight.propagate(x, F0, tau)
             if _may_touch(x, new):
-                coefficients = flight.taylor(x, F0)
-                while not taylor_is_accurate(coefficients, new, tau):
+                expansion = flight.taylor(x, F0)
+                while not expansion.is_accurate(new, tau):
                     tau *= 0.5
                     to_end = False
                     new = flight.propagate(x, F0, tau)
-                offset = first_contact(coefficients, p, tau)
+                offset = first_contact(expansion, p, tau)
                 if offset is not None:
-                    contact_state = evaluate(coefficients, offset)
+                    contact_state = expansion.state(offset)
                     t_event = t + offset
                     if sink is not None:
                         sink.free(flight, x, F0, t, t_event)

@@ -19,10 +19,9 @@ from dataclasses import dataclass
 import math
 from typing import List, Optional, Tuple
 
+from impact_sim_ros.core.params import ControllerGains, PlantParams, require_real
 import numpy as np
 from scipy.optimize import brentq
-
-from impact_sim_ros.core.params import ControllerGains, PlantParams, require_real
 
 # The weight a of the Hertz term in V; (21) forces a = 4/5.
 HERTZ_WEIGHT = 4.0 / 5.0

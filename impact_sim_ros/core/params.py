@@ -1,4 +1,5 @@
-"""Typed, validated parameters of the manipulator-wall model (MODEL.md, Table 1).
+"""
+Typed, validated parameters of the manipulator-wall model (MODEL.md, Table 1).
 
 Every constructor checks its fields and raises ``ValueError`` naming the field, the value it got
 and the rule it broke, so a bad parameter file or ROS parameter never reaches the integrator.
@@ -44,7 +45,8 @@ class _Validated:
 
     @classmethod
     def from_mapping(cls, values: Mapping[str, object], *, where: str = ''):
-        """Build from a mapping that must hold exactly this class's fields.
+        """
+        Build from a mapping that must hold exactly this class's fields.
 
         Unknown or missing keys raise ``ValueError`` (naming ``where``, e.g. a file section).
         """
@@ -72,7 +74,8 @@ class _Validated:
 
 @dataclass(frozen=True)
 class PlantParams(_Validated):
-    """Manipulator (1) and wall (2) with the Hertz contact law (4), (6).
+    """
+    Manipulator (1) and wall (2) with the Hertz contact law (4), (6).
 
     Parameters
     ----------
@@ -86,6 +89,7 @@ class PlantParams(_Validated):
         Hertz coefficient [N/m^1.5], > 0.
     p : float
         Energy-loss parameter of the contact [s/m], >= 0.
+
     """
 
     m1: float
@@ -103,7 +107,8 @@ class PlantParams(_Validated):
 
 @dataclass(frozen=True)
 class ControllerGains(_Validated):
-    """Gains of the control law (3): f = -Kp (x1 - xd) - Kv x1' - Kf fw x1'.
+    """
+    Gains of the control law (3): f = -Kp (x1 - xd) - Kv x1' - Kf fw x1'.
 
     Parameters
     ----------
@@ -115,6 +120,7 @@ class ControllerGains(_Validated):
         Impact (force-velocity) gain [s/m].
     xd : float
         Position set-point [m]; 0 is the paper's "touch the wall with zero force".
+
     """
 
     Kp: float
@@ -147,7 +153,8 @@ class StabilityCondition:
 
 
 def stability_conditions(plant: PlantParams, gains: ControllerGains) -> List[StabilityCondition]:
-    """State which of the paper's conditions (13), (15), (18) hold.
+    """
+    State which of the paper's conditions (13), (15), (18) hold.
 
     p >= 0 (22) is enforced by ``PlantParams`` itself, so it always holds here.
     """

@@ -28,10 +28,9 @@ used; its truncation error, of order ``V0^4``, is about 1e-20 there, far below a
 
 import math
 
+from impact_sim_ros.core.params import require_real
 import numpy as np
 from scipy.optimize import brentq
-
-from impact_sim_ros.core.params import require_real
 
 _EPS = float(np.finfo(float).eps)
 # brentq's smallest accepted rtol; with a negligible xtol it stops at machine precision.

@@ -1,4 +1,5 @@
-"""A complete experiment (plant, gains, initial state), Table 1's presets and ROS parameter files.
+"""
+A complete experiment (plant, gains, initial state), Table 1's presets and ROS parameter files.
 
 A parameter file is the one ``ros2 run ... --ros-args --params-file`` reads::
 
@@ -17,10 +18,9 @@ from dataclasses import dataclass, field
 import os
 from typing import Dict, Mapping, Tuple
 
-import yaml
-
 from impact_sim_ros.core.params import (
     ControllerGains, InitialState, PlantParams, require_real)
+import yaml
 
 PLANT_SECTION = 'plant'
 CONTROLLER_SECTION = 'controller'
@@ -44,7 +44,7 @@ class Scenario:
     name: str = field(default='custom', compare=False)
 
     def to_ros_parameters(self) -> Dict[str, Dict[str, Dict[str, float]]]:
-        """The scenario as a ROS 2 parameter file's mapping (sections plant and controller)."""
+        """Return the scenario as a ROS 2 parameter file mapping (sections plant, controller)."""
         plant = dict(self.plant.to_dict())
         for file_name, field_name in INITIAL_STATE_NAMES.items():
             plant[file_name] = getattr(self.initial, field_name)
@@ -58,7 +58,7 @@ class Scenario:
         return header + yaml.safe_dump(self.to_ros_parameters(), sort_keys=False)
 
 
-_TABLE1_COMMON = dict(m1=1.0, k1=10.0, m2=10.0, k2=300.0, H=1.0e4)
+_TABLE1_COMMON = {'m1': 1.0, 'k1': 10.0, 'm2': 10.0, 'k2': 300.0, 'H': 1.0e4}
 # Table 1: (c1, c2, Kp, Kv, p, xd) per case; Kf is not given in the paper and is 0.
 _TABLE1_ROWS = {
     1: (0.0, 0.0, 15.0, 0.0, 0.0, 0.0),
