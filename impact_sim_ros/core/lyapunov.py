@@ -262,7 +262,9 @@ def _hertz_bracket(u: np.ndarray, contact: np.ndarray, hertz: float, rest: float
     b = math.sqrt(rest)
     in_contact = contact & (u > 0.0)
     a = np.sqrt(np.where(in_contact, u, 0.0))
-    gap = (u - rest) / (a + b)
+    # a + b vanishes only outside contact with u* = 0, where the pressed branch is unused.
+    total = a + b
+    gap = (u - rest) / np.where(total > 0.0, total, 1.0)
     pressed = hertz * gap ** 2 * (((2.0 * a + 4.0 * b) * a + 6.0 * b * b) * a + 3.0 * b ** 3) / 5.0
     released = hertz * b ** 3 * (0.6 * b * b - u)
     return np.where(in_contact, pressed, released)

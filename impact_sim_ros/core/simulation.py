@@ -190,7 +190,11 @@ def simulate(scenario: Scenario, duration: float = 20.0, control: str = 'continu
         index = np.clip(np.searchsorted(ticks, times * (1.0 + 1e-12) + 1e-15, side='right') - 1,
                         0, len(tick_forces) - 1)
         f = tick_forces[index]
-    V = lyapunov(x1, v1, x2, v2, contact, plant, gains)
+    try:
+        V = lyapunov(x1, v1, x2, v2, contact, plant, gains)
+    except ValueError:
+        # k1 + Kp <= 0: there is no Lyapunov function (13), but the trajectory is still valid.
+        V = np.full(len(x1), np.nan)
     return SimulationResult(
         t=times, x1=x1, v1=v1, x2=x2, v2=v2, fw=fw, f=np.asarray(f, dtype=float),
         V=np.asarray(V, dtype=float), contact=contact,

@@ -1,0 +1,213 @@
+"""Closed-loop simulations: the paper's cases, the Lyapunov derivative, sampled control."""
+
+import math
+
+from hypothesis import given, HealthCheck, settings, strategies as st
+from impact_sim_ros.core.lyapunov import check_decrease, dissipation, equilibrium
+from impact_sim_ros.core.params import ControllerGains, InitialState, PlantParams
+from impact_sim_ros.core.scenario import preset, Scenario
+from impact_sim_ros.core.simulation import output_grid, simulate
+import numpy as np
+import pytest
+from scipy.integrate import solve_ivp
+
+
+@pytest.fixture(scope='module')
+def paper_cases():
+    return {case: simulate(preset(case), 20.0, output_rate=200.0) for case in (1, 2, 3, 4, 5)}
+
+
+def test_case1_conserves_V(paper_cases):
+    result = paper_cases[1]
+    drift = np.max(np.abs(result.V / result.V[0] - 1.0))
+    assert drift <= 1e-9
+    assert len(result.contact_intervals) >= 20  # periodic impacts, none lost
+
+
+def test_case2_decays_by_collisions_alone(paper_cases):
+    result = paper_cases[2]
+    ratio = result.V[-1] / result.V[0]
+    assert 0.05 < ratio < 0.2  # MODEL.md: near 0.1 V(0) after 20 s
+    # No damping: V changes only while in contact.
+    free = ~result.contact[:-1] & ~result.contact[1:]
+    steps = np.diff(result.V)
+    np.testing.assert_allclose(steps[free], 0.0, atol=1e-9 * result.V[0])
+    assert check_decrease(result.t, result.V, contact=result.contact,
+                          u=result.x1 - result.x2).verdict == 'decrease'
+
+
+def test_cases_3_and_4_converge_and_larger_p_decays_faster(paper_cases):
+    ratio3 = paper_cases[3].V[-1] / paper_cases[3].V[0]
+    ratio4 = paper_cases[4].V[-1] / paper_cases[4].V[0]
+    assert ratio3 < 1e-4 and ratio4 < 1e-4
+    assert ratio4 < ratio3
+    # Both still bounce near t = 19 s (MODEL.md).
+    for case in (3, 4):
+        assert any(i.end > 18.5 and not i.ongoing for i in paper_cases[case].contact_intervals)
+
+
+def test_case5_reaches_permanent_contact_soon(paper_cases):
+    since = paper_cases[5].permanent_contact_since
+    assert since is not None and since < 2.0
+    assert paper_cases[3].permanent_contact_since is None
+    # The contact force settles at the equilibrium's.
+    result = paper_cases[5]
+    eq = equilibrium(result.scenario.plant, result.scenario.gains)
+    np.testing.assert_allclose(result.fw[-1], eq.fw, rtol=1e-2)  # V(end) ~ 1e-4 V(0)
+
+
+@pytest.mark.parametrize('case', [1, 2, 3, 4, 5])
+def test_V_never_increases(paper_cases, case):
+    result = paper_cases[case]
+    check = check_decrease(result.t, result.V, contact=result.contact, u=result.x1 - result.x2)
+    assert check.verdict == 'decrease', check.violations[:3]
+
+
+@pytest.mark.parametrize('xd, Kf', [(0.0, 0.5), (0.3, 0.5), (0.0, 0.0)])
+def test_V_derivative_equals_the_dissipation_terms(xd, Kf):
+    scenario = preset(3)
+    scenario = Scenario(scenario.plant, scenario.gains.replace(xd=xd, Kf=Kf), scenario.initial)
+    rate = 20000.0
+    result = simulate(scenario, 1.5, output_rate=rate)
+    dt = 1.0 / rate
+    # Fourth-order central differences away from the contact boundaries, where V is smooth.
+    V = result.V
+    dV = (V[:-4] - 8.0 * V[1:-3] + 8.0 * V[3:-1] - V[4:]) / (12.0 * dt)
+    centre = slice(2, -2)
+    u = result.x1 - result.x2
+    du = result.v1 - result.v2
+    terms = dissipation(result.v1, result.v2, u, du, result.fw, result.contact,
+                        scenario.plant, scenario.gains)
+    predicted = -terms.total[centre]
+    window = np.ones(len(V), dtype=bool)
+    for interval in result.contact_intervals:
+        window &= np.abs(result.t - interval.start) > 5e-3
+        window &= np.abs(result.t - interval.end) > 5e-3
+    window = window[centre]
+    assert window.sum() > 0.8 * len(window)
+    scale = np.max(np.abs(predicted))
+    np.testing.assert_allclose(dV[window], predicted[window], atol=1e-6 * scale)
+    # The contact loss term is exercised.
+    assert np.max(terms.contact_loss) > 0.02 * scale
+
+
+def scipy_reference(scenario, duration):
+    """An independent tight solution: solve_ivp DOP853 with terminal contact events."""
+    P, G = scenario.plant, scenario.gains
+
+    def rhs(t, y, contact):
+        x1, v1, x2, v2 = y
+        fw = P.H * max(x1 - x2, 0.0) ** 1.5 * (1.0 + P.p * (v1 - v2)) if contact else 0.0
+        f = -G.Kp * (x1 - G.xd) - G.Kv * v1 - G.Kf * fw * v1
+        return [v1, (-P.k1 * x1 - P.c1 * v1 + f - fw) / P.m1, v2,
+                (-P.k2 * x2 - P.c2 * v2 + fw) / P.m2]
+
+    def boundary(t, y, contact):
+        return min(y[0] - y[2], y[1] - y[3] + 1.0 / P.p) if P.p > 0 else y[0] - y[2]
+
+    boundary.terminal = True
+    t, y, contact = 0.0, np.array(scenario.initial.as_tuple()), False
+    while t < duration:
+        boundary.direction = -1.0 if contact else 1.0
+        solution = solve_ivp(rhs, (t, duration), y, method='DOP853', rtol=1e-13, atol=1e-16,
+                             events=boundary, args=(contact,))
+        if solution.status == 1:
+            t, y = solution.t_events[0][0], solution.y_events[0][0]
+            contact = not contact
+        else:
+            t, y = duration, solution.y[:, -1]
+    return y
+
+
+@pytest.mark.parametrize('case', [3, 5])
+def test_agrees_with_an_independent_tight_solution(case):
+    duration = 4.0
+    ours = simulate(preset(case), duration, output_rate=None)
+    np.testing.assert_allclose(ours.final_state, scipy_reference(preset(case), duration),
+                               rtol=0.0, atol=1e-9)
+
+
+def test_sampled_control_converges_to_continuous_at_first_order():
+    scenario = preset(3)
+    duration = 1.0  # the first impact and rebound
+    continuous = np.array(simulate(scenario, duration, output_rate=None).final_state)
+    errors = []
+    for rate in (250.0, 1000.0, 4000.0):
+        sampled = simulate(scenario, duration, control='sampled', sample_rate=rate,
+                           output_rate=None)
+        errors.append(np.max(np.abs(np.array(sampled.final_state) - continuous)))
+    for coarse, fine in zip(errors, errors[1:]):
+        assert 2.5 < coarse / fine < 6.0  # zero-order hold: error ~ 1 / rate
+
+
+def test_sampled_simulation_is_bit_for_bit_repeatable():
+    first = simulate(preset(5), 2.0, control='sampled', sample_rate=1000.0)
+    second = simulate(preset(5), 2.0, control='sampled', sample_rate=1000.0)
+    for name in ('t', 'x1', 'v1', 'x2', 'v2', 'fw', 'f', 'V'):
+        assert np.array_equal(getattr(first, name), getattr(second, name)), name
+
+
+def test_sampled_force_is_the_law_at_each_tick():
+    result = simulate(preset(3), 0.5, control='sampled', sample_rate=100.0, output_rate=100.0)
+    gains = result.scenario.gains
+    expected = -gains.Kp * (result.x1 - gains.xd) - gains.Kv * result.v1
+    np.testing.assert_allclose(result.f, expected - gains.Kf * result.fw * result.v1)
+
+
+def test_result_arrays_and_grid():
+    result = simulate(preset(3), 0.5, output_rate=1000.0)
+    assert len(result.t) == 501
+    np.testing.assert_allclose(result.t, np.arange(501) / 1000.0, rtol=0, atol=1e-15)
+    for name in ('x1', 'v1', 'x2', 'v2', 'fw', 'f', 'V', 'contact'):
+        assert getattr(result, name).shape == result.t.shape
+    assert result.contact.dtype == bool
+    np.testing.assert_array_equal(output_grid(0.0025, 1000.0), [0.0, 0.001, 0.002, 0.0025])
+
+
+def test_contact_intervals_agree_with_the_flags():
+    result = simulate(preset(4), 5.0, output_rate=5000.0)
+    for interval in result.contact_intervals:
+        inside = (result.t > interval.start + 1e-9) & (result.t < interval.end - 1e-9)
+        assert result.contact[inside].all()
+    outside = np.ones(len(result.t), dtype=bool)
+    for interval in result.contact_intervals:
+        outside &= (result.t < interval.start - 1e-9) | (result.t > interval.end + 1e-9)
+    assert not result.contact[outside].any()
+
+
+@pytest.mark.parametrize('kwargs, field', [
+    ({'duration': 0.0}, 'duration'), ({'duration': math.inf}, 'duration'),
+    ({'control': 'fast'}, 'control'), ({'sample_rate': -1.0}, 'sample_rate'),
+    ({'output_rate': 0.0}, 'output_rate'), ({'duration': '1'}, 'duration'),
+])
+def test_invalid_arguments(kwargs, field):
+    with pytest.raises(ValueError, match=field):
+        simulate(preset(3), **kwargs)
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    m1=st.floats(0.2, 5.0), m2=st.floats(0.5, 20.0), k1=st.floats(0.0, 50.0),
+    k2=st.floats(0.0, 1000.0), c1=st.floats(0.0, 2.0), c2=st.floats(0.0, 2.0),
+    H=st.floats(1e3, 1e6), p=st.floats(0.0, 5.0), Kp=st.floats(0.5, 40.0),
+    Kv=st.floats(0.0, 5.0), Kf=st.floats(0.0, 2.0), xd=st.floats(-0.05, 0.3),
+    x1_0=st.floats(-0.2, -0.01), v1_0=st.floats(-0.5, 1.0),
+)
+def test_V_never_increases_for_random_valid_parameters(m1, m2, k1, k2, c1, c2, H, p, Kp, Kv,
+                                                      Kf, xd, x1_0, v1_0):
+    scenario = Scenario(PlantParams(m1=m1, k1=k1, c1=c1, m2=m2, k2=k2, c2=c2, H=H, p=p),
+                        ControllerGains(Kp=Kp, Kv=Kv, Kf=Kf, xd=xd),
+                        InitialState(x1=x1_0, v1=v1_0, x2=0.0, v2=0.0))
+    result = simulate(scenario, 2.0, output_rate=500.0)
+    assert np.all(np.isfinite(result.V))
+    check = check_decrease(result.t, result.V, rtol=1e-8, contact=result.contact,
+                           u=result.x1 - result.x2)
+    assert check.verdict == 'decrease', (check.violations[:3], check.max_increase)
+
+
+def test_unstable_gains_simulate_without_a_lyapunov_function():
+    scenario = preset(3)
+    scenario = Scenario(scenario.plant, scenario.gains.replace(Kp=-20.0), scenario.initial)
+    result = simulate(scenario, 1.0, output_rate=100.0)
+    assert np.all(np.isnan(result.V))
+    assert np.all(np.isfinite(result.x1))
