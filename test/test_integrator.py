@@ -2,21 +2,20 @@
 
 import math
 
-import numpy as np
-import pytest
-from scipy.special import beta
-
 from impact_sim_ros.core.integrator import (
     continuous_constants, EVENT_TIME_TOLERANCE, in_contact, Integrator, OutputSink,
     sampled_constants)
 from impact_sim_ros.core.params import ControllerGains, PlantParams
 from impact_sim_ros.core.restitution import restitution_coefficient
+import numpy as np
+import pytest
+from scipy.special import beta
 
-FREE_MASSES = dict(m1=1.0, k1=0.0, c1=0.0, m2=10.0, k2=0.0, c2=0.0, H=1.0e4)
+FREE_MASSES = {'m1': 1.0, 'k1': 0.0, 'c1': 0.0, 'm2': 10.0, 'k2': 0.0, 'c2': 0.0, 'H': 1.0e4}
 
 
 def hertz_contact_duration(m1, m2, H, v0):
-    """Closed form for two free masses, p = 0: 2 u_max / v0 * (2/5) B(2/5, 1/2)."""
+    """Return the closed form for two free masses, p = 0: 2 u_max / v0 * (2/5) B(2/5, 1/2)."""
     m_eff = m1 * m2 / (m1 + m2)
     u_max = (5.0 * m_eff * v0 * v0 / (4.0 * H)) ** 0.4
     return 2.0 * u_max / v0 * 0.4 * beta(0.4, 0.5)

@@ -92,7 +92,7 @@ def test_V_derivative_equals_the_dissipation_terms(xd, Kf):
 
 
 def scipy_reference(scenario, duration):
-    """An independent tight solution: solve_ivp DOP853 with terminal contact events."""
+    """Compute an independent tight solution: solve_ivp DOP853 with terminal contact events."""
     P, G = scenario.plant, scenario.gains
 
     def rhs(t, y, contact):
@@ -194,7 +194,7 @@ def test_invalid_arguments(kwargs, field):
     x1_0=st.floats(-0.2, -0.01), v1_0=st.floats(-0.5, 1.0),
 )
 def test_V_never_increases_for_random_valid_parameters(m1, m2, k1, k2, c1, c2, H, p, Kp, Kv,
-                                                      Kf, xd, x1_0, v1_0):
+                                                       Kf, xd, x1_0, v1_0):
     scenario = Scenario(PlantParams(m1=m1, k1=k1, c1=c1, m2=m2, k2=k2, c2=c2, H=H, p=p),
                         ControllerGains(Kp=Kp, Kv=Kv, Kf=Kf, xd=xd),
                         InitialState(x1=x1_0, v1=v1_0, x2=0.0, v2=0.0))

@@ -220,7 +220,7 @@ def interpolate(start, coefficients, theta: float):
 
 
 def derivative(x1, v1, x2, v2, c: StepConstants):
-    """The time derivative at one state: ``(x1', x1'', x2', x2'')``."""
+    """Return the time derivative at one state: ``(x1', x1'', x2', x2'')``."""
     F0, K1, C1, Kf, inv_m1, k2, c2, inv_m2, H, p = c
     u = x1 - x2
     fw = H * u * math.sqrt(u) * (1.0 + p * (v1 - v2)) if u > 0.0 else 0.0
@@ -229,7 +229,7 @@ def derivative(x1, v1, x2, v2, c: StepConstants):
 
 
 def derivative_w(x1, v1, x2, v2, w, c: StepConstants):
-    """The w-derivative of (x1, x1', x2, x2', t) at one state, w = sqrt(u); needs u' != 0."""
+    """Return the w-derivative of (x1, x1', x2, x2', t) at a state, w = sqrt(u); needs u' != 0."""
     F0, K1, C1, Kf, inv_m1, k2, c2, inv_m2, H, p = c
     du = v1 - v2
     jacobian = 2.0 * w / du

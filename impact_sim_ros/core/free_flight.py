@@ -12,10 +12,9 @@ machine precision without any numerical integration.
 
 from typing import Dict, Optional, Sequence, Tuple
 
+from impact_sim_ros.core.contact_stepper import StepConstants
 import numpy as np
 from scipy.linalg import expm
-
-from impact_sim_ros.core.contact_stepper import StepConstants
 
 State = Tuple[float, float, float, float]
 
@@ -26,7 +25,7 @@ INTERVAL_PHASE = 0.5
 
 
 def linear_key(c: StepConstants) -> Tuple[float, ...]:
-    """The constants that fix the linear part (everything except the force F0)."""
+    """Return the constants that fix the linear part (everything except the force F0)."""
     return (c.K1, c.C1, c.inv_m1, c.k2, c.c2, c.inv_m2)
 
 
@@ -51,7 +50,7 @@ class FreeFlight:
         self._cache: Dict[float, Tuple[float, ...]] = {}
 
     def transition(self, tau: float) -> Tuple[float, ...]:
-        """The non-zero entries of the augmented transition matrix over ``tau`` seconds."""
+        """Return the non-zero entries of the augmented transition matrix over ``tau`` seconds."""
         entries = self._cache.get(tau)
         if entries is None:
             m = expm(self.augmented * tau)
@@ -63,7 +62,7 @@ class FreeFlight:
         return entries
 
     def propagate(self, x: Sequence[float], F0: float, tau: float) -> State:
-        """The exact state ``tau`` seconds after ``x``."""
+        """Return the exact state ``tau`` seconds after ``x``."""
         a00, a01, a04, a10, a11, a14, b22, b23, b32, b33 = self.transition(tau)
         x1, v1, x2, v2 = x
         return (a00 * x1 + a01 * v1 + a04 * F0, a10 * x1 + a11 * v1 + a14 * F0,
@@ -145,7 +144,7 @@ class Expansion:
         self.du = [a - b for a, b in zip(columns[1], columns[3])]
 
     def state(self, s: float) -> State:
-        """The state at offset ``s``."""
+        """Return the state at offset ``s``."""
         return tuple(_horner(column, s) for column in self.columns)
 
     def is_accurate(self, exact: Sequence[float], tau: float) -> bool:
@@ -159,7 +158,7 @@ class Expansion:
 
 def first_contact(expansion: Expansion, p: float, tau: float) -> Optional[float]:
     """
-    The first time in (0, tau] at which the contact condition (7) starts to hold.
+    Return the first time in (0, tau] at which the contact condition (7) starts to hold.
 
     Contact needs u >= 0 and 1 + p u' >= 0. From outside the wall (u < 0 at the start) the
     first root of u is the answer, if u reaches zero in the interval at its end or at its one
@@ -208,7 +207,7 @@ def _first_contact_inside(expansion: Expansion, p: float, tau: float,
 
 def _first_root(poly, lo: float, hi: float, offset: float) -> float:
     """
-    The s in [lo, hi] where offset + poly(s) turns >= 0, given it is < 0 at lo and >= 0 at hi.
+    Find the s in [lo, hi] where offset + poly(s) turns >= 0, given < 0 at lo and >= 0 at hi.
 
     Safeguarded Newton, then the last ulps by bisection so that the result is on the side
     where the condition holds.

@@ -15,12 +15,11 @@ from dataclasses import dataclass
 import math
 from typing import List, Optional, Sequence, Tuple
 
-import numpy as np
-
 from impact_sim_ros.core.contact_stepper import (
     dense, dense_w, derivative, derivative_w, step, step_w, StepConstants)
 from impact_sim_ros.core.free_flight import first_contact, FreeFlight, linear_key
 from impact_sim_ros.core.params import ControllerGains, PlantParams
+import numpy as np
 
 State = Tuple[float, float, float, float]
 
@@ -57,7 +56,7 @@ def continuous_constants(plant: PlantParams, gains: ControllerGains) -> StepCons
 
 def in_contact(x: Sequence[float], p: float) -> bool:
     """
-    The contact condition (7) at a state.
+    Tell whether the contact condition (7) holds at a state.
 
     On the boundary u = 0 the state counts as in contact when it is entering (u' > 0): that is
     where the force law takes over.
@@ -193,7 +192,7 @@ class Integrator:
         self._h = None
 
     def flight(self, c: StepConstants) -> FreeFlight:
-        """The exact free-flight propagator for these constants (rebuilt when they change)."""
+        """Get the exact free-flight propagator for these constants (rebuilt when they change)."""
         if self._flight is None or self._flight.key != linear_key(c):
             self._flight = FreeFlight(c)
         return self._flight
@@ -211,6 +210,10 @@ class Integrator:
             State (x1, x1', x2, x2') at ``t0``.
         contact : bool
             Whether the state is in contact (``in_contact`` gives it for a fresh state).
+        t0, t1 : float
+            Start and end time [s].
+        c : StepConstants
+            Right-hand-side constants, held over the interval.
         sink : OutputSink, optional
             Receives the states at its times in (t0, t1].
         events : list, optional

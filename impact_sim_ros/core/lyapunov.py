@@ -177,14 +177,15 @@ def equilibrium(plant: PlantParams, gains: ControllerGains) -> Equilibrium:
     if push <= 0.0:
         x1 = push / stiffness
         return Equilibrium(x1=x1, x2=0.0, fw=0.0, u=x1)
-    if plant.k2 == 0.0:
-        x1 = push / stiffness
-        return Equilibrium(x1=x1, x2=x1, fw=0.0, u=0.0)
     # Eliminating x1 and x2: F(u) = (k1+Kp) u + H (1 + (k1+Kp)/k2) u^(3/2) - Kp xd = 0,
     # increasing in u >= 0. Each term alone reaches Kp xd at u_lin or u_hertz, so the root lies
     # in [min/2, min] and F has a clear sign at min/4 and 2 min.
-    hertz = plant.H * (1.0 + stiffness / plant.k2)
+    hertz = plant.H * (1.0 + stiffness / plant.k2) if plant.k2 > 0.0 else math.inf
     scale = min(push / stiffness, (push / hertz) ** (2.0 / 3.0))
+    if scale == 0.0:
+        # k2 = 0, or so small that u* underflows: the wall holds no force, fw* = 0 in doubles.
+        x1 = push / stiffness
+        return Equilibrium(x1=x1, x2=x1, fw=0.0, u=0.0)
 
     def residual(u: float) -> float:
         return stiffness * u + hertz * u ** 1.5 - push

@@ -11,22 +11,16 @@ import math
 import os
 from typing import List, Optional, Tuple
 
-import numpy as np
-
+from impact_sim_ros.core.control import control_force
 from impact_sim_ros.core.integrator import (
-    ContactEvent, continuous_constants, in_contact, Integrator, IntegratorStats, OutputSink,
-    sampled_constants)
+    ContactEvent, continuous_constants, in_contact, Integrator, IntegratorStats, OutputSink)
 from impact_sim_ros.core.lyapunov import contact_force, lyapunov
-from impact_sim_ros.core.params import ControllerGains
+from impact_sim_ros.core.plant import Plant
 from impact_sim_ros.core.scenario import Scenario
+import numpy as np
 
 CONTROL_MODES = ('continuous', 'sampled')
 CSV_COLUMNS = ('t', 'x1', 'v1', 'x2', 'v2', 'fw', 'f', 'V')
-
-
-def control_force(x1: float, v1: float, fw: float, gains: ControllerGains) -> float:
-    """The control law (3): f = -Kp (x1 - xd) - Kv x1' - Kf fw x1'."""
-    return -gains.Kp * (x1 - gains.xd) - gains.Kv * v1 - gains.Kf * fw * v1
 
 
 @dataclass(frozen=True)
@@ -91,7 +85,7 @@ class SimulationResult:
         return None
 
     def columns(self) -> np.ndarray:
-        """The CSV columns as one (samples, 8) array."""
+        """Return the CSV columns as one (samples, 8) array."""
         return np.column_stack([getattr(self, name) for name in CSV_COLUMNS])
 
     def to_csv(self, path: str) -> None:
@@ -115,7 +109,12 @@ def _positive(name: str, value, *, allow_none: bool = False) -> Optional[float]:
 
 
 def output_grid(duration: float, rate: float) -> np.ndarray:
-    """Times k / rate for k = 0, 1, ... up to ``duration``, plus ``duration`` if it falls between."""
+    """
+    Return the times k / rate for k = 0, 1, ... up to ``duration``.
+
+    ``duration`` itself is the last time: it replaces the last multiple of 1 / rate if that
+    is within 1e-9 / rate of it, else it is appended.
+    """
     count = int(math.floor(duration * rate * (1.0 + 1e-12)))
     times = np.arange(count + 1) / rate
     if duration - times[-1] > 1e-9 / rate:
@@ -133,6 +132,8 @@ def simulate(scenario: Scenario, duration: float = 20.0, control: str = 'continu
 
     Parameters
     ----------
+    scenario : Scenario
+        Plant, controller gains and initial state.
     duration : float
         Simulated time [s], > 0.
     control : {'continuous', 'sampled'}
@@ -156,7 +157,6 @@ def simulate(scenario: Scenario, duration: float = 20.0, control: str = 'continu
         raise ValueError(f'control = {control!r} must be one of {", ".join(CONTROL_MODES)}')
     sample_rate = _positive('sample_rate', sample_rate)
     output_rate = _positive('output_rate', output_rate, allow_none=True)
-    integrator = Integrator(rtol=rtol, atol=atol)
     plant, gains = scenario.plant, scenario.gains
     x0 = scenario.initial.as_tuple()
     contact0 = in_contact(x0, plant.p)
@@ -168,11 +168,14 @@ def simulate(scenario: Scenario, duration: float = 20.0, control: str = 'continu
     else:
         trace = []
     if control == 'continuous':
+        integrator = Integrator(rtol=rtol, atol=atol)
+        stats = integrator.stats
         integrator.advance(x0, contact0, 0.0, duration, continuous_constants(plant, gains),
                            sink, events, trace)
         forces = None
     else:
-        forces = _run_sampled(integrator, scenario, duration, sample_rate, sink, events, trace)
+        stats, forces = _run_sampled(scenario, duration, sample_rate, rtol, atol, sink, events,
+                                     trace)
 
     if sink is not None:
         states = np.vstack([np.asarray(x0)[None, :], sink.states])
@@ -201,33 +204,21 @@ def simulate(scenario: Scenario, duration: float = 20.0, control: str = 'continu
         contact_intervals=contact_intervals(events, contact0, duration),
         scenario=scenario, control=control,
         sample_rate=sample_rate if control == 'sampled' else None,
-        events=tuple(events), stats=integrator.stats)
+        events=tuple(events), stats=stats)
 
 
-def _run_sampled(integrator: Integrator, scenario: Scenario, duration: float,
-                 sample_rate: float, sink, events, trace):
-    """Zero-order-hold loop; returns the tick times and the force held from each."""
-    plant, gains = scenario.plant, scenario.gains
+def _run_sampled(scenario: Scenario, duration: float, sample_rate: float, rtol: float,
+                 atol: float, sink, events, trace):
+    """Zero-order-hold loop; returns the stats and the tick times with the force from each."""
+    plant = Plant(scenario.plant, scenario.initial, sample_rate, rtol=rtol, atol=atol)
     ticks = int(math.ceil(duration * sample_rate * (1.0 - 1e-12)))
-    tick_times = np.minimum(np.arange(ticks + 1) / sample_rate, duration)
     forces = np.empty(ticks + 1)
-    x = scenario.initial.as_tuple()
-    contact = in_contact(x, plant.p)
     for k in range(ticks):
-        fw = _contact_force(x, plant) if contact else 0.0
-        forces[k] = control_force(x[0], x[1], fw, gains)
-        x, contact = integrator.advance(x, contact, tick_times[k], tick_times[k + 1],
-                                        sampled_constants(plant, forces[k]), sink, events, trace)
-    fw = _contact_force(x, plant) if contact else 0.0
-    forces[ticks] = control_force(x[0], x[1], fw, gains)
-    return tick_times, forces
-
-
-def _contact_force(x, plant) -> float:
-    u = x[0] - x[2]
-    if u <= 0.0:
-        return 0.0
-    return max(0.0, plant.H * u * math.sqrt(u) * (1.0 + plant.p * (x[1] - x[3])))
+        forces[k] = control_force(plant.state[0], plant.state[1], plant.fw, scenario.gains)
+        plant.step(forces[k], end_time=duration, sink=sink, events=events, trace=trace)
+    forces[ticks] = control_force(plant.state[0], plant.state[1], plant.fw, scenario.gains)
+    tick_times = np.minimum(np.arange(ticks + 1) / sample_rate, duration)
+    return plant.integrator.stats, (tick_times, forces)
 
 
 def contact_intervals(events, contact0: bool, duration: float) -> Tuple[ContactInterval, ...]:

@@ -1,0 +1,110 @@
+"""
+The plant as a stateful object advanced tick by tick with a held force.
+
+This is the one code path of sampled control: the offline sampled simulation and the ROS plant
+node both call ``Plant.step``, so a lockstep ROS run reproduces the offline result bit for bit.
+"""
+
+import math
+from typing import List, Optional, Sequence, Tuple
+
+from impact_sim_ros.core.integrator import (
+    ContactEvent, in_contact, Integrator, OutputSink, sampled_constants)
+from impact_sim_ros.core.params import InitialState, PlantParams
+
+State = Tuple[float, float, float, float]
+
+
+def contact_force(x: Sequence[float], plant: PlantParams, contact: bool) -> float:
+    """Return the contact force (4) at a state, 0 outside contact (7)."""
+    if not contact:
+        return 0.0
+    u = x[0] - x[2]
+    if u <= 0.0:
+        return 0.0
+    return max(0.0, plant.H * u * math.sqrt(u) * (1.0 + plant.p * (x[1] - x[3])))
+
+
+def tick_stamp_ns(tick: int, rate_hz: float) -> int:
+    """Return the simulation time of tick ``tick`` in integer nanoseconds (tick / rate)."""
+    return int(round(tick * 1e9 / rate_hz))
+
+
+class Plant:
+    """
+    The manipulator and the wall, advanced in ticks of 1 / ``rate_hz`` with the force held.
+
+    Parameters
+    ----------
+    params : PlantParams
+        The plant; ``set_params`` changes it from the next tick on.
+    initial : InitialState
+        The state at tick 0 and after ``reset``.
+    rate_hz : float
+        Tick rate [Hz], > 0.
+
+    """
+
+    def __init__(self, params: PlantParams, initial: InitialState, rate_hz: float,
+                 rtol: float = 1e-10, atol: float = 1e-13):
+        if isinstance(rate_hz, bool) or not (isinstance(rate_hz, (int, float))
+                                             and math.isfinite(rate_hz) and rate_hz > 0.0):
+            raise ValueError(f'rate_hz = {rate_hz!r} must be finite and > 0')
+        self.rate_hz = float(rate_hz)
+        self.period = 1.0 / self.rate_hz
+        self.params = params
+        self.initial = initial
+        self.integrator = Integrator(rtol=rtol, atol=atol)
+        self.tick = 0
+        self.state: State = initial.as_tuple()
+        self.contact = in_contact(self.state, params.p)
+
+    @property
+    def time(self) -> float:
+        """Return the simulation time of the current state [s]."""
+        return self.tick / self.rate_hz
+
+    @property
+    def stamp_ns(self) -> int:
+        """Return the simulation time of the current state [ns]."""
+        return tick_stamp_ns(self.tick, self.rate_hz)
+
+    @property
+    def fw(self) -> float:
+        """Return the contact force at the current state [N]."""
+        return contact_force(self.state, self.params, self.contact)
+
+    def set_params(self, params: PlantParams) -> None:
+        """Use ``params`` from the next tick on; the state is kept."""
+        self.params = params
+        # The contact condition depends on p; re-evaluate it for the kept state.
+        self.contact = in_contact(self.state, params.p)
+
+    def reset(self, initial: Optional[InitialState] = None) -> None:
+        """Return to the initial state; the tick count (simulation time) goes on."""
+        if initial is not None:
+            self.initial = initial
+        self.state = self.initial.as_tuple()
+        self.contact = in_contact(self.state, self.params.p)
+        self.integrator.reset()
+
+    def step(self, force: float, end_time: Optional[float] = None,
+             sink: Optional[OutputSink] = None,
+             events: Optional[List[ContactEvent]] = None, trace: Optional[list] = None) -> State:
+        """
+        Advance one tick with ``force`` [N] held and return the new state.
+
+        ``end_time`` shortens the tick (the last one of a simulation whose duration is not a
+        whole number of ticks).
+        """
+        if not math.isfinite(force):
+            raise ValueError(f'force = {force!r} must be finite')
+        t0 = self.tick / self.rate_hz
+        t1 = (self.tick + 1) / self.rate_hz
+        if end_time is not None:
+            t1 = min(t1, end_time)
+        self.state, self.contact = self.integrator.advance(
+            self.state, self.contact, t0, t1, sampled_constants(self.params, force),
+            sink, events, trace)
+        self.tick += 1
+        return self.state
