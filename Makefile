@@ -15,6 +15,7 @@ VENV := .venv
 VENV_PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 SHARE := $(VENV)/share/impact_sim_ros
+EXECUTABLES := impact-sim plant controller
 PYTEST_ARGS ?=
 
 # ament_index_python (rclpy, our data files) looks packages up in AMENT_PREFIX_PATH: the venv is
@@ -46,6 +47,9 @@ $(STAMP): $(INSTALL_INPUTS)
 	@mkdir -p $(VENV)/share/ament_index/resource_index/packages $(SHARE)
 	@touch $(VENV)/share/ament_index/resource_index/packages/impact_sim_ros
 	@ln -sfn $(CURDIR)/package.xml $(SHARE)/package.xml
+	@# The executables where `ros2 run` and `impact-sim run` look: <prefix>/lib/<package>/.
+	@mkdir -p $(VENV)/lib/impact_sim_ros
+	@for exe in $(EXECUTABLES); do ln -sfn ../../bin/$$exe $(VENV)/lib/impact_sim_ros/$$exe; done
 	@for dir in config launch; do \
 	  if [ -d $$dir ]; then ln -sfn $(CURDIR)/$$dir $(SHARE)/$$dir; else rm -f $(SHARE)/$$dir; fi; \
 	done

@@ -25,10 +25,9 @@ for directory, pattern in (('config', '*.yaml'), ('launch', '*')):
 console_scripts = [
     # Offline command-line front end (no ROS needed at run time).
     'impact-sim = impact_sim_ros.cli.main:main',
-    # ROS 2 executables (`ros2 run impact_sim_ros <name>`) go here when the nodes exist, e.g.
-    # 'plant = impact_sim_ros.nodes.plant:main',
-    # 'controller = impact_sim_ros.nodes.controller:main',
-    # 'recorder = impact_sim_ros.nodes.recorder:main',
+    # ROS 2 executables: `ros2 run impact_sim_ros <name>` finds them in lib/impact_sim_ros/.
+    'plant = impact_sim_ros.nodes.plant:main',
+    'controller = impact_sim_ros.nodes.controller:main',
 ]
 
 setup(

@@ -1,0 +1,158 @@
+"""
+The controller node: one command per plant state, by the paper's law (3).
+
+f = -Kp (x1 - xd) - Kv x1' - Kf fw x1', computed only from the state message it answers (fw
+comes with the state) and stamped with that state's stamp. Gains are tunable at run time
+(``ros2 param set /controller Kp 20``); a change applies to the next state received. Gains that
+break the paper's stability conditions for the plant's k1, c1 are rejected with the condition
+named, unless ``allow_unstable`` is true.
+"""
+
+import math
+import sys
+import time
+
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from geometry_msgs.msg import WrenchStamped
+from impact_sim_ros.core.control import control_force, gain_problems
+from impact_sim_ros.core.params import ControllerGains
+from impact_sim_ros.nodes.interface import (
+    command_message, COMMAND_TOPIC, DIAGNOSTICS_TOPIC, LOOP_QOS, parse_state, STATE_TOPIC)
+from impact_sim_ros.nodes.parameters import declare, ParameterSpec, validate_change
+import rclpy
+from rclpy.clock import Clock, ClockType
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from sensor_msgs.msg import JointState
+
+GAINS = (
+    ParameterSpec('Kp', 15.0, 'position gain', 'N/m', 'Kp'),
+    ParameterSpec('Kv', 3.0, 'velocity gain', 'N s/m', 'Kv'),
+    ParameterSpec('Kf', 0.0, 'impact gain on fw x1\'', 's/m', 'Kf'),
+    ParameterSpec('xd', 0.0, 'position set-point', 'm', 'xd'),
+)
+OPTIONS = (
+    ParameterSpec('allow_unstable', False,
+                  'accept gains that break the stability conditions (13), (15), (18)', '', '',
+                  None),
+    # NaN: unknown, the conditions are then checked with 0, which no valid plant undercuts.
+    ParameterSpec('k1', math.nan, "the plant's spring constant, for the stability check",
+                  'N/m', 'k1', None),
+    ParameterSpec('c1', math.nan, "the plant's damping, for the stability check", 'N s/m',
+                  'c1', None),
+)
+SPECS = {spec.name: spec for spec in GAINS + OPTIONS}
+DIAGNOSTICS_PERIOD = 1.0
+
+
+def _known(value: float):
+    return None if math.isnan(value) else value
+
+
+def _check(values) -> str:
+    """Why a full set of controller values is unacceptable, or ''."""
+    try:
+        gains = ControllerGains(**{spec.name: values[spec.name] for spec in GAINS})
+    except ValueError as error:
+        return str(error)
+    for name in ('k1', 'c1'):
+        value = values[name]
+        if not math.isnan(value) and not (math.isfinite(value) and value >= 0.0):
+            return f'{name} = {value!r} must be >= 0 (or NaN: unknown)'
+    if values['allow_unstable']:
+        return ''
+    problems = gain_problems(gains, _known(values['k1']), _known(values['c1']))
+    if problems:
+        unknown = [name for name in ('k1', 'c1') if math.isnan(values[name])]
+        note = f' (with {" and ".join(unknown)} unknown, taken as 0)' if unknown else ''
+        return '; '.join(problems) + note + '; set allow_unstable to accept'
+    return ''
+
+
+class ControllerNode(Node):
+    """Thin ROS wrapper around ``impact_sim_ros.core.control.control_force``."""
+
+    def __init__(self, **kwargs):
+        super().__init__('controller', **kwargs)
+        values = declare(self, GAINS + OPTIONS)
+        reason = _check(values)
+        if reason:
+            raise ValueError(reason)
+        self.gains = ControllerGains(**{spec.name: values[spec.name] for spec in GAINS})
+        self.add_on_set_parameters_callback(self._validate_parameters)
+        self.add_post_set_parameters_callback(self._apply_parameters)
+        self.command_publisher = self.create_publisher(WrenchStamped, COMMAND_TOPIC, LOOP_QOS)
+        self.create_subscription(JointState, STATE_TOPIC, self._on_state, LOOP_QOS)
+        self.diagnostics_publisher = self.create_publisher(
+            DiagnosticArray, DIAGNOSTICS_TOPIC, 10)
+        self.create_timer(DIAGNOSTICS_PERIOD, self._publish_diagnostics,
+                          clock=Clock(clock_type=ClockType.STEADY_TIME))
+        self.commands = 0
+        self.ignored_states = 0
+        self.window_commands = 0
+        self.window_start = time.monotonic()
+        self.last_state_at = None
+        self.get_logger().info(f'controller ready: {self.gains}')
+
+    def _validate_parameters(self, parameters):
+        return validate_change(parameters, SPECS, lambda values: _check(values) or None,
+                               lambda name: self.get_parameter(name).value)
+
+    def _apply_parameters(self, parameters):
+        if any(parameter.name in SPECS for parameter in parameters):
+            self.gains = ControllerGains(
+                **{spec.name: self.get_parameter(spec.name).value for spec in GAINS})
+
+    def _on_state(self, message: JointState):
+        try:
+            sample = parse_state(message)
+        except ValueError as error:
+            self.ignored_states += 1
+            self.get_logger().warn(f'ignored state: {error}', throttle_duration_sec=1.0)
+            return
+        force = control_force(sample.x1, sample.v1, sample.fw, self.gains)
+        self.command_publisher.publish(command_message(sample.stamp_ns, force))
+        self.commands += 1
+        self.window_commands += 1
+        self.last_state_at = time.monotonic()
+
+    def _publish_diagnostics(self):
+        now = time.monotonic()
+        rate = self.window_commands / max(now - self.window_start, 1e-9)
+        self.window_commands = 0
+        self.window_start = now
+        silent = math.inf if self.last_state_at is None else now - self.last_state_at
+        level = DiagnosticStatus.OK if silent < 1.0 else DiagnosticStatus.WARN
+        message = 'running' if silent < 1.0 else f'no state for {silent:.1f} s'
+        status = DiagnosticStatus(level=level, name=f'{self.get_name()}: loop',
+                                  message=message, hardware_id='impact_sim_ros')
+        figures = {'commands': self.commands, 'command_rate_hz': rate,
+                   'ignored_states': self.ignored_states, 'Kp': self.gains.Kp,
+                   'Kv': self.gains.Kv, 'Kf': self.gains.Kf, 'xd': self.gains.xd}
+        status.values = [KeyValue(key=key, value=str(value)) for key, value in figures.items()]
+        array = DiagnosticArray()
+        array.header.stamp = self.get_clock().now().to_msg()
+        array.status = [status]
+        self.diagnostics_publisher.publish(array)
+
+
+def main(args=None):
+    rclpy.init(args=args)
+    node = None
+    try:
+        node = ControllerNode()
+        rclpy.spin(node)
+    except ValueError as error:
+        print(f'controller: error: {error}', file=sys.stderr)
+        return 1
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())

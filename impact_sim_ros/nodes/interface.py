@@ -1,0 +1,120 @@
+"""
+The topic contract between the plant, the controller and the recorder.
+
+- ``/plant/state`` (sensor_msgs/JointState), one message per plant tick: ``name`` =
+  [manipulator, wall], ``position`` = [x1, x2] [m], ``velocity`` = [x1', x2'] [m/s],
+  ``effort`` = [-fw, fw] [N] (the contact force on each body), ``header.stamp`` = the
+  simulation time of that state.
+- ``/controller/command`` (geometry_msgs/WrenchStamped): ``wrench.force.x`` = f [N],
+  ``header.stamp`` = the stamp of the state it was computed from.
+
+Every name can be remapped (``--ros-args -r /plant/state:=...``).
+"""
+
+import math
+from typing import NamedTuple, Optional
+
+from builtin_interfaces.msg import Time
+from geometry_msgs.msg import WrenchStamped
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import JointState
+
+STATE_TOPIC = '/plant/state'
+COMMAND_TOPIC = '/controller/command'
+CLOCK_TOPIC = '/clock'
+DIAGNOSTICS_TOPIC = '/diagnostics'
+JOINT_NAMES = ('manipulator', 'wall')
+STATE_FRAME = 'world'
+
+# Reliable and deep enough for 0.2 s at 5 kHz: a subscriber that stalls for the 80 ms that an
+# rclpy timer occasionally does loses nothing.
+LOOP_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000,
+                      reliability=ReliabilityPolicy.RELIABLE,
+                      durability=DurabilityPolicy.VOLATILE)
+CLOCK_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100,
+                       reliability=ReliabilityPolicy.RELIABLE,
+                       durability=DurabilityPolicy.VOLATILE)
+
+
+def stamp_from_ns(ns: int) -> Time:
+    """A builtin_interfaces/Time from integer nanoseconds."""
+    sec, nanosec = divmod(int(ns), 1_000_000_000)
+    return Time(sec=sec, nanosec=nanosec)
+
+
+def ns_from_stamp(stamp: Time) -> int:
+    """Integer nanoseconds of a builtin_interfaces/Time."""
+    return stamp.sec * 1_000_000_000 + stamp.nanosec
+
+
+def state_message(stamp_ns: int, x, fw: float) -> JointState:
+    """The JointState of one plant state ``x`` = (x1, x1', x2, x2')."""
+    message = JointState()
+    message.header.stamp = stamp_from_ns(stamp_ns)
+    message.header.frame_id = STATE_FRAME
+    message.name = list(JOINT_NAMES)
+    message.position = [x[0], x[2]]
+    message.velocity = [x[1], x[3]]
+    message.effort = [-fw, fw]
+    return message
+
+
+class PlantSample(NamedTuple):
+    """What the controller needs from one state message."""
+
+    stamp_ns: int
+    x1: float
+    v1: float
+    x2: float
+    v2: float
+    fw: float
+
+
+def parse_state(message: JointState) -> PlantSample:
+    """
+    Read a state message, or raise ``ValueError`` saying which field breaks the contract.
+
+    The controller uses only what one message carries: the contact force comes with it.
+    """
+    names = tuple(message.name)
+    if names != JOINT_NAMES:
+        raise ValueError(f'name = {list(names)} must be {list(JOINT_NAMES)}')
+    for field in ('position', 'velocity', 'effort'):
+        values = getattr(message, field)
+        if len(values) != 2:
+            raise ValueError(f'{field} has {len(values)} entries, must have 2')
+        if not all(math.isfinite(value) for value in values):
+            raise ValueError(f'{field} = {list(values)} must be finite')
+    return PlantSample(stamp_ns=ns_from_stamp(message.header.stamp),
+                       x1=message.position[0], v1=message.velocity[0],
+                       x2=message.position[1], v2=message.velocity[1],
+                       fw=message.effort[1])
+
+
+def command_message(stamp_ns: int, force: float) -> WrenchStamped:
+    """The command answering the state stamped ``stamp_ns``."""
+    message = WrenchStamped()
+    message.header.stamp = stamp_from_ns(stamp_ns)
+    message.header.frame_id = STATE_FRAME
+    message.wrench.force.x = force
+    return message
+
+
+def parse_command(message: WrenchStamped, max_force: Optional[float] = None) -> float:
+    """
+    The force of a command, or raise ``ValueError`` naming the rule it breaks.
+
+    Only ``wrench.force.x`` acts on the one-dimensional plant; the other components must be 0
+    so that a command meant for another robot is not taken for ours.
+    """
+    force = message.wrench.force.x
+    if not math.isfinite(force):
+        raise ValueError(f'wrench.force.x = {force!r} must be finite')
+    if max_force is not None and abs(force) > max_force:
+        raise ValueError(f'|wrench.force.x| = {abs(force)!r} exceeds max_force = {max_force!r}')
+    wrench = message.wrench
+    others = (wrench.force.y, wrench.force.z, wrench.torque.x, wrench.torque.y,
+              wrench.torque.z)
+    if any(value != 0.0 for value in others):
+        raise ValueError('wrench components other than force.x must be 0')
+    return force

@@ -1,0 +1,151 @@
+"""
+Declaring and validating a node's ROS parameters from one table.
+
+Each node lists its parameters as ``ParameterSpec`` rows: the name, the default, the unit, the
+paper's symbol and the rule. ``declare`` turns them into ``ParameterDescriptor`` s with
+``FloatingPointRange`` s where a range applies, and ``validate_change`` is the body of an
+on-set callback: it rejects non-finite numbers and values outside a rule with a reason that
+names the parameter, and leaves names the node does not own to other callbacks.
+"""
+
+import math
+import sys
+from typing import Callable, Dict, Iterable, List, NamedTuple, Optional
+
+from rcl_interfaces.msg import (
+    FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult)
+from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+
+_RULES = {
+    '> 0': (lambda value: value > 0.0, 0.0),
+    '>= 0': (lambda value: value >= 0.0, 0.0),
+    'finite': (lambda value: True, None),
+}
+
+
+class ParameterSpec(NamedTuple):
+    """One parameter: ``rule`` is '> 0', '>= 0', 'finite' or None (not a number)."""
+
+    name: str
+    default: object
+    description: str
+    unit: str = ''
+    symbol: str = ''
+    rule: Optional[str] = 'finite'
+    read_only: bool = False
+    choices: tuple = ()
+
+
+def descriptor(spec: ParameterSpec) -> ParameterDescriptor:
+    """The ParameterDescriptor of ``spec``: description with unit and symbol, and its range."""
+    text = spec.description
+    if spec.symbol:
+        text += f' ({spec.symbol} in the paper)'
+    if spec.unit:
+        text += f' [{spec.unit}]'
+    if spec.rule in ('> 0', '>= 0'):
+        text += f'; must be {spec.rule}'
+    if spec.choices:
+        text += f'; one of {", ".join(spec.choices)}'
+    result = ParameterDescriptor(description=text, read_only=spec.read_only)
+    if spec.rule in _RULES and isinstance(spec.default, float):
+        lower = _RULES[spec.rule][1]
+        if lower is not None:
+            # FloatingPointRange is inclusive, so '> 0' is finished by validate_change.
+            result.floating_point_range = [FloatingPointRange(
+                from_value=lower, to_value=sys.float_info.max, step=0.0)]
+    elif spec.rule in ('> 0', '>= 0') and isinstance(spec.default, int):
+        result.integer_range = [IntegerRange(
+            from_value=1 if spec.rule == '> 0' else 0, to_value=2 ** 62, step=0)]
+    return result
+
+
+def declare(node: Node, specs: Iterable[ParameterSpec]) -> Dict[str, object]:
+    """
+    Declare ``specs`` on ``node`` and return their values.
+
+    Raises
+    ------
+    ValueError
+        With one line naming the parameter, when a value given at start-up (a params file,
+        ``-p``) has the wrong type or breaks its rule.
+
+    """
+    values = {}
+    for spec in specs:
+        try:
+            parameter = node.declare_parameter(spec.name, spec.default, descriptor(spec))
+        except InvalidParameterTypeException as error:
+            expected = type(spec.default).__name__
+            hint = ' (write 1.0, not 1)' if isinstance(spec.default, float) else ''
+            raise ValueError(f'parameter {spec.name}: must be of type {expected}{hint}; '
+                             f'{error}'.splitlines()[0]) from None
+        except InvalidParameterValueException as error:
+            raise ValueError(f'parameter {spec.name}: {error}'.splitlines()[0]) from None
+        values[spec.name] = parameter.value
+        reason = check_value(spec, parameter.value)
+        if reason:
+            raise ValueError(reason)
+    return values
+
+
+def check_value(spec: ParameterSpec, value) -> Optional[str]:
+    """Why ``value`` is not acceptable for ``spec``, or None."""
+    if spec.choices and value not in spec.choices:
+        return f'{spec.name} = {value!r} must be one of {", ".join(spec.choices)}'
+    if spec.rule is None or isinstance(value, (str, bool)):
+        return None
+    if isinstance(value, float) and not math.isfinite(value):
+        return f'{spec.name} = {value!r} must be finite'
+    test, _ = _RULES[spec.rule]
+    if not test(value):
+        return f'{spec.name} = {value!r} must be {spec.rule}'
+    return None
+
+
+def validate_change(parameters: List[Parameter], specs: Dict[str, ParameterSpec],
+                    check_whole: Optional[Callable[[Dict[str, object]], Optional[str]]] = None,
+                    current: Optional[Callable[[str], object]] = None) -> SetParametersResult:
+    """
+    The body of an on-set-parameters callback for the parameters in ``specs``.
+
+    Each owned parameter is checked against its rule; then ``check_whole`` gets the owned
+    values after the change (``current`` supplies the unchanged ones) and may reject the
+    combination, e.g. a plant that fails its own validation.
+    """
+    owned = [parameter for parameter in parameters if parameter.name in specs]
+    for parameter in owned:
+        spec = specs[parameter.name]
+        if parameter.type_ == Parameter.Type.NOT_SET:
+            return SetParametersResult(successful=False,
+                                       reason=f'{parameter.name} cannot be undeclared')
+        expected = _parameter_type(spec.default)
+        if expected is not None and parameter.type_ != expected:
+            return SetParametersResult(
+                successful=False,
+                reason=f'{parameter.name} must be of type {type(spec.default).__name__}, '
+                       f'got {parameter.type_.name.lower()}')
+        reason = check_value(spec, parameter.value)
+        if reason:
+            return SetParametersResult(successful=False, reason=reason)
+    if owned and check_whole is not None and current is not None:
+        values = {name: current(name) for name in specs}
+        values.update({parameter.name: parameter.value for parameter in owned})
+        reason = check_whole(values)
+        if reason:
+            return SetParametersResult(successful=False, reason=reason)
+    return SetParametersResult(successful=True)
+
+
+def _parameter_type(default) -> Optional[Parameter.Type]:
+    if isinstance(default, bool):
+        return Parameter.Type.BOOL
+    if isinstance(default, float):
+        return Parameter.Type.DOUBLE
+    if isinstance(default, int):
+        return Parameter.Type.INTEGER
+    if isinstance(default, str):
+        return Parameter.Type.STRING
+    return None

@@ -1,0 +1,366 @@
+"""
+The plant node: integrates the manipulator-wall dynamics and publishes its state.
+
+Modes (``mode``, read-only):
+
+- ``realtime``: a steady-clock timer at ``rate_hz``. Each tick advances the plant by
+  1 / rate_hz with the latest valid command held and publishes the state. Simulation time stays
+  locked to wall time: when the timer fires late, the missed ticks are integrated and
+  published too, so the state stream has no gaps. A command older than ``command_timeout`` (or
+  none yet) gives f = 0, counted as stale.
+- ``lockstep``: deterministic. Publish state k and /clock, wait for the command stamped k, then
+  advance. It runs as fast as the loop allows, and waits (without spinning) for a controller.
+
+Services: ``~/reset`` (std_srvs/Trigger) returns to the initial state, simulation time going
+on; ``~/pause`` (std_srvs/SetBool) stops and resumes the loop.
+"""
+
+import collections
+import math
+import sys
+import time
+from typing import Dict, Optional
+
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from geometry_msgs.msg import WrenchStamped
+from impact_sim_ros.core.params import InitialState, PlantParams
+from impact_sim_ros.core.plant import Plant, tick_stamp_ns
+from impact_sim_ros.core.scenario import INITIAL_STATE_NAMES
+from impact_sim_ros.nodes.interface import (
+    CLOCK_QOS, CLOCK_TOPIC, COMMAND_TOPIC, DIAGNOSTICS_TOPIC, LOOP_QOS, ns_from_stamp,
+    parse_command, STATE_TOPIC, state_message, stamp_from_ns)
+from impact_sim_ros.nodes.parameters import declare, ParameterSpec, validate_change
+import rclpy
+from rclpy.clock import Clock, ClockType
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rosgraph_msgs.msg import Clock as ClockMessage
+from sensor_msgs.msg import JointState
+from std_srvs.srv import SetBool, Trigger
+
+PHYSICS = (
+    ParameterSpec('m1', 1.0, 'manipulator mass', 'kg', 'm1', '> 0'),
+    ParameterSpec('k1', 10.0, 'manipulator spring constant', 'N/m', 'k1', '>= 0'),
+    ParameterSpec('c1', 0.2, 'manipulator damping', 'N s/m', 'c1', '>= 0'),
+    ParameterSpec('m2', 10.0, 'equivalent mass of the wall', 'kg', 'm2', '> 0'),
+    ParameterSpec('k2', 300.0, 'wall spring constant', 'N/m', 'k2', '>= 0'),
+    ParameterSpec('c2', 0.5, 'wall damping', 'N s/m', 'c2', '>= 0'),
+    ParameterSpec('H', 1.0e4, 'Hertz contact coefficient', 'N/m^1.5', 'H', '> 0'),
+    ParameterSpec('p', 0.1, 'contact energy-loss parameter', 's/m', 'p', '>= 0'),
+)
+INITIAL = (
+    ParameterSpec('x1_0', -0.1, 'initial manipulator position, applied at start and reset',
+                  'm', 'x1(0)'),
+    ParameterSpec('v1_0', 0.0, 'initial manipulator velocity, applied at start and reset',
+                  'm/s', "x1'(0)"),
+    ParameterSpec('x2_0', 0.0, 'initial wall position, applied at start and reset', 'm',
+                  'x2(0)'),
+    ParameterSpec('v2_0', 0.0, 'initial wall velocity, applied at start and reset', 'm/s',
+                  "x2'(0)"),
+)
+LOOP = (
+    ParameterSpec('rate_hz', 1000.0, 'plant tick rate', 'Hz', '', '> 0', read_only=True),
+    ParameterSpec('mode', 'realtime', 'loop mode', '', '', None, read_only=True,
+                  choices=('realtime', 'lockstep')),
+    ParameterSpec('command_timeout', 0.05,
+                  'realtime: a command older than this gives f = 0', 's', '', '> 0'),
+    ParameterSpec('max_force', 1.0e6, 'commands with |f| above this are rejected', 'N', '',
+                  '> 0'),
+    ParameterSpec('duration', 0.0,
+                  'simulation time after which the loop stops (0: never)', 's', '', '>= 0'),
+    ParameterSpec('start_paused', False, 'start paused (resume with ~/pause false)', '', '',
+                  None, read_only=True),
+    ParameterSpec('min_subscribers', 1,
+                  'lockstep: state subscribers to wait for before the first state', '', '',
+                  '>= 0', read_only=True),
+)
+SPECS = {spec.name: spec for spec in PHYSICS + INITIAL + LOOP}
+# Lockstep re-sends the pending state this often when no command comes: a controller that
+# joined late (its subscription matched after the state was sent) then still gets it.
+RESEND_PERIOD = 0.5
+DIAGNOSTICS_PERIOD = 1.0
+
+
+def _plant_from(values: Dict[str, object]) -> PlantParams:
+    return PlantParams(**{spec.name: values[spec.name] for spec in PHYSICS})
+
+
+def _initial_from(values: Dict[str, object]) -> InitialState:
+    return InitialState(**{field: values[name] for name, field in INITIAL_STATE_NAMES.items()})
+
+
+class LoopStatistics:
+    """Counters and timing of the loop since the last diagnostics report."""
+
+    def __init__(self):
+        self.periods = collections.deque(maxlen=20000)
+        self.last_callback: Optional[float] = None
+        self.ticks = 0
+        self.late_ticks = 0
+        self.stale_commands = 0
+        self.rejected_commands = 0
+        self.ignored_commands = 0
+        self.window_ticks = 0
+        self.window_start = time.monotonic()
+
+
+class PlantNode(Node):
+    """Thin ROS wrapper around ``impact_sim_ros.core.plant.Plant``."""
+
+    def __init__(self, **kwargs):
+        super().__init__('plant', **kwargs)
+        values = declare(self, PHYSICS + INITIAL + LOOP)
+        self.mode = values['mode']
+        self.rate_hz = values['rate_hz']
+        self.plant = Plant(_plant_from(values), _initial_from(values), self.rate_hz)
+        self.command_timeout = values['command_timeout']
+        self.max_force = values['max_force']
+        self.duration = values['duration']
+        self.min_subscribers = values['min_subscribers']
+        self.paused = values['start_paused']
+        self.stats = LoopStatistics()
+        self.add_on_set_parameters_callback(self._validate_parameters)
+        self.add_post_set_parameters_callback(self._apply_parameters)
+
+        self.state_publisher = self.create_publisher(JointState, STATE_TOPIC, LOOP_QOS)
+        self.clock_publisher = self.create_publisher(ClockMessage, CLOCK_TOPIC, CLOCK_QOS)
+        self.diagnostics_publisher = self.create_publisher(
+            DiagnosticArray, DIAGNOSTICS_TOPIC, 10)
+        self.create_subscription(WrenchStamped, COMMAND_TOPIC, self._on_command, LOOP_QOS)
+        self.create_service(Trigger, '~/reset', self._on_reset)
+        self.create_service(SetBool, '~/pause', self._on_pause)
+
+        # Wall-time timers: the plant is the clock's source and must not wait on /clock.
+        self.steady = Clock(clock_type=ClockType.STEADY_TIME)
+        self.force = 0.0
+        self.command_received_at: Optional[float] = None
+        self.command_stamp_ns: Optional[int] = None
+        self.pending_stamp_ns: Optional[int] = None
+        self.pending_since = time.monotonic()
+        self.started = False
+        self.finished = False
+        self.status = 'starting'
+        self.wall_start: Optional[float] = None
+        self.tick_at_start = 0
+        if self.mode == 'realtime':
+            self.tick_timer = self.create_timer(1.0 / self.rate_hz, self._on_realtime_tick,
+                                                clock=self.steady)
+        else:
+            self.tick_timer = self.create_timer(0.02, self._on_lockstep_watchdog,
+                                                clock=self.steady)
+        self.create_timer(DIAGNOSTICS_PERIOD, self._publish_diagnostics, clock=self.steady)
+        self.get_logger().info(
+            f'plant ready: mode {self.mode}, {self.rate_hz:g} Hz, '
+            f'{"paused" if self.paused else "running"}')
+
+    # -- parameters ---------------------------------------------------------------------
+
+    def _validate_parameters(self, parameters):
+        def check_whole(values):
+            try:
+                _plant_from(values)
+                _initial_from(values)
+            except ValueError as error:
+                return str(error)
+            return None
+
+        return validate_change(parameters, SPECS, check_whole,
+                               lambda name: self.get_parameter(name).value)
+
+    def _apply_parameters(self, parameters):
+        names = {parameter.name for parameter in parameters}
+        values = {name: self.get_parameter(name).value for name in SPECS}
+        if names & {spec.name for spec in PHYSICS}:
+            self.plant.set_params(_plant_from(values))
+        if names & {spec.name for spec in INITIAL}:
+            self.plant.initial = _initial_from(values)
+        self.command_timeout = values['command_timeout']
+        self.max_force = values['max_force']
+        self.duration = values['duration']
+
+    # -- services -------------------------------------------------------------------------
+
+    def _on_reset(self, request, response):
+        self.plant.reset()
+        response.success = True
+        response.message = f'reset to the initial state at t = {self.plant.time:.6f} s'
+        if self.mode == 'lockstep' and self.started and not self.paused:
+            self._publish_state()
+        return response
+
+    def _on_pause(self, request, response):
+        was_paused = self.paused
+        self.paused = bool(request.data)
+        response.success = True
+        response.message = 'paused' if self.paused else 'running'
+        if was_paused and not self.paused:
+            # Re-anchor wall time so that the pause is not integrated as missed ticks.
+            self.wall_start = None
+            if self.mode == 'lockstep' and self.started:
+                self._publish_state()
+        return response
+
+    # -- commands -------------------------------------------------------------------------
+
+    def _on_command(self, message: WrenchStamped):
+        try:
+            force = parse_command(message, self.max_force)
+        except ValueError as error:
+            self.stats.rejected_commands += 1
+            self.get_logger().warn(f'rejected command: {error}', throttle_duration_sec=1.0)
+            return
+        stamp_ns = ns_from_stamp(message.header.stamp)
+        if self.mode == 'realtime':
+            self.force = force
+            self.command_received_at = time.monotonic()
+            self.command_stamp_ns = stamp_ns
+            return
+        if stamp_ns != self.pending_stamp_ns or self.paused or self.finished:
+            # An answer to a state already advanced past (a re-sent state answered twice).
+            self.stats.ignored_commands += 1
+            return
+        self.command_stamp_ns = stamp_ns
+        self.command_received_at = time.monotonic()
+        self._advance(force)
+        self._publish_state()
+
+    # -- the loops ------------------------------------------------------------------------
+
+    def _advance(self, force: float) -> None:
+        self.plant.step(force)
+        self.stats.ticks += 1
+        self.stats.window_ticks += 1
+
+    def _done(self) -> bool:
+        return self.duration > 0.0 and self.plant.time >= self.duration - 0.5 / self.rate_hz
+
+    def _publish_state(self) -> None:
+        stamp_ns = self.plant.stamp_ns
+        clock = ClockMessage()
+        clock.clock = stamp_from_ns(stamp_ns)
+        self.clock_publisher.publish(clock)
+        self.state_publisher.publish(state_message(stamp_ns, self.plant.state, self.plant.fw))
+        self.pending_stamp_ns = stamp_ns
+        self.pending_since = time.monotonic()
+        if self._done() and not self.finished:
+            self.finished = True
+            self.status = 'finished'
+            self.get_logger().info(f'duration reached at t = {self.plant.time:.6f} s')
+
+    def _on_lockstep_watchdog(self):
+        if self.finished or self.paused:
+            return
+        matched = self.state_publisher.get_subscription_count()
+        controllers = self.count_publishers(COMMAND_TOPIC)
+        if not self.started:
+            if matched >= self.min_subscribers and controllers >= 1:
+                self.started = True
+                self.status = 'running'
+                self._publish_state()
+            else:
+                self.status = (f'waiting for subscribers: {matched} of {self.min_subscribers} '
+                               f'on {STATE_TOPIC}, {controllers} command publisher(s)')
+            return
+        if time.monotonic() - self.pending_since > RESEND_PERIOD:
+            self.status = (f'waiting for the command stamped '
+                           f'{self.pending_stamp_ns / 1e9:.6f} s ({controllers} command '
+                           'publisher(s))')
+            if controllers >= 1:
+                self._publish_state()
+        else:
+            self.status = 'running'
+
+    def _on_realtime_tick(self):
+        now = time.monotonic()
+        stats = self.stats
+        if stats.last_callback is not None:
+            stats.periods.append(now - stats.last_callback)
+        stats.last_callback = now
+        if self.paused or self.finished:
+            self.status = 'paused' if self.paused else 'finished'
+            return
+        if self.wall_start is None:
+            self.wall_start = now
+            self.tick_at_start = self.plant.tick
+            self.status = 'running'
+            self._publish_state()
+            return
+        due = self.tick_at_start + int((now - self.wall_start) * self.rate_hz)
+        if due - self.plant.tick > 1:
+            stats.late_ticks += due - self.plant.tick - 1
+        while self.plant.tick < due and not self.finished:
+            force = self.force
+            if (self.command_received_at is None
+                    or now - self.command_received_at > self.command_timeout):
+                force = 0.0
+                stats.stale_commands += 1
+            self._advance(force)
+            self._publish_state()
+
+    # -- diagnostics ----------------------------------------------------------------------
+
+    def _publish_diagnostics(self):
+        stats = self.stats
+        now = time.monotonic()
+        elapsed = max(now - stats.window_start, 1e-9)
+        achieved = stats.window_ticks / elapsed
+        stats.window_ticks = 0
+        stats.window_start = now
+        periods = sorted(stats.periods)
+        stats.periods.clear()
+
+        def quantile(q):
+            return periods[min(len(periods) - 1, int(q * len(periods)))] if periods else 0.0
+
+        age = (now - self.command_received_at) if self.command_received_at else math.inf
+        level = DiagnosticStatus.OK
+        message = self.status
+        if self.mode == 'realtime' and age > self.command_timeout and not self.paused:
+            level = DiagnosticStatus.WARN
+            message = f'{self.status}; no command for {age:.3f} s: holding f = 0'
+        elif self.status.startswith('waiting'):
+            level = DiagnosticStatus.WARN
+        status = DiagnosticStatus(level=level, name=f'{self.get_name()}: loop',
+                                  message=message, hardware_id='impact_sim_ros')
+        figures = {
+            'mode': self.mode, 'rate_hz': self.rate_hz, 'achieved_rate_hz': achieved,
+            'period_p50_s': quantile(0.5), 'period_p99_s': quantile(0.99),
+            'period_max_s': periods[-1] if periods else 0.0,
+            'late_ticks': stats.late_ticks, 'ticks': stats.ticks,
+            'command_age_s': age, 'stale_commands': stats.stale_commands,
+            'rejected_commands': stats.rejected_commands,
+            'ignored_commands': stats.ignored_commands,
+            'sim_time_s': self.plant.time, 'paused': self.paused, 'finished': self.finished,
+            'contact': self.plant.contact,
+        }
+        status.values = [KeyValue(key=key, value=str(value)) for key, value in figures.items()]
+        array = DiagnosticArray()
+        array.header.stamp = self.get_clock().now().to_msg()
+        array.status = [status]
+        self.diagnostics_publisher.publish(array)
+
+
+def main(args=None):
+    rclpy.init(args=args)
+    node = None
+    try:
+        node = PlantNode()
+        rclpy.spin(node)
+    except ValueError as error:
+        print(f'plant: error: {error}', file=sys.stderr)
+        rclpy.try_shutdown()
+        return 1
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())
+
+
+__all__ = ['PlantNode', 'main', 'tick_stamp_ns']
