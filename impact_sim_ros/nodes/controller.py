@@ -28,7 +28,7 @@ from sensor_msgs.msg import JointState
 GAINS = (
     ParameterSpec('Kp', 15.0, 'position gain', 'N/m', 'Kp'),
     ParameterSpec('Kv', 3.0, 'velocity gain', 'N s/m', 'Kv'),
-    ParameterSpec('Kf', 0.0, 'impact gain on fw x1\'', 's/m', 'Kf'),
+    ParameterSpec('Kf', 0.0, "impact gain on fw x1'", 's/m', 'Kf'),
     ParameterSpec('xd', 0.0, 'position set-point', 'm', 'xd'),
 )
 OPTIONS = (

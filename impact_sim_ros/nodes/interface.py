@@ -37,18 +37,18 @@ CLOCK_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100,
 
 
 def stamp_from_ns(ns: int) -> Time:
-    """A builtin_interfaces/Time from integer nanoseconds."""
+    """Return a builtin_interfaces/Time from integer nanoseconds."""
     sec, nanosec = divmod(int(ns), 1_000_000_000)
     return Time(sec=sec, nanosec=nanosec)
 
 
 def ns_from_stamp(stamp: Time) -> int:
-    """Integer nanoseconds of a builtin_interfaces/Time."""
+    """Return the integer nanoseconds of a builtin_interfaces/Time."""
     return stamp.sec * 1_000_000_000 + stamp.nanosec
 
 
 def state_message(stamp_ns: int, x, fw: float) -> JointState:
-    """The JointState of one plant state ``x`` = (x1, x1', x2, x2')."""
+    """Return the JointState of one plant state ``x`` = (x1, x1', x2, x2')."""
     message = JointState()
     message.header.stamp = stamp_from_ns(stamp_ns)
     message.header.frame_id = STATE_FRAME
@@ -92,7 +92,7 @@ def parse_state(message: JointState) -> PlantSample:
 
 
 def command_message(stamp_ns: int, force: float) -> WrenchStamped:
-    """The command answering the state stamped ``stamp_ns``."""
+    """Return the command answering the state stamped ``stamp_ns``."""
     message = WrenchStamped()
     message.header.stamp = stamp_from_ns(stamp_ns)
     message.header.frame_id = STATE_FRAME
@@ -102,7 +102,7 @@ def command_message(stamp_ns: int, force: float) -> WrenchStamped:
 
 def parse_command(message: WrenchStamped, max_force: Optional[float] = None) -> float:
     """
-    The force of a command, or raise ``ValueError`` naming the rule it breaks.
+    Return the force of a command, or raise ``ValueError`` naming the rule it breaks.
 
     Only ``wrench.force.x`` acts on the one-dimensional plant; the other components must be 0
     so that a command meant for another robot is not taken for ours.

@@ -39,7 +39,7 @@ class ParameterSpec(NamedTuple):
 
 
 def descriptor(spec: ParameterSpec) -> ParameterDescriptor:
-    """The ParameterDescriptor of ``spec``: description with unit and symbol, and its range."""
+    """Return the ParameterDescriptor of ``spec``: description with unit, symbol and range."""
     text = spec.description
     if spec.symbol:
         text += f' ({spec.symbol} in the paper)'
@@ -92,7 +92,7 @@ def declare(node: Node, specs: Iterable[ParameterSpec]) -> Dict[str, object]:
 
 
 def check_value(spec: ParameterSpec, value) -> Optional[str]:
-    """Why ``value`` is not acceptable for ``spec``, or None."""
+    """Return why ``value`` is not acceptable for ``spec``, or None."""
     if spec.choices and value not in spec.choices:
         return f'{spec.name} = {value!r} must be one of {", ".join(spec.choices)}'
     if spec.rule is None or isinstance(value, (str, bool)):
@@ -109,7 +109,7 @@ def validate_change(parameters: List[Parameter], specs: Dict[str, ParameterSpec]
                     check_whole: Optional[Callable[[Dict[str, object]], Optional[str]]] = None,
                     current: Optional[Callable[[str], object]] = None) -> SetParametersResult:
     """
-    The body of an on-set-parameters callback for the parameters in ``specs``.
+    Validate a change: the body of an on-set-parameters callback for ``specs``.
 
     Each owned parameter is checked against its rule; then ``check_whole`` gets the owned
     values after the change (``current`` supplies the unchanged ones) and may reject the

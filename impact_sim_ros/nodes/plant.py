@@ -24,11 +24,11 @@ from typing import Dict, Optional
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import WrenchStamped
 from impact_sim_ros.core.params import InitialState, PlantParams
-from impact_sim_ros.core.plant import Plant, tick_stamp_ns
+from impact_sim_ros.core.plant import Plant
 from impact_sim_ros.core.scenario import INITIAL_STATE_NAMES
 from impact_sim_ros.nodes.interface import (
     CLOCK_QOS, CLOCK_TOPIC, COMMAND_TOPIC, DIAGNOSTICS_TOPIC, LOOP_QOS, ns_from_stamp,
-    parse_command, STATE_TOPIC, state_message, stamp_from_ns)
+    parse_command, stamp_from_ns, state_message, STATE_TOPIC)
 from impact_sim_ros.nodes.parameters import declare, ParameterSpec, validate_change
 import rclpy
 from rclpy.clock import Clock, ClockType
@@ -361,6 +361,3 @@ def main(args=None):
 
 if __name__ == '__main__':
     sys.exit(main())
-
-
-__all__ = ['PlantNode', 'main', 'tick_stamp_ns']
