@@ -54,8 +54,10 @@ class FreeFlight:
         entries = self._cache.get(tau)
         if entries is None:
             m = expm(self.augmented * tau)
-            entries = (m[0, 0], m[0, 1], m[0, 4], m[1, 0], m[1, 1], m[1, 4],
-                       m[2, 2], m[2, 3], m[3, 2], m[3, 3])
+            # Python floats: NumPy scalars would make every later step's arithmetic slower.
+            entries = tuple(float(m[i, j]) for i, j in ((0, 0), (0, 1), (0, 4), (1, 0),
+                                                        (1, 1), (1, 4), (2, 2), (2, 3),
+                                                        (3, 2), (3, 3)))
             if len(self._cache) > 64:
                 self._cache.clear()
             self._cache[tau] = entries
@@ -71,8 +73,8 @@ class FreeFlight:
     def taylor(self, x: Sequence[float], F0: float) -> 'Expansion':
         """Taylor expansion of the exact solution from ``x`` (see ``Expansion``)."""
         a = self.augmented
-        p10, p11, q = a[1, 0], a[1, 1], a[1, 4] * F0
-        r32, r33 = a[3, 2], a[3, 3]
+        p10, p11, q = float(a[1, 0]), float(a[1, 1]), float(a[1, 4]) * F0
+        r32, r33 = float(a[3, 2]), float(a[3, 3])
         x1, v1, x2, v2 = (float(value) for value in x)
         columns = ([x1], [v1], [x2], [v2])
         # The recurrence a_(n+1) = A a_n / (n + 1) per body; the force enters at n = 0 only.
@@ -114,10 +116,11 @@ class FreeFlight:
         done = 1
         while done < len(offsets):
             count = min(done, len(offsets) - done)
-            ys[done:done + count] = ys[:count] @ power
+            # einsum, not @: BLAS would start threads that busy-wait for these tiny products.
+            ys[done:done + count] = np.einsum('ij,jk->ik', ys[:count], power)
             done += count
             if done < len(offsets):
-                power = power @ power
+                power = np.einsum('ij,jk->ik', power, power)
         return ys[:, :4]
 
 
@@ -173,7 +176,11 @@ def first_contact(expansion: Expansion, p: float, tau: float) -> Optional[float]
     """
     u_poly, du_poly = expansion.u, expansion.du
     u_start, u_end = u_poly[0], _horner(u_poly, tau)
-    if u_start < 0.0:
+    # Just after a contact ended at u = 0, rounding may leave u a few ulps above zero while
+    # the bodies separate: that is outside the wall, not a free flight inside it.
+    scale = max(abs(column[0]) for column in expansion.columns)
+    separating = du_poly[0] < 0.0 and u_start <= 1e-12 * scale
+    if u_start < 0.0 or separating:
         if u_end >= 0.0:
             return _first_root(u_poly, 0.0, tau, 0.0)
         if du_poly[0] > 0.0 and _horner(du_poly, tau) < 0.0:

@@ -1,0 +1,216 @@
+"""
+Run every benchmark module, write bench-results.json and print the figures and their targets.
+
+A benchmark is a module ``benchmarks/bench_*.py`` with a function ``run() -> dict`` mapping
+figure names to numbers. Usage::
+
+    .venv/bin/python benchmarks/run_all.py [--only NAME] [--output PATH]
+
+``--only offline`` (or ``bench_offline``) runs that module alone. The results file is written
+fresh from this run's figures (sorted keys, indent 2), at the repository root by default. BLAS
+runs single-threaded unless ``OPENBLAS_NUM_THREADS`` (etc.) is set.
+"""
+
+import argparse
+from dataclasses import dataclass
+import fnmatch
+import glob
+import importlib
+import json
+import math
+import operator
+import os
+import re
+import sys
+import time
+from typing import Callable, Dict, List, Optional, Tuple
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+ROOT = os.path.dirname(HERE)
+DEFAULT_OUTPUT = os.path.join(ROOT, 'bench-results.json')
+PREFIX = 'bench_'
+# Single-threaded BLAS: OpenBLAS's worker threads spin between calls, and on this shared 2-core
+# machine a stalled worker made one 1 kHz-output run take 3 s instead of 0.13 s.
+BLAS_THREAD_VARIABLES = ('OPENBLAS_NUM_THREADS', 'OMP_NUM_THREADS', 'MKL_NUM_THREADS')
+CASE_KEY = re.compile(r'^(?P<group>.+)\.case(?P<case>\d+)\.(?P<metric>.+)$')
+
+
+@dataclass(frozen=True)
+class Target:
+    """A bound on every figure whose name matches ``pattern`` (fnmatch syntax)."""
+
+    pattern: str
+    relation: str  # '>=' or '<='
+    bound: float
+    label: str
+
+    def check(self, value: float) -> bool:
+        compare: Callable[[float, float], bool] = {
+            '>=': operator.ge, '<=': operator.le}[self.relation]
+        return compare(value, self.bound)
+
+
+TARGETS: Tuple[Target, ...] = (
+    # The issue's target: >= 10x at equal or better accuracy (our tolerance matched to the
+    # baseline's final error). The same-rtol speedups are reported beside it, untargeted.
+    Target('offline.case*.speedup_at_equal_accuracy_vs_baseline_*', '>=', 10.0,
+           'speedup >= 10 at equal accuracy'),
+    Target('offline.min_speedup_at_equal_accuracy_vs_baseline_*', '>=', 10.0,
+           'speedup >= 10 at equal accuracy'),
+    Target('offline.case*.accuracy_at_least_baseline_*', '>=', 1, 'accuracy >= baseline'),
+    Target('offline.case1.V_drift_ours', '<=', 1e-9, 'case-1 V drift <= 1e-9'),
+    Target('offline.tick_us_free_flight*', '<=', 20.0, 'free-flight tick <= 20 us'),
+    Target('offline.tick_us_contact*', '<=', 200.0, 'contact tick <= 200 us'),
+)
+
+
+def _single_threaded_blas() -> None:
+    # Read when numpy is first imported, which only the benchmark modules do.
+    if 'numpy' in sys.modules:
+        print('warning: numpy already imported; BLAS threads not limited', file=sys.stderr)
+    for name in BLAS_THREAD_VARIABLES:
+        os.environ.setdefault(name, '1')
+
+
+def _block_matplotlib() -> None:
+    # No benchmark plots; importing matplotlib would only add start-up time (and an
+    # accidental import through impact_sim_ros.plotting should fail loudly, not cost seconds).
+    sys.modules.setdefault('matplotlib', None)
+
+
+def discover() -> List[str]:
+    """List the module names of ``benchmarks/bench_*.py``, sorted."""
+    paths = glob.glob(os.path.join(HERE, PREFIX + '*.py'))
+    return sorted(os.path.splitext(os.path.basename(path))[0] for path in paths)
+
+
+def _select(modules: List[str], only: Optional[str]) -> List[str]:
+    if only is None:
+        return modules
+    name = only if only.startswith(PREFIX) else PREFIX + only
+    name = name[:-3] if name.endswith('.py') else name
+    if name not in modules:
+        raise SystemExit(f'--only {only}: no module {name} (have: {", ".join(modules)})')
+    return [name]
+
+
+def _numbers(module: str, figures) -> Dict[str, float]:
+    if not isinstance(figures, dict):
+        raise TypeError(f'{module}.run() returned {type(figures).__name__}, not a dict')
+    clean: Dict[str, float] = {}
+    for name, value in figures.items():
+        if isinstance(value, bool):
+            value = int(value)
+        if not isinstance(value, (int, float)):
+            raise TypeError(f'{module}: figure {name} = {value!r} is not a number')
+        if isinstance(value, float) and not math.isfinite(value):
+            # JSON has no NaN or infinity: the figure is reported missing instead.
+            print(f'warning: {module}: figure {name} = {value} left out', file=sys.stderr)
+            continue
+        clean[str(name)] = value
+    return clean
+
+
+def run_modules(names: List[str]) -> Tuple[Dict[str, float], Dict[str, float]]:
+    """Import and run each module; return the merged figures and each one's wall time [s]."""
+    if HERE not in sys.path:
+        sys.path.insert(0, HERE)
+    figures: Dict[str, float] = {}
+    elapsed: Dict[str, float] = {}
+    for name in names:
+        module = importlib.import_module(name)
+        print(f'running {name} ...', flush=True)
+        start = time.perf_counter()
+        result = _numbers(name, module.run())
+        elapsed[name] = time.perf_counter() - start
+        clashes = sorted(set(result) & set(figures))
+        if clashes:
+            raise ValueError(f'{name}: figures already reported by another module: {clashes}')
+        figures.update(result)
+    return figures, elapsed
+
+
+def _format(value: float) -> str:
+    if isinstance(value, int):
+        return str(value)
+    return f'{value:.4g}'
+
+
+def _table(rows: List[List[str]], header: List[str]) -> str:
+    widths = [max(len(row[i]) for row in [header] + rows) for i in range(len(header))]
+    lines = ['  '.join(cell.ljust(width) for cell, width in zip(header, widths)).rstrip(),
+             '  '.join('-' * width for width in widths)]
+    lines += ['  '.join(cell.ljust(width) for cell, width in zip(row, widths)).rstrip()
+              for row in rows]
+    return '\n'.join(lines)
+
+
+def _targets_of(name: str) -> List[Target]:
+    return [target for target in TARGETS if fnmatch.fnmatchcase(name, target.pattern)]
+
+
+def report(figures: Dict[str, float]) -> Tuple[str, int]:
+    """Render the readable tables; also return how many targets were missed."""
+    out = []
+    per_case: Dict[str, Dict[str, Dict[int, float]]] = {}
+    others = []
+    for name in sorted(figures):
+        match = CASE_KEY.match(name)
+        if match:
+            group = per_case.setdefault(match['group'], {})
+            group.setdefault(match['metric'], {})[int(match['case'])] = figures[name]
+        else:
+            others.append(name)
+    for group, metrics in sorted(per_case.items()):
+        cases = sorted({case for values in metrics.values() for case in values})
+        rows = [[metric] + [_format(values[case]) if case in values else '-' for case in cases]
+                for metric, values in sorted(metrics.items())]
+        out.append(_table(rows, [group] + [f'case{case}' for case in cases]))
+    if others:
+        out.append(_table([[name, _format(figures[name])] for name in others],
+                          ['figure', 'value']))
+
+    rows = []
+    missed = 0
+    for name in sorted(figures):
+        for target in _targets_of(name):
+            met = target.check(figures[name])
+            missed += not met
+            rows.append([name, _format(figures[name]), f'{target.relation} {target.bound:g}',
+                         'met' if met else 'MISSED'])
+    if rows:
+        out.append(_table(rows, ['target', 'value', 'bound', 'status']))
+    return '\n\n'.join(out), missed
+
+
+def main(argv: Optional[List[str]] = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.strip().splitlines()[0])
+    parser.add_argument('--only', metavar='NAME', help='run one module (offline, bench_offline)')
+    parser.add_argument('--output', default=DEFAULT_OUTPUT, help='results file (JSON)')
+    args = parser.parse_args(argv)
+    _block_matplotlib()
+    _single_threaded_blas()
+    names = _select(discover(), args.only)
+    if not names:
+        raise SystemExit(f'no {PREFIX}*.py module in {HERE}')
+    load_before = os.getloadavg()[0]
+    figures, elapsed = run_modules(names)
+    with open(args.output, 'w', encoding='utf-8') as stream:
+        json.dump(figures, stream, sort_keys=True, indent=2, allow_nan=False)
+        stream.write('\n')
+    text, missed = report(figures)
+    print()
+    print(text)
+    print()
+    for name, seconds in elapsed.items():
+        print(f'{name}: {seconds:.1f} s')
+    # Other jobs on this machine slow every figure down: the load says how quiet it was.
+    threads = ', '.join(f'{name}={os.environ.get(name)}' for name in BLAS_THREAD_VARIABLES)
+    print(f'BLAS threads: {threads}')
+    print(f'load average (1 min) before {load_before:.2f}, after {os.getloadavg()[0]:.2f}')
+    print(f'{len(figures)} figures written to {args.output}; {missed} target(s) missed')
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())
