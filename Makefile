@@ -3,7 +3,7 @@
 #   make venv    .venv/ with ROS 2 Jazzy wheels, the pinned tools and this package (editable)
 #   make test    the whole test suite (pytest test/)
 #   make lint    only the linter tests (flake8, pep257)
-#   make run     one simulation: runs/case3.csv and runs/case3.png
+#   make run     the closed loop as ROS 2 nodes (case 3, lockstep, 20 s) into runs/<stamp>-case3/
 #   make bench   benchmarks/run_all.py
 #   make clean   build and run artefacts; `make distclean` also removes .venv/
 
@@ -61,9 +61,9 @@ test: $(STAMP)
 lint: $(STAMP)
 	$(VENV_ENV) $(VENV_PY) -m pytest test/ -q -rfE -m linter $(PYTEST_ARGS)
 
+run: RUN_ARGS ?= --case 3 --mode lockstep
 run: $(STAMP)
-	@mkdir -p runs
-	$(VENV_ENV) $(VENV)/bin/impact-sim simulate --case 3 --out runs/case3.csv --plot runs/case3.png
+	$(VENV_ENV) $(VENV)/bin/impact-sim run $(RUN_ARGS)
 
 bench: $(STAMP)
 	$(VENV_ENV) $(VENV_PY) benchmarks/run_all.py

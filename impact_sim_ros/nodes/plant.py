@@ -12,7 +12,8 @@ Modes (``mode``, read-only):
   advance. It runs as fast as the loop allows, and waits (without spinning) for a controller.
 
 Services: ``~/reset`` (std_srvs/Trigger) returns to the initial state, simulation time going
-on; ``~/pause`` (std_srvs/SetBool) stops and resumes the loop.
+on (in lockstep the initial state takes the next tick's stamp); ``~/pause`` (std_srvs/SetBool)
+stops and resumes the loop.
 """
 
 import collections
@@ -182,6 +183,11 @@ class PlantNode(Node):
 
     def _on_reset(self, request, response):
         self.plant.reset()
+        if self.mode == 'lockstep' and self.started:
+            # The pending state was sent and its command may be on the way: stamped with the
+            # old state's stamp, it would be applied to the initial state. Give the initial
+            # state the next stamp instead, so that command is ignored as answering no state.
+            self.plant.tick += 1
         response.success = True
         response.message = f'reset to the initial state at t = {self.plant.time:.6f} s'
         if self.mode == 'lockstep' and self.started and not self.paused:

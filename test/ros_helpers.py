@@ -1,0 +1,490 @@
+"""
+Helpers for the tests that run the nodes as real processes and talk to them over real DDS.
+
+Design
+------
+- DDS isolation: ``isolate_dds`` (called once by conftest.py, before any rclpy import) picks a
+  random ``ROS_DOMAIN_ID`` for the test session and sets ``ROS_AUTOMATIC_DISCOVERY_RANGE`` to
+  ``LOCALHOST`` in ``os.environ``; ``node_environment`` copies them into every subprocess.
+- One ``rclpy.init()`` per session (conftest's ``ros_context`` fixture). Each test gets a
+  ``Harness``: a fresh probe node in its own ``SingleThreadedExecutor``, spun only by the test
+  thread inside the wait loops (``wait_until``). Nothing spins in the background, so creating
+  and destroying entities is never racing an executor thread.
+- Every wait is a poll of a predicate with a deadline; discovery is awaited by counting matched
+  endpoints or graph entries, never by a fixed sleep. While waiting, the processes the test
+  started are watched: one that exits early fails the test at once, with its log.
+- Every process started by a harness is stopped by the harness finalizer (SIGINT, wait,
+  SIGKILL), also when the test fails.
+"""
+
+import math
+import os
+import random
+import signal
+import subprocess
+import sys
+import time
+from typing import Callable, Dict, List, NamedTuple, Optional, Sequence
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+PACKAGE = 'impact_sim_ros'
+# The venv is the prefix the ROS wheels and this package's ament index entry are installed to.
+VENV_PREFIX = sys.prefix
+DOMAIN_ID_RANGE = (1, 101)
+STOP_TIMEOUT = 5.0
+RESEND_AFTER = 2.0
+
+
+def isolate_dds(environ=os.environ) -> int:
+    """Give this test session its own DDS domain, restricted to this host; return the id."""
+    domain_id = random.SystemRandom().randint(*DOMAIN_ID_RANGE)
+    environ['ROS_DOMAIN_ID'] = str(domain_id)
+    environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+    # Deprecated in Jazzy and overriding the discovery range when set: keep it out.
+    environ.pop('ROS_LOCALHOST_ONLY', None)
+    environ.pop('ROS_STATIC_PEERS', None)
+    environ.setdefault('AMENT_PREFIX_PATH', VENV_PREFIX)
+    return domain_id
+
+
+def node_environment(extra: Optional[Dict[str, str]] = None) -> Dict[str, str]:
+    """Return the environment of a node process: the session's DDS isolation, explicitly."""
+    env = dict(os.environ)
+    for name in ('ROS_DOMAIN_ID', 'ROS_AUTOMATIC_DISCOVERY_RANGE'):
+        if name not in env:
+            raise RuntimeError(f'{name} is not set: conftest.py must call isolate_dds()')
+    env['PYTHONUNBUFFERED'] = '1'
+    env.pop('ROS_LOCALHOST_ONLY', None)
+    if extra:
+        env.update(extra)
+    for name in ('ROS_DOMAIN_ID', 'ROS_AUTOMATIC_DISCOVERY_RANGE'):
+        env[name] = os.environ[name]
+    return env
+
+
+def executable(name: str, prefix: Optional[str] = None) -> str:
+    """Return ``<prefix>/lib/impact_sim_ros/<name>`` as ``ros2 run`` finds it (ament index)."""
+    if prefix is None:
+        from ament_index_python.packages import get_package_prefix
+        prefix = get_package_prefix(PACKAGE)
+    path = os.path.join(prefix, 'lib', PACKAGE, name)
+    if not (os.path.isfile(path) and os.access(path, os.X_OK)):
+        raise FileNotFoundError(f'{path} is not an executable file (run `make venv`)')
+    return path
+
+
+def config_file(case: int) -> str:
+    return os.path.join(REPO, 'config', f'case{case}.yaml')
+
+
+# -- processes ------------------------------------------------------------------------------
+
+
+class NodeProcess:
+    """A node started as a subprocess, its output in a log file."""
+
+    def __init__(self, name: str, argv: Sequence[str], env: Dict[str, str], log_dir: str):
+        self.name = name
+        self.argv = list(argv)
+        self.log_path = os.path.join(log_dir, f'{name}.log')
+        self.expected_running = True
+        with open(self.log_path, 'wb') as log:
+            self.process = subprocess.Popen(self.argv, env=env, stdout=log,
+                                            stderr=subprocess.STDOUT,
+                                            stdin=subprocess.DEVNULL)
+
+    @property
+    def pid(self) -> int:
+        return self.process.pid
+
+    def alive(self) -> bool:
+        return self.process.poll() is None
+
+    def log(self, last: int = 4000) -> str:
+        try:
+            with open(self.log_path, 'rb') as stream:
+                text = stream.read().decode(errors='replace')
+        except OSError:
+            return ''
+        return text[-last:]
+
+    def interrupt(self) -> None:
+        """Send SIGINT (the node's clean shutdown) if it is still running."""
+        self.expected_running = False
+        if self.alive():
+            self.process.send_signal(signal.SIGINT)
+
+    def stop(self, timeout: float = STOP_TIMEOUT) -> Optional[int]:
+        """SIGINT, wait, then SIGKILL; return the exit code."""
+        self.interrupt()
+        try:
+            return self.process.wait(timeout)
+        except subprocess.TimeoutExpired:
+            self.process.kill()
+            return self.process.wait(timeout)
+
+    def describe(self) -> str:
+        return (f'{self.name} (pid {self.pid}, exit code {self.process.poll()}): '
+                f'{" ".join(self.argv)}\n--- log ---\n{self.log()}')
+
+
+class RecordedMessage(NamedTuple):
+    message: object
+    arrival: float  # time.monotonic() in the test process
+
+
+class Recorder:
+    """Every message of one subscription, in arrival order."""
+
+    def __init__(self, node, message_type, topic: str, qos):
+        self.messages: List[RecordedMessage] = []
+        self.subscription = node.create_subscription(message_type, topic, self._on_message, qos)
+
+    def _on_message(self, message):
+        self.messages.append(RecordedMessage(message, time.monotonic()))
+
+    def __len__(self):
+        return len(self.messages)
+
+    def since(self, index: int) -> List[object]:
+        return [entry.message for entry in self.messages[index:]]
+
+    def publisher_count(self) -> int:
+        return self.subscription.get_publisher_count()
+
+
+class Harness:
+    """The probe node of one test, the processes it started and the wait loops."""
+
+    def __init__(self, log_dir: str, name: str = 'probe'):
+        from rclpy.executors import SingleThreadedExecutor
+        from rclpy.node import Node
+
+        self.log_dir = log_dir
+        suffix = random.SystemRandom().randrange(16 ** 6)
+        self.node = Node(f'{name}_{suffix:06x}', start_parameter_services=False)
+        self.executor = SingleThreadedExecutor()
+        self.executor.add_node(self.node)
+        self.processes: List[NodeProcess] = []
+
+    # -- processes --
+
+    def start(self, name: str, arguments: Sequence[str] = (), *, program: Optional[str] = None,
+              env: Optional[Dict[str, str]] = None) -> NodeProcess:
+        """Start ``program`` (default: the executable ``name`` from the ament index)."""
+        argv = [program or executable(name), *arguments]
+        process = NodeProcess(f'{name}-{len(self.processes)}', argv,
+                              env if env is not None else node_environment(), self.log_dir)
+        self.processes.append(process)
+        return process
+
+    def check_processes(self) -> None:
+        for process in self.processes:
+            if process.expected_running and not process.alive():
+                raise AssertionError(f'a node exited unexpectedly: {process.describe()}')
+
+    def stop_all(self) -> Dict[str, Optional[int]]:
+        """Stop every process (SIGINT to all first, then wait and SIGKILL what remains)."""
+        for process in reversed(self.processes):
+            process.interrupt()
+        return {process.name: process.stop() for process in reversed(self.processes)}
+
+    def close(self) -> None:
+        try:
+            self.stop_all()
+        finally:
+            self.executor.remove_node(self.node)
+            self.node.destroy_node()
+            self.executor.shutdown()
+
+    def logs(self) -> str:
+        return '\n'.join(process.describe() for process in self.processes)
+
+    # -- waiting --
+
+    def spin_for(self, seconds: float) -> None:
+        """Process callbacks for ``seconds`` (to observe that something does NOT happen)."""
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            self.executor.spin_once(timeout_sec=min(0.02, max(0.0, end - time.monotonic())))
+
+    def wait_until(self, predicate: Callable[[], object], timeout: float, what: str):
+        """Spin until ``predicate()`` is truthy and return its value; fail after ``timeout``."""
+        deadline = time.monotonic() + timeout
+        while True:
+            value = predicate()
+            if value:
+                return value
+            self.check_processes()
+            if time.monotonic() > deadline:
+                raise AssertionError(f'timed out after {timeout:g} s waiting for {what}\n'
+                                     + self.logs())
+            self.executor.spin_once(timeout_sec=0.02)
+
+    def wait_for_graph(self, topic: str, *, publishers: int = 0, subscribers: int = 0,
+                       timeout: float = 20.0) -> None:
+        """Wait until the graph shows at least that many publishers and subscribers."""
+        self.wait_until(
+            lambda: (self.node.count_publishers(topic) >= publishers
+                     and self.node.count_subscribers(topic) >= subscribers),
+            timeout, f'{publishers} publisher(s) and {subscribers} subscriber(s) on {topic}')
+
+    def wait_future(self, future, timeout: float, what: str):
+        self.wait_until(future.done, timeout, what)
+        return future.result()
+
+    # -- entities --
+
+    def record(self, message_type, topic: str, qos=None) -> Recorder:
+        if qos is None:
+            from impact_sim_ros.nodes.interface import LOOP_QOS
+            qos = LOOP_QOS
+        return Recorder(self.node, message_type, topic, qos)
+
+    def call(self, service_type, name: str, request, timeout: float = 10.0,
+             idempotent: bool = True):
+        """
+        Call a service: wait for the server (polling the graph), then for the response.
+
+        A request that got no response in ``RESEND_AFTER`` s is sent again if ``idempotent``:
+        a server may drop a response when its writer has not matched the client's reader yet.
+        """
+        client = self.node.create_client(service_type, name)
+        try:
+            self.wait_until(client.service_is_ready, timeout, f'the service {name}')
+            deadline = time.monotonic() + timeout
+            futures = [client.call_async(request)]
+            sent_at = time.monotonic()
+            while True:
+                done = [future for future in futures if future.done()]
+                if done:
+                    return done[0].result()
+                self.check_processes()
+                now = time.monotonic()
+                if now > deadline:
+                    raise AssertionError(f'no response from {name} in {timeout:g} s\n'
+                                         + self.logs())
+                if idempotent and now - sent_at > RESEND_AFTER:
+                    futures.append(client.call_async(request))
+                    sent_at = now
+                self.executor.spin_once(timeout_sec=0.02)
+        finally:
+            self.node.destroy_client(client)
+
+    def parameter_client(self, remote: str, timeout: float = 10.0):
+        from rclpy.parameter_client import AsyncParameterClient
+        client = AsyncParameterClient(self.node, remote)
+        self.wait_until(client.services_are_ready, timeout, f'the parameter services of {remote}')
+        return client
+
+    def set_parameter(self, client, name: str, value, type_=None, timeout: float = 10.0):
+        """Set one parameter through the node's set_parameters service; return the result."""
+        from rclpy.parameter import Parameter
+        parameter = Parameter(name, value=value) if type_ is None else Parameter(
+            name, type_, value)
+        response = self.wait_future(client.set_parameters([parameter]), timeout,
+                                    f'set_parameters {name} on {client.remote_node_name}')
+        assert len(response.results) == 1
+        return response.results[0]
+
+    def get_parameter(self, client, name: str, timeout: float = 10.0):
+        from rclpy.parameter import parameter_value_to_python
+        response = self.wait_future(client.get_parameters([name]), timeout,
+                                    f'get_parameters {name} on {client.remote_node_name}')
+        assert len(response.values) == 1
+        return parameter_value_to_python(response.values[0])
+
+
+# -- the state and command streams ---------------------------------------------------------
+
+
+class StateSample(NamedTuple):
+    stamp_ns: int
+    x1: float
+    v1: float
+    x2: float
+    v2: float
+    fw: float
+
+    @property
+    def x(self):
+        return (self.x1, self.v1, self.x2, self.v2)
+
+
+def stamp_ns(message) -> int:
+    return message.header.stamp.sec * 1_000_000_000 + message.header.stamp.nanosec
+
+
+def state_sample(message) -> StateSample:
+    return StateSample(stamp_ns(message), message.position[0], message.velocity[0],
+                       message.position[1], message.velocity[1], message.effort[1])
+
+
+def states_of(recorder: Recorder, start: int = 0) -> List[StateSample]:
+    return [state_sample(message) for message in recorder.since(start)]
+
+
+def commands_of(recorder: Recorder, start: int = 0):
+    """Return (stamp_ns, force, message) of each recorded command."""
+    return [(stamp_ns(message), message.wrench.force.x, message)
+            for message in recorder.since(start)]
+
+
+def last_stamp(recorder: Recorder) -> Optional[int]:
+    return stamp_ns(recorder.messages[-1].message) if recorder.messages else None
+
+
+def tick_ns(tick: int, rate_hz: float = 1000.0) -> int:
+    from impact_sim_ros.core.plant import tick_stamp_ns
+    return tick_stamp_ns(tick, rate_hz)
+
+
+def diagnostics_of(recorder: Recorder, status_name: str, start: int = 0):
+    """Return (level, message, values dict) of each status named ``status_name``."""
+    result = []
+    for message in recorder.since(start):
+        for status in message.status:
+            if status.name == status_name:
+                level = status.level if isinstance(status.level, int) else ord(status.level)
+                result.append((level, status.message,
+                               {item.key: item.value for item in status.values}))
+    return result
+
+
+# -- closed loop ----------------------------------------------------------------------------
+
+
+class ClosedLoop(NamedTuple):
+    states: Recorder
+    commands: Recorder
+    plant: NodeProcess
+    controller: NodeProcess
+
+
+def start_closed_loop(harness: Harness, params_file: str, *, mode: str = 'lockstep',
+                      rate_hz: float = 1000.0, duration: float = 0.0,
+                      plant_arguments: Sequence[str] = (),
+                      controller_arguments: Sequence[str] = (),
+                      prefix: Optional[str] = None, env: Optional[Dict[str, str]] = None,
+                      timeout: float = 20.0) -> ClosedLoop:
+    """
+    Start the plant and the controller and let the loop run once everything is discovered.
+
+    The probe records /plant/state and /controller/command from before the first state: the
+    plant starts paused and with ``min_subscribers`` 2 (the controller and the probe); the
+    probe resumes it by ``~/pause`` once the graph shows every endpoint of the loop and the
+    controller has answered a service call.
+    """
+    from geometry_msgs.msg import WrenchStamped
+    from impact_sim_ros.nodes.interface import COMMAND_TOPIC, STATE_TOPIC
+    from rcl_interfaces.srv import GetParameters
+    from sensor_msgs.msg import JointState
+    from std_srvs.srv import SetBool
+
+    states = harness.record(JointState, STATE_TOPIC)
+    commands = harness.record(WrenchStamped, COMMAND_TOPIC)
+    programs = {name: executable(name, prefix) if prefix else None
+                for name in ('plant', 'controller')}
+    controller = harness.start('controller', ['--ros-args', '--params-file', params_file,
+                                              *controller_arguments],
+                               program=programs['controller'], env=env)
+    plant = harness.start('plant', [
+        '--ros-args', '--params-file', params_file, '-p', f'mode:={mode}',
+        '-p', f'rate_hz:={float(rate_hz)!r}', '-p', f'duration:={float(duration)!r}',
+        '-p', 'min_subscribers:=2', '-p', 'start_paused:=true', *plant_arguments],
+        program=programs['plant'], env=env)
+    # The probe's own subscriptions count in the graph: controller + probe on both topics.
+    harness.wait_until(lambda: states.publisher_count() >= 1 and commands.publisher_count() >= 1,
+                       timeout, 'the plant and the controller publishing (matched by the probe)')
+    harness.wait_for_graph(STATE_TOPIC, publishers=1, subscribers=2, timeout=timeout)
+    harness.wait_for_graph(COMMAND_TOPIC, publishers=1, subscribers=2, timeout=timeout)
+    # The probe matching the controller's command writer does not mean that writer matched the
+    # probe's reader yet (a command sent before would be lost to the probe). A response from the
+    # controller does: its response writer matched a reader the probe created after the command
+    # reader, and a participant processes another's endpoints in creation order (reliable,
+    # ordered discovery data).
+    harness.call(GetParameters, '/controller/get_parameters', GetParameters.Request(names=['Kp']),
+                 timeout)
+    response = harness.call(SetBool, '/plant/pause', SetBool.Request(data=False), timeout)
+    assert response.success, response.message
+    return ClosedLoop(states, commands, plant, controller)
+
+
+def run_lockstep(harness: Harness, params_file: str, duration: float, rate_hz: float = 1000.0,
+                 timeout: float = 30.0, **kwargs) -> ClosedLoop:
+    """Run a lockstep closed loop until the plant published the state at ``duration``."""
+    loop = start_closed_loop(harness, params_file, mode='lockstep', rate_hz=rate_hz,
+                             duration=duration, **kwargs)
+    final = tick_ns(int(round(duration * rate_hz)), rate_hz)
+    harness.wait_until(lambda: (last_stamp(loop.states) or -1) >= final, timeout,
+                       f'the state stamped {final} ns')
+    # The controller's answer to the last state (ignored by the finished plant), if it comes.
+    harness.wait_until(lambda: (last_stamp(loop.commands) or -1) >= final - tick_ns(1, rate_hz),
+                       timeout, 'the command answering the last state but one')
+    return loop
+
+
+def offline_simulation(params_file: str, duration: float, rate_hz: float = 1000.0):
+    """Return the offline sampled simulation that a lockstep loop must reproduce."""
+    from impact_sim_ros.core.scenario import load_scenario
+    from impact_sim_ros.core.simulation import simulate
+    return simulate(load_scenario(params_file), duration, control='sampled',
+                    sample_rate=rate_hz, output_rate=rate_hz)
+
+
+def check_lockstep_run(loop: ClosedLoop, params_file: str, duration: float,
+                       rate_hz: float = 1000.0, tolerance: float = 1e-9) -> List[StateSample]:
+    """
+    Check a finished lockstep run against the offline sampled simulation.
+
+    Every state 0..N appears exactly once and in order, each matches the simulation within
+    ``tolerance`` in x1, v1, x2, v2, and every command equals the control law (3) of the state
+    it answers (and the force the simulation held). Return the states.
+    """
+    from impact_sim_ros.core.control import control_force
+    from impact_sim_ros.core.scenario import load_scenario
+
+    scenario = load_scenario(params_file)
+    states = states_of(loop.states)
+    ticks = int(round(duration * rate_hz))
+    expected = [tick_ns(k, rate_hz) for k in range(ticks + 1)]
+    stamps = [state.stamp_ns for state in states]
+    assert stamps == expected, _stamp_report(stamps, expected)
+
+    sim = offline_simulation(params_file, duration, rate_hz)
+    assert len(sim.t) == ticks + 1
+    worst = 0.0
+    for k, state in enumerate(states):
+        reference = (sim.x1[k], sim.v1[k], sim.x2[k], sim.v2[k])
+        error = max(abs(a - b) for a, b in zip(state.x, reference))
+        worst = max(worst, error)
+        assert error <= tolerance, (
+            f'state {k} ({k / rate_hz:g} s) differs from the offline simulation by {error:g}: '
+            f'{state.x} vs {reference}')
+        assert all(math.isfinite(value) for value in state)
+
+    by_stamp = {state.stamp_ns: state for state in states}
+    commands = commands_of(loop.commands)
+    answered = {}
+    for stamp, force, _ in commands:
+        assert stamp in by_stamp, f'a command stamped {stamp} ns answers no state'
+        state = by_stamp[stamp]
+        law = control_force(state.x1, state.v1, state.fw, scenario.gains)
+        assert abs(force - law) <= 1e-12 * (1.0 + abs(law)), (
+            f'command stamped {stamp} ns: f = {force!r}, the law gives {law!r}')
+        answered.setdefault(stamp, force)
+    missing = [stamp for stamp in expected[:-1] if stamp not in answered]
+    assert not missing, f'no command recorded for {len(missing)} states, first {missing[:5]}'
+    for k, stamp in enumerate(expected[:-1]):
+        assert abs(answered[stamp] - sim.f[k]) <= tolerance * (1.0 + abs(sim.f[k])), (
+            f'command {k}: {answered[stamp]!r} vs the force held offline {sim.f[k]!r}')
+    return states
+
+
+def _stamp_report(stamps: List[int], expected: List[int]) -> str:
+    seen = set()
+    duplicates = sorted({stamp for stamp in stamps if stamp in seen or seen.add(stamp)})
+    missing = sorted(set(expected) - set(stamps))
+    extra = sorted(set(stamps) - set(expected))
+    return (f'{len(stamps)} states, {len(expected)} expected; duplicates {duplicates[:10]}, '
+            f'missing {missing[:10]}, unexpected {extra[:10]}')

@@ -1,0 +1,123 @@
+"""
+``colcon build`` of this package, then its installed executables resolved as ``ros2 run`` does.
+
+The package is built with the venv's colcon into a temporary workspace; the environment is the
+one ``source install/setup.bash`` gives on top of the venv prefix; the installed ``plant`` and
+``controller`` then close a lockstep loop that must reproduce the offline simulation.
+"""
+
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+from ros_helpers import (
+    check_lockstep_run, config_file, node_environment, PACKAGE, REPO, run_lockstep,
+    VENV_PREFIX)
+
+pytestmark = pytest.mark.ros
+
+PROBE = r"""
+import json, os, sys
+from ament_index_python.packages import get_package_prefix, get_package_share_directory
+import impact_sim_ros
+import impact_sim_ros.nodes.plant
+print(json.dumps({
+    'prefix': get_package_prefix('impact_sim_ros'),
+    'share': get_package_share_directory('impact_sim_ros'),
+    'module': impact_sim_ros.__file__,
+    'plant_module': impact_sim_ros.nodes.plant.__file__,
+}))
+"""
+
+
+@pytest.fixture(scope='module')
+def workspace(tmp_path_factory):
+    """Build the package with colcon; return the workspace directory."""
+    root = tmp_path_factory.mktemp('colcon_ws')
+    env = node_environment({'AMENT_PREFIX_PATH': VENV_PREFIX})
+    env.pop('COLCON_PREFIX_PATH', None)
+    result = subprocess.run(
+        [sys.executable, '-m', 'colcon', '--log-base', str(root / 'log'), 'build',
+         '--base-paths', REPO, '--build-base', str(root / 'build'),
+         '--install-base', str(root / 'install')],
+        cwd=root, env=env, capture_output=True, text=True, timeout=300, check=False)
+    assert result.returncode == 0, f'colcon build failed:\n{result.stdout}\n{result.stderr}'
+    return root
+
+
+@pytest.fixture(scope='module')
+def installed_env(workspace):
+    """Return the environment after ``source install/setup.bash`` on top of the venv."""
+    base = node_environment({'AMENT_PREFIX_PATH': VENV_PREFIX})
+    base.pop('PYTHONPATH', None)
+    base.pop('COLCON_PREFIX_PATH', None)
+    setup = workspace / 'install' / 'setup.bash'
+    assert setup.is_file()
+    result = subprocess.run(
+        ['bash', '-c', f'source "{setup}" && "{sys.executable}" -c '
+         '"import json, os; print(json.dumps(dict(os.environ)))"'],
+        env=base, capture_output=True, text=True, timeout=60, check=True)
+    env = json.loads(result.stdout.strip().splitlines()[-1])
+    # The session's DDS isolation must survive the setup script.
+    return node_environment(env)
+
+
+def _layout(workspace):
+    return (workspace / 'install' / '.colcon_install_layout').read_text().strip()
+
+
+def _package_prefix(workspace):
+    install = workspace / 'install'
+    return str(install / PACKAGE) if _layout(workspace) == 'isolated' else str(install)
+
+
+def test_install_layout_and_ament_index(workspace, installed_env):
+    prefix = _package_prefix(workspace)
+    paths = installed_env['AMENT_PREFIX_PATH'].split(os.pathsep)
+    assert paths[0] == prefix and VENV_PREFIX in paths, paths
+    # Not from the repository: `python -c` puts the working directory first on sys.path.
+    result = subprocess.run([sys.executable, '-c', PROBE], env=installed_env, cwd=workspace,
+                            capture_output=True, text=True, timeout=60, check=True)
+    found = json.loads(result.stdout.strip().splitlines()[-1])
+    # ros2 run resolves <prefix>/lib/<package>/<executable> from the ament index.
+    assert found['prefix'] == prefix
+    for name in ('plant', 'controller'):
+        executable = os.path.join(found['prefix'], 'lib', PACKAGE, name)
+        assert os.path.isfile(executable) and os.access(executable, os.X_OK), executable
+    share = found['share']
+    assert share == os.path.join(prefix, 'share', PACKAGE)
+    assert os.path.isfile(os.path.join(share, 'package.xml'))
+    assert os.path.isfile(os.path.join(share, 'config', 'case3.yaml'))
+    # The installed environment imports the installed package, not the repository's.
+    for module in ('module', 'plant_module'):
+        assert found[module].startswith(prefix + os.sep), found[module]
+
+
+def test_installed_executable_imports_installed_package(workspace, installed_env):
+    """Run the installed ``plant`` with ``python -v``: its modules come from the install."""
+    prefix = _package_prefix(workspace)
+    plant = os.path.join(prefix, 'lib', PACKAGE, 'plant')
+    env = dict(installed_env, PYTHONVERBOSE='1', PYTHONDONTWRITEBYTECODE='1')
+    result = subprocess.run([plant, '--ros-args', '-p', 'm1:=-1.0'], env=env,
+                            capture_output=True, text=True, timeout=60, check=False)
+    assert result.returncode != 0
+    assert 'plant: error: parameter m1' in result.stderr
+    package_dir = os.sep + PACKAGE + os.sep
+    loaded = [line for line in result.stderr.splitlines()
+              if line.startswith('# code object from') and package_dir in line]
+    assert loaded, 'python -v reported no impact_sim_ros module'
+    assert any('nodes/plant.py' in line for line in loaded)
+    outside = [line for line in loaded if prefix not in line]
+    assert not outside, f'modules loaded from outside {prefix}: {outside[:5]}'
+
+
+def test_installed_nodes_close_the_lockstep_loop(ros, workspace, installed_env):
+    duration = 0.5
+    prefix = _package_prefix(workspace)
+    params_file = os.path.join(prefix, 'share', PACKAGE, 'config', 'case3.yaml')
+    loop = run_lockstep(ros, params_file, duration, prefix=prefix, env=installed_env)
+    check_lockstep_run(loop, config_file(3), duration)
+    for process in (loop.plant, loop.controller):
+        assert process.argv[0].startswith(prefix + os.sep)

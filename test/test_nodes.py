@@ -1,0 +1,383 @@
+"""
+The plant and controller nodes as real processes over real DDS (see ros_helpers.py).
+
+Lockstep runs must reproduce the offline sampled simulation; realtime runs must keep a gapless
+state stream locked to wall time; parameters, services and malformed commands are exercised
+through the same interfaces ``ros2 param``/``ros2 service``/``ros2 topic`` would use.
+"""
+
+import math
+import subprocess
+
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from geometry_msgs.msg import WrenchStamped
+from impact_sim_ros.core.control import control_force
+from impact_sim_ros.core.params import ControllerGains, InitialState
+from impact_sim_ros.core.plant import Plant
+from impact_sim_ros.core.scenario import load_scenario
+from impact_sim_ros.nodes.interface import (
+    command_message, COMMAND_TOPIC, DIAGNOSTICS_TOPIC, LOOP_QOS, STATE_TOPIC)
+import pytest
+from rclpy.parameter import Parameter
+from ros_helpers import (
+    check_lockstep_run, commands_of, config_file, diagnostics_of, executable, last_stamp,
+    node_environment, offline_simulation, run_lockstep, start_closed_loop, states_of, tick_ns)
+from sensor_msgs.msg import JointState
+from std_srvs.srv import SetBool, Trigger
+
+pytestmark = pytest.mark.ros
+
+RATE = 1000.0
+PLANT_STATUS = 'plant: loop'
+WARN = ord(DiagnosticStatus.WARN)
+OK = ord(DiagnosticStatus.OK)
+
+
+def _diagnostics(ros):
+    return ros.record(DiagnosticArray, DIAGNOSTICS_TOPIC, 50)
+
+
+def _step_offline(scenario, state, tick, force):
+    """Return the next state of the plant from ``state`` at ``tick`` with ``force`` held."""
+    initial = InitialState(x1=state.x1, v1=state.v1, x2=state.x2, v2=state.v2)
+    plant = Plant(scenario.plant, initial, RATE)
+    plant.tick = tick
+    return plant.step(force)
+
+
+# -- 1, 2: lockstep against the offline simulation -----------------------------------------
+
+
+@pytest.fixture(scope='module')
+def case3_run():
+    """One lockstep run of case 3, shared by the tests that only read it."""
+    return {}
+
+
+def test_lockstep_case3_matches_offline_simulation(ros, case3_run):
+    duration = 1.5
+    loop = run_lockstep(ros, config_file(3), duration)
+    states = check_lockstep_run(loop, config_file(3), duration)
+    case3_run['states'] = states
+    # The run exercised contact: the manipulator reached the wall.
+    assert any(state.fw > 0.0 for state in states)
+
+
+def test_lockstep_case5_pushing_matches_offline_simulation(ros):
+    duration = 1.0
+    loop = run_lockstep(ros, config_file(5), duration)
+    states = check_lockstep_run(loop, config_file(5), duration)
+    assert states[-1].fw > 0.0 and states[-1].x1 > states[-1].x2
+
+
+def test_lockstep_is_deterministic(ros, case3_run):
+    duration = 1.5
+    if 'states' not in case3_run:
+        first = states_of(run_lockstep(ros, config_file(3), duration).states)
+        ros.stop_all()
+    else:
+        first = case3_run['states']
+    second = states_of(run_lockstep(ros, config_file(3), duration).states)
+    assert len(first) == len(second) == int(duration * RATE) + 1
+    differing = [k for k, (a, b) in enumerate(zip(first, second)) if a != b]
+    assert not differing, f'{len(differing)} states differ, first at tick {differing[0]}'
+
+
+# -- 3: realtime ----------------------------------------------------------------------------
+
+
+def test_realtime_stream_is_gapless_and_tracks_wall_time(ros):
+    loop = start_closed_loop(ros, config_file(3), mode='realtime', rate_hz=RATE)
+    ros.wait_until(lambda: len(loop.states) > 0, 10.0, 'the first state')
+    first = loop.states.messages[0]
+    ros.wait_until(lambda: loop.states.messages[-1].arrival - first.arrival >= 2.0, 10.0,
+                   '2 s of states')
+    states = states_of(loop.states)
+    stamps = [state.stamp_ns for state in states]
+    steps = [b - a for a, b in zip(stamps, stamps[1:])]
+    bad = [(k, step) for k, step in enumerate(steps) if step != tick_ns(1)]
+    assert not bad, f'{len(bad)} gaps or repeats in {len(stamps)} states, first {bad[:5]}'
+    assert all(all(math.isfinite(value) for value in state) for state in states)
+    sim_elapsed = (stamps[-1] - stamps[0]) / 1e9
+    wall_elapsed = loop.states.messages[-1].arrival - first.arrival
+    assert abs(sim_elapsed - wall_elapsed) <= 0.2 * wall_elapsed, (
+        f'{sim_elapsed:.3f} s of simulation time in {wall_elapsed:.3f} s of wall time')
+    # The controller closed the loop: commands came for most states.
+    assert len(commands_of(loop.commands)) >= 0.5 * len(states)
+
+
+# -- 4: parameters at run time --------------------------------------------------------------
+
+
+def test_parameters_at_run_time(ros):
+    loop = start_closed_loop(ros, config_file(3), mode='lockstep', rate_hz=RATE)
+    controller = ros.parameter_client('/controller')
+    plant = ros.parameter_client('/plant')
+    ros.wait_until(lambda: len(loop.commands) >= 100, 20.0, '100 commands')
+
+    # A valid gain change applies to the commands that follow it.
+    old = ControllerGains(Kp=15.0, Kv=3.0, Kf=0.0, xd=0.0)
+    new = ControllerGains(Kp=20.0, Kv=3.0, Kf=0.0, xd=0.0)
+    before = len(loop.commands)
+    result = ros.set_parameter(controller, 'Kp', 20.0)
+    assert result.successful, result.reason
+    after_response = len(loop.commands)
+    ros.wait_until(lambda: len(loop.commands) >= after_response + 200, 20.0,
+                   '200 commands after the change')
+    by_stamp = {state.stamp_ns: state for state in states_of(loop.states)}
+    laws = []
+    for stamp, force, _ in commands_of(loop.commands, before):
+        state = by_stamp[stamp]
+        f_old = control_force(state.x1, state.v1, state.fw, old)
+        f_new = control_force(state.x1, state.v1, state.fw, new)
+        if abs(f_old - f_new) < 1e-9:
+            continue  # both laws agree here: says nothing
+        if force == f_old:
+            laws.append('old')
+        elif force == f_new:
+            laws.append('new')
+        else:
+            raise AssertionError(f'command {stamp} ns: {force!r} follows neither Kp = 15 '
+                                 f'({f_old!r}) nor Kp = 20 ({f_new!r})')
+    switch = laws.index('new') if 'new' in laws else len(laws)
+    assert laws[switch:] == ['new'] * (len(laws) - switch), 'a command went back to Kp = 15'
+    assert len(laws) - switch >= 150, f'only {len(laws) - switch} commands with Kp = 20'
+    # The change took effect within the commands in flight when the response came.
+    assert switch <= after_response - before + 5
+    assert ros.get_parameter(controller, 'Kp') == 20.0
+
+    # Rejected updates: the reason names the parameter or the rule; nothing changes.
+    rejected = [
+        (controller, 'Kp', math.nan, Parameter.Type.DOUBLE, ('Kp', 'finite')),
+        (controller, 'Kp', 'text', None, ('type',)),
+        (controller, 'Kv', -100.0, None, ('Kv', '(15)', 'allow_unstable')),
+        (plant, 'm1', -1.0, None, ('m1',)),
+        (plant, 'rate_hz', 500.0, None, ('rate_hz', 'read-only')),
+    ]
+    for client, name, value, type_, words in rejected:
+        unchanged = ros.get_parameter(client, name)
+        result = ros.set_parameter(client, name, value, type_)
+        assert not result.successful, f'{client.remote_node_name} {name} = {value!r} accepted'
+        for word in words:
+            assert word in result.reason, (
+                f'{name} = {value!r}: the reason {result.reason!r} does not name {word!r}')
+        assert ros.get_parameter(client, name) == unchanged
+    ros.check_processes()
+    assert ros.get_parameter(controller, 'Kv') == 3.0
+    assert ros.get_parameter(plant, 'm1') == 1.0
+
+    # A valid plant parameter is accepted and the loop keeps running.
+    result = ros.set_parameter(plant, 'p', 0.2)
+    assert result.successful, result.reason
+    assert ros.get_parameter(plant, 'p') == 0.2
+    count = len(loop.states)
+    ros.wait_until(lambda: len(loop.states) >= count + 100, 20.0, 'states after setting p')
+    ros.check_processes()
+
+
+# -- 5: a controller that stops -------------------------------------------------------------
+
+
+def test_plant_holds_zero_force_when_the_controller_stops(ros):
+    scenario = load_scenario(config_file(3))
+    diagnostics = _diagnostics(ros)
+    # xd != 0: the law's force stays clearly non-zero, so f = 0 is told apart from it.
+    loop = start_closed_loop(ros, config_file(3), mode='realtime', rate_hz=RATE,
+                             plant_arguments=['-p', 'command_timeout:=0.05'],
+                             controller_arguments=['-p', 'xd:=-0.05'])
+
+    def plant_status(start=0):
+        return diagnostics_of(diagnostics, PLANT_STATUS, start)
+
+    ros.wait_until(lambda: any(level == OK for level, _, _ in plant_status()), 15.0,
+                   'an OK plant status (commands arriving)')
+    assert len(commands_of(loop.commands)) > 0
+    mark = len(diagnostics)
+    loop.controller.stop()
+
+    def warned():
+        return [status for status in plant_status(mark)
+                if status[0] == WARN and 'holding f = 0' in status[1]]
+
+    ros.wait_until(lambda: len(warned()) >= 2, 10.0, 'two WARN plant statuses')
+    first, second = warned()[:2]
+    assert int(second[2]['stale_commands']) > int(first[2]['stale_commands']) > 0
+    assert float(first[2]['command_age_s']) > 0.05
+
+    # Every step after the first WARN report used f = 0.
+    since = float(first[2]['sim_time_s'])
+    states = [state for state in states_of(loop.states) if state.stamp_ns / 1e9 > since]
+    assert len(states) >= 200
+    gains = ControllerGains(Kp=15.0, Kv=3.0, Kf=0.0, xd=-0.05)
+    checked = distinguishable = 0
+    for state, following in zip(states, states[1:]):
+        if following.stamp_ns - state.stamp_ns != tick_ns(1):
+            continue
+        tick = round(state.stamp_ns / tick_ns(1))
+        predicted = _step_offline(scenario, state, tick, 0.0)
+        error = max(abs(a - b) for a, b in zip(predicted, following.x))
+        assert error <= 1e-8, f'the step from {state.stamp_ns} ns did not use f = 0 ({error})'
+        checked += 1
+        # Would the law's force have been visible in this step?
+        law = control_force(state.x1, state.v1, state.fw, gains)
+        with_law = _step_offline(scenario, state, tick, law)
+        if max(abs(a - b) for a, b in zip(with_law, following.x)) > 1e-6:
+            distinguishable += 1
+    assert checked >= 200
+    assert distinguishable >= 100, f'f = 0 was told apart from the law in {distinguishable}'
+
+
+# -- 6: invalid start-up values -------------------------------------------------------------
+
+
+def test_invalid_start_up_values_exit_with_one_clear_line():
+    cases = [
+        ('plant', ['-p', 'm1:=-1.0'], ('m1',)),
+        ('plant', ['-p', 'm1:=1'], ('m1', 'float')),
+        ('controller', ['-p', 'Kv:=-10.0'], ('(15)', 'Kv', 'allow_unstable')),
+    ]
+    env = node_environment()
+    processes = [subprocess.Popen([executable(name), '--ros-args', *arguments], env=env,
+                                  stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                 for name, arguments, _ in cases]
+    try:
+        outputs = [process.communicate(timeout=30) for process in processes]
+    finally:
+        for process in processes:
+            if process.poll() is None:
+                process.kill()
+                process.wait()
+    for (name, arguments, words), process, (_, stderr) in zip(cases, processes, outputs):
+        lines = [line for line in stderr.splitlines() if line.strip()]
+        assert process.returncode not in (0, None), f'{name} {arguments} started'
+        assert len(lines) == 1, f'{name} {arguments}: stderr is {stderr!r}'
+        assert lines[0].startswith(f'{name}: error: ')
+        assert 'Traceback' not in stderr
+        for word in words:
+            assert word in lines[0], f'{name} {arguments}: {lines[0]!r} does not name {word!r}'
+
+
+# -- 7: services ----------------------------------------------------------------------------
+
+
+def test_pause_and_reset_in_lockstep(ros):
+    scenario = load_scenario(config_file(3))
+    loop = start_closed_loop(ros, config_file(3), mode='lockstep', rate_hz=RATE)
+    ros.wait_until(lambda: len(loop.states) >= 300, 20.0, '300 states')
+
+    # Pause: the stream stops (allowing for the messages in flight), resume: it goes on.
+    response = ros.call(SetBool, '/plant/pause', SetBool.Request(data=True))
+    assert response.success and response.message == 'paused'
+    ros.spin_for(0.2)
+    paused_count = len(loop.states)
+    paused_at = last_stamp(loop.states)
+    ros.spin_for(0.7)  # longer than the plant's re-send period: it must not re-send either
+    assert len(loop.states) == paused_count, 'states published while paused'
+    response = ros.call(SetBool, '/plant/pause', SetBool.Request(data=False))
+    assert response.success and response.message == 'running'
+    ros.wait_until(lambda: len(loop.states) >= paused_count + 200, 20.0, 'states after resume')
+    resumed = states_of(loop.states, paused_count)
+    assert resumed[0].stamp_ns in (paused_at, paused_at + tick_ns(1))
+
+    # Reset: back to the initial state, time going on.
+    count = len(loop.states)
+    response = ros.call(Trigger, '/plant/reset', Trigger.Request(), idempotent=False)
+    assert response.success, response.message
+    initial = (scenario.initial.x1, scenario.initial.v1, scenario.initial.x2,
+               scenario.initial.v2)
+    ros.wait_until(lambda: any(state.x == initial for state in states_of(loop.states, count)),
+                   10.0, 'the initial state after reset')
+    ros.wait_until(lambda: len(loop.states) >= count + 300, 20.0, 'states after reset')
+    ros.stop_all()
+
+    states = states_of(loop.states)
+    reset_index = next(k for k in range(count, len(states)) if states[k].x == initial)
+    reset_stamp = states[reset_index].stamp_ns
+    # Time goes on: the initial state takes the tick after the state pending at the reset.
+    assert reset_stamp == states[reset_index - 1].stamp_ns + tick_ns(1) > paused_at
+
+    # Distinct states are gapless; a stamp seen twice is the same state, sent again (at resume).
+    first_of = {}
+    for k, state in enumerate(states):
+        if state.stamp_ns in first_of:
+            assert state == states[first_of[state.stamp_ns]], (
+                f'two different states stamped {state.stamp_ns} ns')
+        first_of.setdefault(state.stamp_ns, k)
+    distinct = sorted(first_of)
+    assert distinct == [tick_ns(k) for k in range(len(distinct))], 'a tick is missing'
+
+    # Pausing and resuming changed nothing: up to the reset the run is the offline one...
+    before_reset = [states[first_of[stamp]] for stamp in distinct if stamp < reset_stamp]
+    ticks_after = round((distinct[-1] - reset_stamp) / tick_ns(1))
+    sim = offline_simulation(config_file(3), max(len(before_reset), ticks_after + 1) / RATE)
+    for k, state in enumerate(before_reset):
+        reference = (sim.x1[k], sim.v1[k], sim.x2[k], sim.v2[k])
+        assert max(abs(a - b) for a, b in zip(state.x, reference)) <= 1e-9, (
+            f'state {k} before the reset differs from the offline simulation')
+    # ...and after the reset it is the offline run again, shifted by the reset time.
+    after_reset = [states[k] for k in range(reset_index, len(states))
+                   if states[k].stamp_ns >= reset_stamp]
+    seen = set()
+    for state in after_reset:
+        if state.stamp_ns in seen:
+            continue
+        seen.add(state.stamp_ns)
+        j = round((state.stamp_ns - reset_stamp) / tick_ns(1))
+        reference = (sim.x1[j], sim.v1[j], sim.x2[j], sim.v2[j])
+        error = max(abs(a - b) for a, b in zip(state.x, reference))
+        assert error <= 1e-9, (
+            f'{j} ticks after the reset the state differs from the offline run by {error:g}: '
+            f'{state.x} vs {reference}')
+
+
+# -- 8: malformed commands ------------------------------------------------------------------
+
+
+def test_malformed_commands_are_rejected_in_lockstep(ros):
+    scenario = load_scenario(config_file(3))
+    states = ros.record(JointState, STATE_TOPIC)
+    diagnostics = _diagnostics(ros)
+    publisher = ros.node.create_publisher(WrenchStamped, COMMAND_TOPIC, LOOP_QOS)
+    ros.start('plant', ['--ros-args', '--params-file', config_file(3), '-p', 'mode:=lockstep',
+                        '-p', 'max_force:=100.0', '-p', 'min_subscribers:=1'])
+    ros.wait_until(lambda: publisher.get_subscription_count() >= 1, 20.0,
+                   'the plant subscribing to the commands')
+    ros.wait_until(lambda: len(states) >= 1, 20.0, 'the first state')
+    assert last_stamp(states) == 0
+
+    bad = []
+    nan = command_message(0, math.nan)
+    bad.append(nan)
+    bad.append(command_message(0, 1000.0))
+    torque = command_message(0, 1.0)
+    torque.wrench.torque.x = 0.5
+    bad.append(torque)
+    for message in bad:
+        publisher.publish(message)
+    publisher.publish(command_message(tick_ns(7), 1.0))  # answers no pending state
+
+    def counters():
+        for _, _, values in reversed(diagnostics_of(diagnostics, PLANT_STATUS)):
+            return values
+        return None
+
+    ros.wait_until(lambda: (counters() or {}).get('rejected_commands') == '3'
+                   and (counters() or {}).get('ignored_commands') == '1', 10.0,
+                   'rejected_commands = 3 and ignored_commands = 1 in the diagnostics')
+    values = counters()
+    assert values['ticks'] == '0' and float(values['sim_time_s']) == 0.0
+    recorded = states_of(states)
+    assert all(state.stamp_ns == 0 for state in recorded), 'the state advanced'
+    assert all(all(math.isfinite(value) for value in state) for state in recorded)
+    initial = scenario.initial.as_tuple()
+    assert all(state.x == initial for state in recorded)
+
+    # The plant is still in business: a valid answer advances it by exactly one tick.
+    count = len(states)
+    publisher.publish(command_message(0, 1.5))
+    ros.wait_until(lambda: any(state.stamp_ns == tick_ns(1)
+                               for state in states_of(states, count)), 10.0, 'state 1')
+    advanced = next(state for state in states_of(states, count)
+                    if state.stamp_ns == tick_ns(1))
+    expected = Plant(scenario.plant, scenario.initial, RATE).step(1.5)
+    assert max(abs(a - b) for a, b in zip(advanced.x, expected)) <= 1e-12
