@@ -1,5 +1,5 @@
 """
-Command-line front end ``impact-sim`` (no ROS needed at run time).
+Command-line front end ``impact-sim``; only the verbs that start nodes (``run``) load rclpy.
 
 Each verb lives in its own module ``impact_sim_ros.cli.<verb>`` exposing
 

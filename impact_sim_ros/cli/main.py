@@ -13,16 +13,17 @@ import sys
 from typing import List, Optional
 
 from impact_sim_ros.cli import ArgumentParser, CommandError, one_line, USAGE_ERROR, UsageError
-from impact_sim_ros.cli import simulate
+from impact_sim_ros.cli import run, simulate
 
 PROG = 'impact-sim'
 # One module per verb (see impact_sim_ros.cli); `impact-sim --help` lists them in this order.
-COMMANDS = (simulate,)
+COMMANDS = (simulate, run)
 
 DESCRIPTION = """\
-Offline simulation of a robot manipulator striking a deformable wall (Shoji, Inaba, Fukuda
-1992): manipulator and wall are mass-spring-dampers on one line, in contact through a Hertz
-force with an energy-loss term, under the nonlinear impact control law of the paper.
+Simulation and control of a robot manipulator striking a deformable wall (Shoji, Inaba,
+Fukuda 1992), offline or as ROS 2 nodes: manipulator and wall are mass-spring-dampers on one
+line, in contact through a Hertz force with an energy-loss term, under the nonlinear impact
+control law of the paper.
 Units are SI throughout (m, s, kg, N, Hz)."""
 
 EPILOG = """\
@@ -30,6 +31,8 @@ examples:
   impact-sim simulate --case 3 --plot runs/case3.png
   impact-sim simulate --params-file config/case5.yaml --duration 5 --out runs/case5.csv
   impact-sim simulate --case 4 --control sampled --sample-rate 200
+  impact-sim run --case 3 --mode lockstep --duration 5 --out runs/case3-ros
+  impact-sim run --params-file config/case5.yaml --mode realtime
 
 Run 'impact-sim COMMAND --help' for the options of a command."""
 
