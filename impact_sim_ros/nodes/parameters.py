@@ -9,6 +9,7 @@ names the parameter, and leaves names the node does not own to other callbacks.
 """
 
 import math
+import re
 import sys
 from typing import Callable, Dict, Iterable, List, NamedTuple, Optional
 
@@ -83,6 +84,10 @@ def declare(node: Node, specs: Iterable[ParameterSpec]) -> Dict[str, object]:
             raise ValueError(f'parameter {spec.name}: must be of type {expected}{hint}; '
                              f'{error}'.splitlines()[0]) from None
         except InvalidParameterValueException as error:
+            # rclpy's range check: restate it as the rule, with the value it quotes.
+            quoted = re.search(r'value \(([^)]*)\)', str(error))
+            if quoted and spec.rule in ('> 0', '>= 0'):
+                raise ValueError(f'{spec.name} = {quoted.group(1)} must be {spec.rule}') from None
             raise ValueError(f'parameter {spec.name}: {error}'.splitlines()[0]) from None
         values[spec.name] = parameter.value
         reason = check_value(spec, parameter.value)
