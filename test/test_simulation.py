@@ -211,3 +211,21 @@ def test_unstable_gains_simulate_without_a_lyapunov_function():
     result = simulate(scenario, 1.0, output_rate=100.0)
     assert np.all(np.isnan(result.V))
     assert np.all(np.isfinite(result.x1))
+
+
+def test_contact_that_ends_and_is_pushed_back_within_one_free_interval():
+    # Found by hypothesis: the bodies part at u = 0 and the push brings them back together
+    # within one free-flight interval; the re-entry was once found at the parting point
+    # itself, and the loop switched modes without moving time on.
+    scenario = Scenario(
+        PlantParams(m1=1.5, k1=37.94583354712147, c1=0.0197250569845379, m2=11.270221148252855,
+                    k2=892.0990028684192, c2=0.782890022847649, H=770593.2327776521,
+                    p=4.616894550277731),
+        ControllerGains(Kp=31.202617734963628, Kv=0.0, Kf=0.1730750212157788,
+                        xd=0.14353008471915518),
+        InitialState(x1=-0.08135742825493017, v1=0.561378032391441, x2=0.0, v2=0.0))
+    result = simulate(scenario, 2.0, output_rate=500.0)
+    assert result.t[-1] == 2.0
+    check = check_decrease(result.t, result.V, rtol=1e-8, contact=result.contact,
+                           u=result.x1 - result.x2)
+    assert check.verdict == 'decrease'

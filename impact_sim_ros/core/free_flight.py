@@ -181,6 +181,15 @@ def first_contact(expansion: Expansion, p: float, tau: float) -> Optional[float]
     scale = max(abs(column[0]) for column in expansion.columns)
     separating = du_poly[0] < 0.0 and u_start <= 1e-12 * scale
     if u_start < 0.0 or separating:
+        if separating and u_end >= 0.0:
+            # Pushed back within the interval: the new contact begins after the minimum of u,
+            # not at the boundary the bodies just left (which would repeat the same event).
+            if _horner(du_poly, tau) <= 0.0:
+                return None
+            bottom = _first_root(du_poly, 0.0, tau, 0.0)
+            if _horner(u_poly, bottom) >= 0.0:
+                return None
+            return _first_root(u_poly, bottom, tau, 0.0)
         if u_end >= 0.0:
             return _first_root(u_poly, 0.0, tau, 0.0)
         if du_poly[0] > 0.0 and _horner(du_poly, tau) < 0.0:
@@ -224,7 +233,9 @@ def _first_root(poly, lo: float, hi: float, offset: float) -> float:
     def g(s):
         return offset + _horner(poly, s)
 
-    s = hi
+    # Start at the secant point: from an end where the slope vanishes (a peak), Newton stalls.
+    g_lo, g_hi = g(lo), g(hi)
+    s = lo + (hi - lo) * (-g_lo / (g_hi - g_lo)) if g_hi > g_lo else 0.5 * (lo + hi)
     for _ in range(50):
         value = g(s)
         if value >= 0.0:
@@ -240,8 +251,11 @@ def _first_root(poly, lo: float, hi: float, offset: float) -> float:
         s = candidate
     # Newton closes in from one side: bracket its result tightly before the last bisections.
     width = 8.0 * np.spacing(max(abs(s), 1e-300))
-    if lo < s - width and s + width < hi and g(s - width) < 0.0 <= g(s + width):
-        lo, hi = s - width, s + width
+    if g(s) >= 0.0:
+        if lo < s - width and g(s - width) < 0.0:
+            lo, hi = s - width, s
+    elif s + width < hi and g(s + width) >= 0.0:
+        lo, hi = s, s + width
     while True:
         mid = 0.5 * (lo + hi)
         if mid <= lo or mid >= hi:

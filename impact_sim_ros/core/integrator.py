@@ -27,6 +27,7 @@ EVENT_TIME_TOLERANCE = 1e-13  # s; the issue asks for 1e-9 s
 _SAFETY, _MIN_FACTOR, _MAX_FACTOR = 0.9, 0.2, 10.0
 _ERROR_EXPONENT = -1.0 / 8.0  # DOP853's error estimator is of order 7
 _MAX_STEPS_PER_CALL = 10_000_000
+_MAX_SWITCHES_IN_PLACE = 16
 # The w stepper crosses the part of a contact with u below this fraction of its peak.
 LAYER_FRACTION = 0.1
 
@@ -229,13 +230,20 @@ class Integrator:
         """
         x = tuple(float(value) for value in x)
         t = float(t0)
+        stalled = 0
         for _ in range(_MAX_STEPS_PER_CALL):
             if t >= t1:
                 return x, contact
+            before = t
             if contact:
                 x, t, contact = self._contact(x, t, t1, c, sink, events, trace)
             else:
                 x, t, contact = self._free(x, t, t1, c, sink, events, trace)
+            # Mode switches that do not move time on would loop for ever: fail loudly instead.
+            stalled = stalled + 1 if t == before else 0
+            if stalled > _MAX_SWITCHES_IN_PLACE:
+                raise RuntimeError(f'the contact condition switches without progress at '
+                                   f't = {t!r} s, state {x}')
         raise RuntimeError(f'integration from t = {t0} stalled at t = {t}')
 
     def _event(self, events, t, entering, cause, x):
