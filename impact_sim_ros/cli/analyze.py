@@ -1,0 +1,129 @@
+"""
+``impact-sim analyze``: the Lyapunov analysis of a recorded MCAP log (no ROS needed).
+
+Reads ``LOG.mcap`` (``impact_sim_ros.core.log_reader``), analyses it
+(``impact_sim_ros.core.log_analysis``), prints a summary, and optionally writes the full result
+as JSON and a figure. Exit code 0 when V decreases, 1 when the check finds a violation, 2 when
+the log (or an option) is unusable. A truncated log (killed recorder) is analysed up to its last
+complete record, with a warning on stderr.
+"""
+
+import json
+import os
+import sys
+
+from impact_sim_ros.cli import CommandError, one_line, prepare_output
+
+NAME = 'analyze'
+VIOLATED = 1
+
+DESCRIPTION = """\
+Analyse a log recorded from the ROS loop (an MCAP file with /plant/state and
+/controller/command): the Lyapunov function V at every state, a per-sample check that V rises
+by no more than the held force's control-work mismatch explains (exit code 1 if it does), the
+energy balance, every contact with its restitution against (A15), and convergence. Parameters
+come from the log's impact_sim_ros.parameters metadata unless --params-file is given."""
+
+
+def add_parser(subparsers):
+    """Add the ``analyze`` sub-parser to ``subparsers`` and return it."""
+    parser = subparsers.add_parser(
+        NAME, help='analyse a recorded MCAP log (exit 0 decrease, 1 violated, 2 unusable)',
+        description=DESCRIPTION)
+    parser.add_argument('log', metavar='LOG.mcap', help='the recorded log')
+    parser.add_argument(
+        '--params-file', metavar='FILE',
+        help='ROS 2 parameter file (YAML, as config/caseN.yaml) to use instead of the '
+             "log's start parameters; parameter changes in the log still apply")
+    parser.add_argument(
+        '--json', metavar='FILE.json',
+        help='write the full analysis as JSON; parent directories are created')
+    parser.add_argument(
+        '--plot', metavar='FILE.png',
+        help='write the figure (x1, x2; fw; V on a log axis; dV/dt; contacts shaded) as PNG')
+    return parser
+
+
+def _scenario(path):
+    if path is None:
+        return None
+    from impact_sim_ros.core.scenario import load_scenario
+    try:
+        return load_scenario(path)
+    except UnicodeDecodeError:
+        raise CommandError(f'{path}: not a UTF-8 text file') from None
+    except ValueError as error:
+        raise CommandError(error) from None
+
+
+def _read(path):
+    from impact_sim_ros.core.log_reader import LogError, read_log
+    if not os.path.exists(path):
+        raise CommandError(f'{path}: no such file')
+    if os.path.isdir(path):
+        raise CommandError(f'{path}: is a directory (give the .mcap file inside)')
+    try:
+        return read_log(path)
+    except LogError as error:
+        raise CommandError(error) from None
+    except MemoryError:
+        raise CommandError(f'{path}: out of memory while reading the log') from None
+    except Exception as error:  # a malformed file must not end in a traceback
+        raise CommandError(f'{path}: cannot read the log: {type(error).__name__}: '
+                           f'{error}') from None
+
+
+def _plot(analysis, path) -> None:
+    from impact_sim_ros.core.log_analysis import dvdt_curves, impact_intervals
+    from impact_sim_ros.plotting import Panel, plot_arrays
+    plant = analysis.params['plant']
+    gains = analysis.params['controller']
+    caption = '  '.join(f'{k}={v:g}' for k, v in {**plant, **gains}.items())
+    title = (f'{os.path.basename(analysis.log["path"])}: verdict {analysis.verdict}'
+             f'{" (truncated log)" if analysis.log["truncated"] else ""}\n{caption}')
+    panel = Panel('dV/dt [W]', dvdt_curves(analysis))
+    plot_arrays(path, analysis.t, analysis.x1, analysis.x2, analysis.fw, analysis.V,
+                impact_intervals(analysis), title=title, extra_panels=(panel,))
+
+
+def run(args) -> int:
+    """Carry out ``impact-sim analyze`` (see ``add_parser``) and return the exit code."""
+    if args.json is not None:
+        prepare_output(args.json, '--json')
+    if args.plot is not None:
+        prepare_output(args.plot, '--plot', suffix='.png')
+    if args.json is not None and args.plot is not None and (
+            os.path.abspath(args.json) == os.path.abspath(args.plot)):
+        raise CommandError(f'--json and --plot name the same file {args.json}')
+    scenario = _scenario(args.params_file)
+    log = _read(args.log)
+    from impact_sim_ros.core.log_analysis import analyze
+    try:
+        analysis = analyze(log, scenario)
+    except ValueError as error:
+        raise CommandError(error) from None
+    except Exception as error:  # never a traceback for a strange log
+        raise CommandError(f'{args.log}: cannot analyse the log: {type(error).__name__}: '
+                           f'{error}') from None
+    prog = args.handler_prog
+    for warning in analysis.warnings:
+        print(f'{prog}: warning: {one_line(warning)}', file=sys.stderr)
+    written = []
+    if args.json is not None:
+        try:
+            with open(args.json, 'w', encoding='utf-8') as stream:
+                json.dump(analysis.to_json(), stream, indent=2, allow_nan=False)
+                stream.write('\n')
+        except OSError as error:
+            raise CommandError(f'--json {args.json}: {error.strerror or error}') from None
+        written.append(args.json)
+    if args.plot is not None:
+        try:
+            _plot(analysis, args.plot)
+        except OSError as error:
+            raise CommandError(f'--plot {args.plot}: {error.strerror or error}') from None
+        written.append(args.plot)
+    print(analysis.summary())
+    for path in written:
+        print(f'wrote:          {path}')
+    return 0 if analysis.ok else VIOLATED

@@ -1,0 +1,906 @@
+"""
+Lyapunov analysis of a recorded ROS run: does V decrease, where does energy go, what do impacts do.
+
+``analyze(log)`` evaluates the Lyapunov function V (8)-(11) (shifted for xd != 0) at every
+recorded state, with the parameters of the log's ``impact_sim_ros.parameters`` metadata (or of
+a given scenario, which wins) and a new segment at every parameter change on
+``/parameter_events``. It reports
+
+- the verdict of the per-sample decrease check (below), with every violation;
+- the energy balance: V's drop against the integrated dissipation terms (14)/(20), with the
+  control-work mismatch of the held force included so that the balance closes;
+- one entry per contact interval: start and end (interpolated between samples), approach and
+  rebound velocity, measured restitution against (A15)/(A16), peak force and penetration, and
+  V's change across it;
+- convergence: V(end)/V(0), when V settles below 1e-3 V(0), whether the last contact is
+  permanent and, for xd != 0, the final contact force against the equilibrium's.
+
+Sampled control and the decrease check
+--------------------------------------
+The ROS loop holds the force ``F_k`` computed from state k over the tick ``[t_k, t_k+1]``. With
+a held force V is not non-increasing: along the trajectory
+
+    dV/dt = -D(x) + 2 x1' (F_k - f_law(x(t)))
+
+where D is the sum of the dissipation terms (14)/(20) (``lyapunov.dissipation``) and
+``f_law = -Kp (x1 - xd) - Kv x1' - Kf fw x1'``. The second term, the control-work mismatch,
+is positive on average: a zero-order-held spring lags by half a tick and pumps energy in, about
+``Kp x1'^2 h^2`` per tick (case 2 between impacts gains V steadily in sampled control). The
+conditions (13)-(22) make D >= 0, so the correct per-sample statement is
+
+    V(t_k+1) - V(t_k) <= M_k,      M_k = integral over the tick of 2 x1' (F_k - f_law).
+
+M_k is known almost in closed form. Because V = 2 E_plant + Kp (x1 - xd)^2 + const (E_plant the
+plant's mechanical energy) and the held force does the work ``F_k (x1(t_k+1) - x1(t_k))``:
+
+    M_k = 2 F_k dx1 + Kp ((x1_k+1 - xd)^2 - (x1_k - xd)^2) + integral 2 (Kv + Kf fw) x1'^2
+        = dx1 (Kp dx1 + 2 (F_k - f_law(x_k)) - 2 (Kv + Kf fw_k) x1'_k) + integral ...
+
+exactly, whatever happens inside the tick (contact or not). Only the last integral, the
+controller's own dissipation, needs a quadrature; it is taken by the trapezoid rule from the two
+samples. The check is therefore ``excess_k = dV_k - M_k <= tolerance_k``. For a correct log
+``excess_k = -(integral of the plant's passive dissipation 2 c1 x1'^2 + 2 c2 x2'^2 +
+2 p H u^(3/2) u'^2) - (trapezoid of the controller's) <= 0``, up to rounding and the
+integrator's error; a violation is energy that neither the held force nor the model's terms
+explain (a bug, a corrupted log, a gain breaking (15)/(18), a return into contact at positive
+penetration).
+
+Tolerance
+---------
+``tolerance_k`` is the sum of three bounds, evaluated at the log's own magnitudes:
+
+1. Rounding of V at both samples and of M_k. V is a sum of five non-negative terms, each a
+   square of a state difference (x1 - x1*, x2 - x2*, u) times a constant. Every term carries a
+   few ulps of itself, and the subtractions carry ``eps |x|`` each, which the squares amplify by
+   their gradient: ``|dV| <= eps (8 V + 2 (k1+Kp) |x1-x1*| |x1| + 2 k2 |x2-x2*| |x2|
+   + 2 |H u^(3/2) - fw*| (|x1| + |x2|))``; the bound used is twice that per sample, plus
+   ``8 eps`` times the magnitudes in M_k (``|dx1| (|F_k| + |f_law| terms)`` and the trapezoid).
+2. The integrator. The plant integrates each tick with DOP853 at ``rtol``/``atol`` (the core
+   ``Plant`` defaults 1e-10 / 1e-13 unless the log's parameters say otherwise), so each state
+   component at the end of a tick may be off by ``rtol |x_i| + atol`` per step. ``excess``
+   depends on the end state through the plant's energy gradient
+   ``(2 (k1 x1 + H u^(3/2) - F_k), 2 m1 x1', 2 (k2 x2 - H u^(3/2)), 2 m2 x2')``; the bound is
+   that gradient times the per-component error, times 8 (2 because the error norm is an RMS
+   over four components, 4 steps per tick) for ticks up to 5 ms, proportionally more for
+   longer ticks. In Table 1 the plant takes about one DOP853 step per 1-ms contact tick and at
+   most 6 per 20-ms tick; the largest excess of a lockstep log is 7e-5 of this bound at 1 kHz
+   and 0.07 at 50 Hz (case 1, the one without any dissipation to hide behind).
+3. The trapezoid of the controller's dissipation, only when Kv < 0 or Kf < 0 (then that
+   integral has no sign and its quadrature error matters): ``(2/3) h |Kv-| (dx1'^2 +
+   |x1'| |d^2 x1'|)``, from the trapezoid error ``h^3/12 (x1'^2)''``.
+
+For Table 1 at 1 kHz the tolerance is at most ~4e-9 V(0) (1e-9 J; median 1e-12 to 4e-10 J):
+any increase of physical size is caught, while the ZOH increases of V itself (up to 4e-6 J per
+tick in cases 1 and 2) are explained by M_k and not flagged. The check does not see an anomaly
+smaller than the tick's own dissipation (V still falls): the energy balance residual does.
+
+The force held in each tick: in lockstep (``plant.mode`` = lockstep, or unknown) the command
+stamped with the state's stamp, else the latest earlier command, else the law at the state. In
+realtime the log does not say which command a tick held; every command of the last
+``command_timeout`` before the state and 0 (the stale-command fallback) are possible, and the
+check takes the one that explains the most (it is weaker for realtime logs).
+
+Energy balance
+--------------
+``residual_k = dV_k + T_k[D] - M_k`` with ``T_k`` the trapezoid over the tick, the contact
+terms only over the part of the tick in contact (the crossing interpolated linearly). Its
+running sum compared with V(0) of the segment is ``max_residual_rel``; it is the quadrature
+error of the passive dissipation and shrinks as h^2. A tick where contact ends by the velocity
+condition (u > 0 at both samples) drops the Hertz term of V at once (Appendix 2); its residual is
+reported as ``jump_loss`` and left out of the running sum.
+"""
+
+from dataclasses import dataclass, field
+import inspect
+import math
+from typing import Dict, List, Optional, Sequence, Tuple
+
+from impact_sim_ros.core.lyapunov import (
+    contact_force, contact_state, dissipation, equilibrium, lyapunov)
+from impact_sim_ros.core.params import (
+    ControllerGains, PlantParams, stability_conditions)
+from impact_sim_ros.core.plant import Plant
+from impact_sim_ros.core.restitution import restitution_coefficient
+import numpy as np
+
+EPS = float(np.finfo(float).eps)
+SETTLE_FRACTION = 1e-3
+# A step between stamps longer than this many median periods is a gap in the log.
+GAP_FACTOR = 1.5
+# Safety factors of the tolerance (see the module docstring).
+ROUNDING_FACTOR = 16.0
+INTEGRATOR_FACTOR = 8.0
+# Ticks up to this long [s] get the budget of 4 integrator steps; longer ones proportionally more.
+STEP_BUDGET_PERIOD = 0.005
+# Violations listed in full in to_json(); the count is always complete.
+MAX_LISTED_VIOLATIONS = 1000
+_PLANT_DEFAULTS = inspect.signature(Plant.__init__).parameters
+DEFAULT_RTOL = float(_PLANT_DEFAULTS['rtol'].default)
+DEFAULT_ATOL = float(_PLANT_DEFAULTS['atol'].default)
+DEFAULT_COMMAND_TIMEOUT = 0.05
+_CONTROLLER_DEFAULTS = {'Kf': 0.0, 'xd': 0.0}
+
+
+class AnalysisError(ValueError):
+    """The log cannot be analysed (no usable parameters); the message is one line."""
+
+
+@dataclass(frozen=True)
+class Segment:
+    """Samples ``start`` .. ``stop - 1`` analysed with one set of parameters."""
+
+    index: int
+    start: int
+    stop: int
+    t_start: float
+    t_end: float
+    plant: PlantParams
+    gains: ControllerGains
+    changes: Tuple[str, ...] = ()
+
+
+@dataclass(frozen=True)
+class Impact:
+    """
+    One contact interval.
+
+    Times are interpolated between the samples around each contact change: a cubic Hermite
+    interpolant of u (u and u' are both recorded) for a change at u = 0, linear in u' for one
+    by the velocity condition. Velocities are relative (u' = x1' - x2'); ``v_approach`` > 0 at
+    the start, ``v_rebound`` = -u' > 0 at the end. ``dV`` = V(first sample after) - V(last
+    sample before), negative when the contact took energy.
+    """
+
+    t_start: float
+    t_end: float
+    v_approach: Optional[float]
+    v_rebound: Optional[float]
+    e_measured: Optional[float]
+    e_predicted: Optional[float]
+    peak_force: float
+    peak_penetration: float
+    dV: Optional[float]
+    start_cause: str  # 'penetration', 'velocity' or 'log start'
+    end_cause: str  # 'penetration', 'velocity' or 'ongoing'
+    samples: int
+
+    @property
+    def duration(self) -> float:
+        return self.t_end - self.t_start
+
+    @property
+    def ongoing(self) -> bool:
+        return self.end_cause == 'ongoing'
+
+
+def _finite(value) -> Optional[float]:
+    if value is None:
+        return None
+    value = float(value)
+    return value if math.isfinite(value) else None
+
+
+@dataclass
+class Analysis:
+    """Result of ``analyze``; ``to_json()`` for machines, ``summary()`` for people."""
+
+    verdict: str
+    reasons: List[str]
+    samples: int
+    V0: float
+    V_end: float
+    tolerance: float
+    tolerance_median: float
+    violation_count: int
+    violations: List[Dict[str, float]]
+    max_increase: Dict[str, float]
+    max_excess: Dict[str, float]
+    energy_balance: Dict[str, object]
+    impacts: List[Impact]
+    convergence: Dict[str, object]
+    segments: List[Dict[str, object]]
+    params: Dict[str, object]
+    log: Dict[str, object]
+    warnings: List[str]
+    # Per-sample arrays for plots and tests (not in the JSON).
+    t: np.ndarray = field(repr=False)
+    x1: np.ndarray = field(repr=False)
+    x2: np.ndarray = field(repr=False)
+    fw: np.ndarray = field(repr=False)
+    V: np.ndarray = field(repr=False)
+    contact: np.ndarray = field(repr=False)
+    dV: np.ndarray = field(repr=False)  # V[k+1] - V[k] at t[k+1], NaN at k = 0 and at seams
+    mismatch: np.ndarray = field(repr=False)  # M_k at t[k+1]
+    dissipated: np.ndarray = field(repr=False)  # trapezoid of D over tick k at t[k+1]
+    excess: np.ndarray = field(repr=False)  # dV - M at t[k+1]
+    tolerances: np.ndarray = field(repr=False)  # tolerance of tick k at t[k+1]
+
+    @property
+    def ok(self) -> bool:
+        return self.verdict == 'decrease'
+
+    def impact_json(self) -> List[Dict[str, object]]:
+        return [{
+            't_start': impact.t_start, 't_end': impact.t_end, 'duration': impact.duration,
+            'v_approach': _finite(impact.v_approach), 'v_rebound': _finite(impact.v_rebound),
+            'e_measured': _finite(impact.e_measured),
+            'e_predicted': _finite(impact.e_predicted), 'peak_force': impact.peak_force,
+            'peak_penetration': impact.peak_penetration, 'dV': _finite(impact.dV),
+            'start_cause': impact.start_cause, 'end_cause': impact.end_cause,
+            'samples': impact.samples} for impact in self.impacts]
+
+    def to_json(self) -> Dict[str, object]:
+        """Return the analysis as a JSON-ready dict (no NaN: missing values are None)."""
+        return _clean({
+            'verdict': self.verdict,
+            'reasons': list(self.reasons),
+            'samples': self.samples,
+            'V0': self.V0,
+            'V_end': self.V_end,
+            'V_ratio': self.V_end / self.V0 if self.V0 > 0.0 else None,
+            'tolerance': self.tolerance,
+            'tolerance_median': self.tolerance_median,
+            'violation_count': self.violation_count,
+            'violations': self.violations,
+            'max_increase': self.max_increase,
+            'max_excess': self.max_excess,
+            'energy_balance': self.energy_balance,
+            'impacts': self.impact_json(),
+            'convergence': self.convergence,
+            'segments': self.segments,
+            'params': self.params,
+            'log': self.log,
+            'warnings': list(self.warnings),
+        })
+
+    def summary(self) -> str:
+        """Return a human-readable report of a few dozen lines."""
+        log = self.log
+        lines = [f'log:            {log["path"]}',
+                 f'samples:        {self.samples} states, t = {self.t[0]:.6g} .. '
+                 f'{self.t[-1]:.6g} s; {log["commands"]} commands']
+        if log['truncated']:
+            lines.append('                TRUNCATED: analysed up to the last complete record')
+        lines.append(f'parameters:     from {self.params["source"]}, mode '
+                     f'{self.params.get("mode") or "unknown"}; {len(self.segments)} segment(s)')
+        ratio = f'{self.V_end / self.V0:.6g}' if self.V0 > 0.0 else 'n/a'
+        lines += [f'V(0):           {self.V0:.6g} J',
+                  f'V(end):         {self.V_end:.6g} J (V(end)/V(0) = {ratio})']
+        verdict = 'V decreases' if self.ok else 'VIOLATED'
+        lines.append(f'verdict:        {verdict} (per-sample check with the held force, '
+                     f'tolerance up to {self.tolerance:.3g} J)')
+        for reason in self.reasons:
+            lines.append(f'                {reason}')
+        if self.ok and self.V_end > self.V0:
+            lines.append(f'                V rose overall: the held force did '
+                         f'{self.energy_balance["sampling_work"]:.3g} J of mismatch work '
+                         '(zero-order hold)')
+        increase = self.max_increase
+        if increase.get('t') is not None:
+            lines.append(f'largest dV:     {increase["dV"]:.3g} J at t = {increase["t"]:.6g} s '
+                         f'(excess over the control mismatch {increase["excess"]:.3g} J)')
+        for violation in self.violations[:5]:
+            lines.append(f'  violation:    t = {violation["t"]:.6g} s, dV = '
+                         f'{violation["dV"]:.3g} J, excess {violation["excess"]:.3g} J > '
+                         f'{violation["tolerance"]:.3g} J')
+        if self.violation_count > 5:
+            lines.append(f'  ... {self.violation_count - 5} more violation(s)')
+        balance = self.energy_balance
+        lines.append(f'energy balance: largest residual {balance["max_residual_rel"]:.3g} V(0); '
+                     f'dissipated {balance["dissipated"]:.6g} J, sampling work '
+                     f'{balance["sampling_work"]:.6g} J')
+        impacts = [impact for impact in self.impacts if impact.start_cause != 'log start']
+        lines.append(f'contacts:       {len(self.impacts)} interval(s), {len(impacts)} impact(s)')
+        for impact in self.impacts[:12]:
+            if impact.e_measured is not None:
+                restitution = (f'e = {impact.e_measured:.5f} (A15: {impact.e_predicted:.5f})')
+            else:
+                restitution = f'e n/a ({impact.end_cause})'
+            dv = f'{impact.dV:.3g} J' if impact.dV is not None else 'n/a'
+            lines.append(f'  t = {impact.t_start:9.5f} .. {impact.t_end:9.5f} s  {restitution}'
+                         f'  peak fw {impact.peak_force:.4g} N  peak u '
+                         f'{impact.peak_penetration:.3g} m  dV {dv}')
+        if len(self.impacts) > 12:
+            lines.append(f'  ... {len(self.impacts) - 12} more')
+        convergence = self.convergence
+        settle = convergence['settled_at']
+        if settle is not None:
+            lines.append(f'settles:        V < {SETTLE_FRACTION:g} V(0) from t = {settle:.6g} s')
+        else:
+            lines.append(f'settles:        V not below {SETTLE_FRACTION:g} V(0) at the end')
+        since = convergence['permanent_contact_since']
+        if since is not None:
+            lines.append(f'last contact:   permanent since t = {since:.6g} s')
+        else:
+            lines.append('last contact:   not permanent')
+        pressed = convergence.get('final_force')
+        if pressed is not None:
+            lines.append(f'final force:    fw = {pressed["fw_end"]:.6g} N, equilibrium '
+                         f'{pressed["fw_equilibrium"]:.6g} N')
+        return '\n'.join(lines)
+
+
+def _clean(value):
+    """Replace NaN/inf by None and numpy scalars by Python ones, recursively."""
+    if isinstance(value, dict):
+        return {key: _clean(item) for key, item in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_clean(item) for item in value]
+    if isinstance(value, (bool, np.bool_)):
+        return bool(value)
+    if isinstance(value, (int, np.integer)):
+        return int(value)
+    if isinstance(value, (float, np.floating)):
+        return _finite(value)
+    return value
+
+
+# -- parameters --------------------------------------------------------------------------------
+
+def _number(key: str, value) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise AnalysisError(f'parameter {key} = {value!r} is not a number')
+    return float(value)
+
+
+def _initial_parameters(values: Dict[str, object], scenario):
+    """(plant, gains, source) from the metadata or the scenario."""
+    if scenario is not None:
+        return scenario.plant, scenario.gains, 'scenario'
+    if not values:
+        raise AnalysisError('the log has no impact_sim_ros.parameters metadata; give the '
+                            'parameters (--params-file)')
+    plant_names = PlantParams.names()
+    missing = [f'plant.{name}' for name in plant_names if f'plant.{name}' not in values]
+    missing += [f'controller.{name}' for name in ControllerGains.names()
+                if f'controller.{name}' not in values and name not in _CONTROLLER_DEFAULTS]
+    if missing:
+        raise AnalysisError(f'the log\'s parameters lack {", ".join(missing)}; give the '
+                            'parameters (--params-file)')
+    try:
+        plant = PlantParams(**{name: _number(f'plant.{name}', values[f'plant.{name}'])
+                               for name in plant_names})
+        gains = ControllerGains(**{
+            name: _number(f'controller.{name}',
+                          values.get(f'controller.{name}', _CONTROLLER_DEFAULTS.get(name)))
+            for name in ControllerGains.names()})
+    except ValueError as error:
+        raise AnalysisError(f"the log's parameters are invalid: {error}") from None
+    return plant, gains, 'log metadata'
+
+
+def _segments(log, plant: PlantParams, gains: ControllerGains,
+              warnings: List[str]) -> List[Segment]:
+    """Split the samples at every parameter change that changes a value."""
+    states = log.states
+    n = len(states)
+    current: Dict[str, object] = dict(log.parameters.initial)
+    current.update({f'plant.{k}': v for k, v in plant.to_dict().items()})
+    current.update({f'controller.{k}': v for k, v in gains.to_dict().items()})
+    model_keys = ({f'plant.{k}' for k in PlantParams.names()}
+                  | {f'controller.{k}' for k in ControllerGains.names()})
+    log_times = np.maximum.accumulate(states.log_time_ns)
+    segments: List[Segment] = []
+    start, notes = 0, []
+    for change in log.parameters.changes:
+        section = change.node.rstrip('/').split('/')[-1]
+        key = f'{section}.{change.name}'
+        if key in current and current[key] == change.value:
+            continue
+        if key not in current and key not in model_keys:
+            # A node parameter the start record does not list (declared later): no change of
+            # anything the analysis knows, so no new segment.
+            current[key] = change.value
+            continue
+        new_plant, new_gains = plant, gains
+        if key in model_keys:
+            try:
+                value = _number(key, change.value)
+                if key.startswith('plant.'):
+                    new_plant = plant.replace(**{change.name: value})
+                else:
+                    new_gains = gains.replace(**{change.name: value})
+            except ValueError as error:
+                warnings.append(f'ignored the parameter change {key} = {change.value!r} at '
+                                f'log time {change.t_log:.6f} s: {error}')
+                continue
+        current[key] = change.value
+        note = f'{key} = {change.value!r}'
+        index = int(np.searchsorted(log_times, change.log_time_ns, side='right'))
+        if index >= n:
+            warnings.append(f'parameter change {note} after the last state: no effect here')
+            continue
+        if index > start:
+            segments.append(_segment(len(segments), start, index, states, plant, gains, notes))
+            start, notes = index, []
+        notes.append(note)
+        plant, gains = new_plant, new_gains
+    segments.append(_segment(len(segments), start, n, states, plant, gains, notes))
+    return segments
+
+
+def _segment(index, start, stop, states, plant, gains, notes) -> Segment:
+    return Segment(index=index, start=start, stop=stop, t_start=float(states.t[start]),
+                   t_end=float(states.t[stop - 1]), plant=plant, gains=gains,
+                   changes=tuple(notes))
+
+
+# -- the held force ----------------------------------------------------------------------------
+
+def _held_forces(stamp_ns: np.ndarray, commands, law: np.ndarray, dx1: np.ndarray,
+                 realtime: bool, timeout_ns: int, counts: Dict[str, int]) -> np.ndarray:
+    """Force held over each tick k -> k+1 (see the module docstring), one per tick."""
+    ticks = stamp_ns[:-1]
+    if len(commands) == 0:
+        counts['law'] += ticks.size
+        return law[:-1].copy()
+    cstamp, cforce = commands.stamp_ns, commands.f
+    latest = np.searchsorted(cstamp, ticks, side='right') - 1
+    has = latest >= 0
+    safe = np.maximum(latest, 0)
+    if not realtime:
+        exact = has & (cstamp[safe] == ticks)
+        counts['exact'] += int(np.count_nonzero(exact))
+        counts['held'] += int(np.count_nonzero(has & ~exact))
+        counts['law'] += int(np.count_nonzero(~has))
+        return np.where(has, cforce[safe], law[:-1])
+    earliest = np.searchsorted(cstamp, ticks - timeout_ns, side='left')
+    width = np.where(has, latest - earliest + 1, 0)
+    high = np.zeros(ticks.size)
+    low = np.zeros(ticks.size)
+    for offset in range(int(width.max()) if width.size else 0):
+        index = earliest + offset
+        valid = offset < width
+        value = cforce[np.minimum(index, cforce.size - 1)]
+        high = np.where(valid, np.maximum(high, value), high)
+        low = np.where(valid, np.minimum(low, value), low)
+    counts['window'] += ticks.size
+    # The excess dV - M falls with 2 F dx1: take the candidate that explains the most.
+    return np.where(dx1 > 0.0, high, low)
+
+
+# -- one segment -------------------------------------------------------------------------------
+
+@dataclass
+class _Tick:
+    """Per-sample and per-tick arrays of one segment."""
+
+    contact: np.ndarray
+    V: np.ndarray
+    dV: np.ndarray
+    mismatch: np.ndarray
+    dissipated: np.ndarray
+    excess: np.ndarray
+    tolerance: np.ndarray
+    residual: np.ndarray
+    jump_down: np.ndarray
+    jump_up: np.ndarray
+    fw_mismatch: int
+    lyapunov_ok: bool
+    gaps: int
+
+
+def _contact_fraction(contact: np.ndarray, u: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """Fraction of each tick spent in contact (linear interpolation of the switching function)."""
+    fraction = np.where(contact[:-1] & contact[1:], 1.0, 0.0)
+    changed = contact[:-1] != contact[1:]
+    if np.any(changed):
+        index = np.flatnonzero(changed)
+        ua, ub = u[index], u[index + 1]
+        wa, wb = w[index], w[index + 1]
+        by_u = (ua < 0.0) != (ub < 0.0)
+        num = np.where(by_u, ua, wa)
+        den = np.where(by_u, ua - ub, wa - wb)
+        cross = np.clip(np.divide(num, den, out=np.full(index.size, 0.5), where=den != 0.0),
+                        0.0, 1.0)
+        entering = contact[index + 1]
+        fraction[index] = np.where(entering, 1.0 - cross, cross)
+    return fraction
+
+
+def _analyse_segment(segment: Segment, states, commands, realtime: bool, timeout_ns: int,
+                     rtol: float, atol: float, period: float, counts: Dict[str, int]) -> _Tick:
+    span = slice(segment.start, segment.stop)
+    t = states.t[span]
+    x1, v1, x2, v2, fw = (states.x1[span], states.v1[span], states.x2[span], states.v2[span],
+                          states.fw[span])
+    plant, gains = segment.plant, segment.gains
+    n = t.size
+    contact = np.asarray(contact_state(x1, v1, x2, v2, plant.p), dtype=bool).reshape(n)
+    u = x1 - x2
+    du = v1 - v2
+    expected = np.asarray(contact_force(x1, v1, x2, v2, plant), dtype=float).reshape(n)
+    fw_mismatch = int(np.count_nonzero(
+        np.abs(expected - fw) > 1e-9 * np.maximum(1.0, np.abs(expected))))
+    try:
+        rest = equilibrium(plant, gains)
+        V = np.asarray(lyapunov(x1, v1, x2, v2, contact, plant, gains, equilibrium=rest),
+                       dtype=float).reshape(n)
+        lyapunov_ok = True
+    except ValueError:
+        rest = None
+        V = np.full(n, np.nan)
+        lyapunov_ok = False
+
+    h = np.diff(t)
+    dx1 = np.diff(x1)
+    law = -gains.Kp * (x1 - gains.xd) - gains.Kv * v1 - gains.Kf * fw * v1
+    force = _held_forces(states.stamp_ns[span], commands, law, dx1, realtime, timeout_ns,
+                         counts)
+    own = 2.0 * (gains.Kv + gains.Kf * fw) * v1 ** 2
+    own_trapezoid = 0.5 * h * (own[:-1] + own[1:])
+    closed_form = dx1 * (gains.Kp * dx1 + 2.0 * (force - law[:-1])
+                         - 2.0 * (gains.Kv + gains.Kf * fw[:-1]) * v1[:-1])
+    mismatch = closed_form + own_trapezoid
+    dV = np.diff(V)
+    excess = dV - mismatch
+
+    # Dissipation terms; contact terms only over the part of the tick in contact.
+    terms = dissipation(v1, v2, u, du, fw, contact, plant, gains)
+    smooth = np.broadcast_to(terms.damping_manipulator + terms.damping_wall, (n,))
+    impact = np.broadcast_to(terms.contact_loss + terms.impact_control, (n,))
+    fraction = _contact_fraction(contact, u, 1.0 + plant.p * du)
+    impact_sum = np.where(contact[:-1], impact[:-1], 0.0) + np.where(contact[1:], impact[1:], 0.0)
+    dissipated = 0.5 * h * (smooth[:-1] + smooth[1:]) + 0.5 * h * fraction * impact_sum
+    residual = dV + dissipated - mismatch
+    penetrated = (u[:-1] > 0.0) & (u[1:] > 0.0)
+    jump_down = contact[:-1] & ~contact[1:] & penetrated
+    jump_up = ~contact[:-1] & contact[1:] & penetrated
+
+    # Tolerance (module docstring).
+    if rest is not None:
+        stiffness = plant.k1 + gains.Kp
+        hertz = plant.H * np.where(contact, np.maximum(u, 0.0), 0.0) ** 1.5
+        rounding = 2.0 * EPS * (
+            8.0 * np.abs(V) + 2.0 * stiffness * np.abs(x1 - rest.x1) * np.abs(x1)
+            + 2.0 * plant.k2 * np.abs(x2 - rest.x2) * np.abs(x2)
+            + 2.0 * np.abs(hertz - rest.fw) * (np.abs(x1) + np.abs(x2)))
+    else:
+        hertz = plant.H * np.where(contact, np.maximum(u, 0.0), 0.0) ** 1.5
+        rounding = np.zeros(n)
+    mismatch_rounding = ROUNDING_FACTOR / 2.0 * EPS * (
+        np.abs(dx1) * (np.abs(force) + abs(gains.Kp) * (np.abs(x1[:-1]) + abs(gains.xd))
+                       + np.abs(gains.Kv * v1[:-1]) + np.abs(gains.Kf * fw[:-1] * v1[:-1])
+                       + abs(gains.Kp) * np.abs(dx1))
+        + np.abs(own_trapezoid))
+    end = slice(1, None)
+    steps = np.maximum(1.0, h / STEP_BUDGET_PERIOD)
+    integrator = INTEGRATOR_FACTOR * steps * (
+        2.0 * np.abs(plant.k1 * x1[end] + hertz[end] - force) * (rtol * np.abs(x1[end]) + atol)
+        + 2.0 * plant.m1 * np.abs(v1[end]) * (rtol * np.abs(v1[end]) + atol)
+        + 2.0 * np.abs(plant.k2 * x2[end] - hertz[end]) * (rtol * np.abs(x2[end]) + atol)
+        + 2.0 * plant.m2 * np.abs(v2[end]) * (rtol * np.abs(v2[end]) + atol))
+    tolerance = rounding[:-1] + rounding[1:] + mismatch_rounding + integrator
+    negative = max(-gains.Kv, 0.0) + max(-gains.Kf, 0.0) * np.maximum(fw[:-1], fw[1:])
+    if np.any(negative > 0.0) and n > 2:
+        dv1 = np.diff(v1)
+        curvature = np.zeros(n - 1)
+        curvature[1:] = np.abs(np.diff(dv1))
+        curvature[:-1] = np.maximum(curvature[:-1], np.abs(np.diff(dv1)))
+        tolerance = tolerance + (2.0 / 3.0) * h * negative * (
+            dv1 ** 2 + np.abs(v1[:-1]) * curvature)
+    # A tick longer than 1.5 periods is a gap (lost messages): the held force is unknown there.
+    gap = h > GAP_FACTOR * period
+    if np.any(gap):
+        excess = np.where(gap, np.nan, excess)
+        residual = np.where(gap, 0.0, residual)
+    return _Tick(contact=contact, V=V, dV=dV, mismatch=mismatch, dissipated=dissipated,
+                 excess=excess, tolerance=tolerance, residual=residual, jump_down=jump_down,
+                 jump_up=jump_up, fw_mismatch=fw_mismatch, lyapunov_ok=lyapunov_ok,
+                 gaps=int(np.count_nonzero(gap)))
+
+
+# -- contact intervals -------------------------------------------------------------------------
+
+def _hermite(s: float, ua: float, da: float, ub: float, db: float, h: float):
+    """Cubic Hermite interpolant of u on [0, 1] (u' = d) and its time derivative at s."""
+    s2, s3 = s * s, s * s * s
+    value = ((2 * s3 - 3 * s2 + 1) * ua + (s3 - 2 * s2 + s) * h * da
+             + (-2 * s3 + 3 * s2) * ub + (s3 - s2) * h * db)
+    slope = ((6 * s2 - 6 * s) * ua / h + (3 * s2 - 4 * s + 1) * da
+             + (-6 * s2 + 6 * s) * ub / h + (3 * s2 - 2 * s) * db)
+    return value, slope
+
+
+def _crossing(ta, tb, ua, da, ub, db, p) -> Tuple[float, float, str]:
+    """Time and u' where contact changes between two samples, and the cause."""
+    h = tb - ta
+    if (ua < 0.0) != (ub < 0.0) and h > 0.0:
+        low, high = 0.0, 1.0
+        negative_at_low = ua < 0.0
+        for _ in range(80):
+            middle = 0.5 * (low + high)
+            value, _ = _hermite(middle, ua, da, ub, db, h)
+            if (value < 0.0) == negative_at_low:
+                low = middle
+            else:
+                high = middle
+        s = 0.5 * (low + high)
+        return ta + s * h, _hermite(s, ua, da, ub, db, h)[1], 'penetration'
+    wa, wb = 1.0 + p * da, 1.0 + p * db
+    s = wa / (wa - wb) if wa != wb else 0.5
+    s = min(max(s, 0.0), 1.0)
+    return ta + s * h, da + s * (db - da), 'velocity'
+
+
+def _impacts(t, u, du, contact, fw, V, p) -> List[Impact]:
+    n = t.size
+    edges = np.diff(contact.astype(np.int8))
+    starts = list(np.flatnonzero(edges == 1) + 1)
+    stops = list(np.flatnonzero(edges == -1))
+    if contact[0]:
+        starts.insert(0, 0)
+    if contact[-1]:
+        stops.append(n - 1)
+    impacts = []
+    for first, last in zip(starts, stops):
+        first, last = int(first), int(last)
+        if first == 0:
+            t_start, v_approach, start_cause = float(t[0]), None, 'log start'
+        else:
+            a = first - 1
+            t_start, v_approach, start_cause = _crossing(
+                t[a], t[first], u[a], du[a], u[first], du[first], p[first])
+        if last == n - 1:
+            t_end, v_rebound, end_cause = float(t[-1]), None, 'ongoing'
+        else:
+            t_end, slope, end_cause = _crossing(
+                t[last], t[last + 1], u[last], du[last], u[last + 1], du[last + 1], p[last])
+            v_rebound = -slope
+        e_measured = e_predicted = None
+        if v_approach is not None and v_approach > 0.0:
+            e_predicted = restitution_coefficient(float(p[first]), float(v_approach))
+            if v_rebound is not None:
+                e_measured = v_rebound / v_approach
+        before = V[first - 1] if first > 0 else np.nan
+        after = V[last + 1] if last < n - 1 else np.nan
+        impacts.append(Impact(
+            t_start=float(t_start), t_end=float(t_end),
+            v_approach=None if v_approach is None else float(v_approach),
+            v_rebound=None if v_rebound is None else float(v_rebound),
+            e_measured=None if e_measured is None else float(e_measured),
+            e_predicted=e_predicted, peak_force=float(np.max(fw[first:last + 1])),
+            peak_penetration=float(np.max(u[first:last + 1])),
+            dV=_finite(after - before), start_cause=start_cause, end_cause=end_cause,
+            samples=last - first + 1))
+    return impacts
+
+
+# -- the analysis ------------------------------------------------------------------------------
+
+def _float_parameter(values: Dict[str, object], key: str, default: float) -> float:
+    value = values.get(key)
+    if isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value):
+        return float(value)
+    return default
+
+
+def _point(t: np.ndarray, dV: np.ndarray, excess: np.ndarray, index: int,
+           tolerance: Optional[np.ndarray] = None) -> Dict[str, float]:
+    point = {'t': float(t[index]), 'dV': float(dV[index]), 'excess': float(excess[index])}
+    if tolerance is not None:
+        point['tolerance'] = float(tolerance[index])
+    return point
+
+
+def analyze(log, scenario=None, *, rtol: Optional[float] = None,
+            atol: Optional[float] = None) -> Analysis:
+    """
+    Analyse a recorded log (see the module docstring).
+
+    Parameters
+    ----------
+    log : RecordedLog
+        From ``read_log``.
+    scenario : Scenario, optional
+        Plant and gains to use instead of the log's start parameters (parameter changes in the
+        log still apply on top).
+    rtol, atol : float, optional
+        Tolerances the plant integrated with; default ``plant.rtol``/``plant.atol`` from the
+        log's parameters, else the core ``Plant``'s defaults.
+
+    Returns
+    -------
+    Analysis
+        Verdict ``'decrease'`` or ``'violated'`` and the figures.
+
+    Raises
+    ------
+    AnalysisError
+        If the log has too few states or no usable parameters and no scenario is given.
+
+    """
+    states = log.states
+    n = len(states)
+    if n < 2:
+        raise AnalysisError(f'{log.path}: only {n} usable state(s); the analysis needs 2')
+    warnings = list(log.warnings)
+    values = log.parameters.initial
+    plant, gains, source = _initial_parameters(values, scenario)
+    rtol = _float_parameter(values, 'plant.rtol', DEFAULT_RTOL) if rtol is None else rtol
+    atol = _float_parameter(values, 'plant.atol', DEFAULT_ATOL) if atol is None else atol
+    mode = values.get('plant.mode')
+    mode = mode if isinstance(mode, str) else None
+    realtime = mode == 'realtime'
+    timeout = _float_parameter(values, 'plant.command_timeout', DEFAULT_COMMAND_TIMEOUT)
+    segments = _segments(log, plant, gains, warnings)
+
+    counts = {'exact': 0, 'held': 0, 'law': 0, 'window': 0}
+    period = float(np.median(np.diff(states.t)))
+    ticks = [_analyse_segment(segment, states, log.commands, realtime, int(timeout * 1e9),
+                              rtol, atol, period, counts) for segment in segments]
+    gaps = sum(tick.gaps for tick in ticks)
+    if gaps:
+        warnings.append(f'{gaps} gap(s) in the state stream (a step over {GAP_FACTOR:g} '
+                        'periods): not checked')
+    if len(log.commands) == 0:
+        warnings.append('no /controller/command messages: the held force is taken to be the '
+                        'control law at each state')
+    elif counts['held'] or counts['law']:
+        warnings.append(f'{counts["held"] + counts["law"]} tick(s) without the command '
+                        'answering their state: the previous command (or the law) is assumed')
+    if realtime:
+        warnings.append('realtime log: the force held in each tick is not recorded; the check '
+                        'accepts any command of the last command_timeout (or 0)')
+
+    t = states.t
+    nan = np.full(1, np.nan)
+    contact = np.concatenate([tick.contact for tick in ticks])
+    V = np.concatenate([tick.V for tick in ticks])
+
+    def joined(name: str) -> np.ndarray:
+        # Per-tick arrays at t[k+1]; NaN at sample 0 and at each segment's first sample.
+        return np.concatenate([np.concatenate([nan, getattr(tick, name)]) for tick in ticks])
+
+    dV, mismatch, dissipated = joined('dV'), joined('mismatch'), joined('dissipated')
+    excess, tolerances = joined('excess'), joined('tolerance')
+    jump_down = np.concatenate([np.concatenate([[False], tick.jump_down]) for tick in ticks])
+    jump_up = np.concatenate([np.concatenate([[False], tick.jump_up]) for tick in ticks])
+    checked = np.isfinite(excess) & np.isfinite(tolerances)
+    violated = checked & (excess > tolerances)
+    violation_index = np.flatnonzero(violated)
+
+    reasons: List[str] = []
+    for segment, tick in zip(segments, ticks):
+        if not tick.lyapunov_ok:
+            reasons.append(f'segment {segment.index}: k1 + Kp <= 0 (condition (13)): there is '
+                           'no Lyapunov function')
+        if tick.fw_mismatch:
+            warnings.append(f'segment {segment.index}: the recorded fw differs from the contact '
+                            f'law (4) at {tick.fw_mismatch} state(s): are these the parameters '
+                            'the plant ran with?')
+    for segment in segments:
+        for condition in stability_conditions(segment.plant, segment.gains):
+            if not condition.holds:
+                reasons.append(f'segment {segment.index}: {condition.expression} '
+                               f'{condition.equation} does not hold ({condition.value:g})')
+    if violation_index.size:
+        reasons.append(f'{violation_index.size} tick(s) where V rises by more than the '
+                       'mismatch work of the held force explains')
+    if np.any(jump_up):
+        reasons.append(f'{int(np.count_nonzero(jump_up))} return(s) into contact at u > 0 '
+                       '(the paper argues there are none)')
+    verdict = 'violated' if (violation_index.size
+                             or not all(tick.lyapunov_ok for tick in ticks)) else 'decrease'
+
+    finite = np.isfinite(dV)
+    if np.any(finite):
+        top = int(np.flatnonzero(finite)[np.argmax(dV[finite])])
+        max_increase = _point(t, dV, excess, top)
+        margin = np.where(checked, excess - tolerances, -np.inf)
+        worst = int(np.argmax(margin))
+        max_excess = _point(t, dV, excess, worst, tolerances)
+    else:
+        max_increase = max_excess = {'t': None, 'dV': None, 'excess': None}
+    violations = [_point(t, dV, excess, int(index), tolerances)
+                  for index in violation_index[:MAX_LISTED_VIOLATIONS]]
+
+    # Energy balance per segment: running sum of the residuals against the segment's V(0).
+    segment_json = []
+    worst_balance = (0.0, None)
+    jump_loss = 0.0
+    for segment, tick in zip(segments, ticks):
+        span = slice(segment.start + 1, segment.stop)
+        jumps = np.concatenate([[False], tick.jump_down])[1:]
+        regular = np.where(jumps, 0.0, tick.residual)
+        jump_loss += float(np.sum(tick.residual[jumps]))
+        running = np.cumsum(regular)
+        scale = abs(float(tick.V[0])) if np.isfinite(tick.V[0]) and tick.V[0] != 0.0 else 1.0
+        if running.size and np.all(np.isfinite(running)):
+            index = int(np.argmax(np.abs(running)))
+            relative = abs(float(running[index])) / scale
+            if relative > worst_balance[0] or worst_balance[1] is None:
+                worst_balance = (relative, float(t[span][index]))
+        else:
+            relative = None
+        seg_violations = int(np.count_nonzero(violated[segment.start:segment.stop]))
+        segment_json.append({
+            'index': segment.index, 't_start': segment.t_start, 't_end': segment.t_end,
+            'samples': segment.stop - segment.start, 'changes': list(segment.changes),
+            'plant': segment.plant.to_dict(), 'controller': segment.gains.to_dict(),
+            'verdict': 'violated' if (seg_violations or not tick.lyapunov_ok) else 'decrease',
+            'V0': float(tick.V[0]), 'V_end': float(tick.V[-1]), 'violations': seg_violations,
+            'max_residual_rel': relative})
+    energy_balance = {
+        'max_residual_rel': worst_balance[0], 't_max_residual': worst_balance[1],
+        'dissipated': float(np.nansum(dissipated)), 'sampling_work': float(np.nansum(mismatch)),
+        'V_drop': float(V[0] - V[-1]) if np.isfinite(V[0] - V[-1]) else None,
+        'jump_loss': jump_loss, 'gaps': gaps,
+        'jumps_down': [float(x) for x in t[jump_down]],
+        'jumps_up': [float(x) for x in t[jump_up]],
+    }
+
+    p = np.concatenate([np.full(s.stop - s.start, s.plant.p) for s in segments])
+    u = states.x1 - states.x2
+    du = states.v1 - states.v2
+    impacts = _impacts(t, u, du, contact, states.fw, V, p)
+
+    V0, V_end = float(V[0]), float(V[-1])
+    settled_at = None
+    if np.isfinite(V0) and V0 > 0.0:
+        below = V < SETTLE_FRACTION * V0
+        if below[-1]:
+            above = np.flatnonzero(~below)
+            settled_at = float(t[above[-1] + 1]) if above.size else float(t[0])
+    permanent = impacts[-1].t_start if impacts and impacts[-1].ongoing else None
+    convergence: Dict[str, object] = {
+        'V_ratio': V_end / V0 if V0 > 0.0 else None, 'settled_at': settled_at,
+        'settle_fraction': SETTLE_FRACTION, 'last_contact_ongoing': permanent is not None,
+        'permanent_contact_since': permanent, 'final_force': None}
+    last = segments[-1]
+    if last.gains.xd != 0.0:
+        try:
+            rest = equilibrium(last.plant, last.gains)
+            fw_end = float(states.fw[-1])
+            convergence['final_force'] = {
+                'fw_end': fw_end, 'fw_equilibrium': rest.fw,
+                'rel_error': abs(fw_end - rest.fw) / rest.fw if rest.fw > 0.0 else None,
+                'x1_end': float(states.x1[-1]), 'x1_equilibrium': rest.x1}
+        except ValueError:
+            pass
+
+    first = segments[0]
+    step = np.diff(t)
+    params = {
+        'source': source, 'mode': mode, 'plant': first.plant.to_dict(),
+        'controller': first.gains.to_dict(),
+        'rate_hz': _float_parameter(values, 'plant.rate_hz', float('nan')),
+        'sample_period': float(np.median(step)) if step.size else None,
+        'integrator_rtol': rtol, 'integrator_atol': atol,
+        'stability': [{'condition': c.expression, 'equation': c.equation, 'value': c.value,
+                       'holds': c.holds}
+                      for c in stability_conditions(first.plant, first.gains)],
+        'changes': [{'t_log': c.t_log, 'node': c.node, 'name': c.name, 'value': c.value}
+                    for c in log.parameters.changes],
+    }
+    log_json = {
+        'path': log.path, 'profile': log.profile, 'library': log.library,
+        'truncated': log.truncated, 'counts': dict(log.counts),
+        'commands': len(log.commands), 'held_force': dict(counts),
+        'decode': {topic: vars(stats) for topic, stats in log.decode.items()},
+    }
+    finite_tolerance = tolerances[np.isfinite(tolerances)]
+    return Analysis(
+        verdict=verdict, reasons=reasons, samples=n, V0=V0, V_end=V_end,
+        tolerance=float(finite_tolerance.max()) if finite_tolerance.size else 0.0,
+        tolerance_median=float(np.median(finite_tolerance)) if finite_tolerance.size else 0.0,
+        violation_count=int(violation_index.size), violations=violations,
+        max_increase=max_increase, max_excess=max_excess, energy_balance=energy_balance,
+        impacts=impacts, convergence=convergence, segments=segment_json, params=params,
+        log=log_json, warnings=warnings, t=t, x1=states.x1, x2=states.x2, fw=states.fw, V=V,
+        contact=contact, dV=dV, mismatch=mismatch, dissipated=dissipated, excess=excess,
+        tolerances=tolerances)
+
+
+def impact_intervals(analysis: Analysis) -> List[Tuple[float, float]]:
+    """Return ``(t_start, t_end)`` of every contact interval, for plot shading."""
+    return [(impact.t_start, impact.t_end) for impact in analysis.impacts]
+
+
+def dvdt_curves(analysis: Analysis) -> Sequence[Tuple[str, np.ndarray]]:
+    """Curves of the dV/dt panel: the recorded dV/dt and the model's -D + mismatch rate."""
+    step = np.concatenate([[np.nan], np.diff(analysis.t)])
+    with np.errstate(invalid='ignore', divide='ignore'):
+        recorded = analysis.dV / step
+        model = (analysis.mismatch - analysis.dissipated) / step
+    return (('dV/dt (log)', recorded), ('-D + mismatch', model))

@@ -1,0 +1,369 @@
+"""
+Write rosbag2-like MCAP logs of a lockstep ROS run, for the log reader and analysis tests.
+
+A lockstep run publishes state k (stamp k / rate) and waits for the command answering it, which
+is the control law at that state; the plant then holds that force for one tick. ``run_from_result``
+takes these from a ``simulate(..., control='sampled')`` result sampled at the tick rate;
+``lockstep_run`` steps the core ``Plant`` itself (the code path of the plant node), which also
+allows parameter changes during the run. ``write_log`` writes what the recorder would: profile
+``ros2``, ``ros2msg`` schemas from ``msgdefs.full_definition``, CDR payloads, channel metadata
+``offered_qos_profiles``, the ``impact_sim_ros.parameters`` metadata at the start, /clock,
+/diagnostics and /parameter_events, and rosbag2's ``rosbag2`` metadata record at the end.
+
+State and command payloads are built from a template with numpy (fast); the templates' field
+offsets are checked against mcap_ros2's encoder in the tests.
+"""
+
+from dataclasses import dataclass, field, replace
+import functools
+import io
+import os
+from typing import Dict, List, Optional, Sequence, Tuple
+
+from impact_sim_ros.core.control import control_force
+from impact_sim_ros.core.msgdefs import full_definition
+from impact_sim_ros.core.plant import Plant, tick_stamp_ns
+from impact_sim_ros.core.scenario import preset
+from impact_sim_ros.core.simulation import simulate
+from mcap.writer import CompressionType, Writer
+from mcap_ros2._dynamic import serialize_dynamic
+import numpy as np
+import yaml
+
+STATE_TYPE = 'sensor_msgs/msg/JointState'
+COMMAND_TYPE = 'geometry_msgs/msg/WrenchStamped'
+CLOCK_TYPE = 'rosgraph_msgs/msg/Clock'
+DIAGNOSTICS_TYPE = 'diagnostic_msgs/msg/DiagnosticArray'
+PARAMETER_EVENT_TYPE = 'rcl_interfaces/msg/ParameterEvent'
+TOPICS = {
+    '/plant/state': STATE_TYPE,
+    '/controller/command': COMMAND_TYPE,
+    '/clock': CLOCK_TYPE,
+    '/diagnostics': DIAGNOSTICS_TYPE,
+    '/parameter_events': PARAMETER_EVENT_TYPE,
+}
+FRAME = 'world'
+WALL_START_NS = 1_700_000_000_000_000_000
+# Byte offsets in the payloads (CDR header included) of the templates below.
+STATE_SIZE = 124
+STATE_POSITION, STATE_VELOCITY, STATE_EFFORT = 60, 84, 108
+COMMAND_SIZE = 76
+COMMAND_FORCE = 28
+QOS_YAML = """\
+- history: keep_last
+  depth: 1000
+  reliability: reliable
+  durability: volatile
+  deadline:
+    sec: 9223372036
+    nsec: 854775807
+  lifespan:
+    sec: 9223372036
+    nsec: 854775807
+  liveliness: automatic
+  liveliness_lease_duration:
+    sec: 9223372036
+    nsec: 854775807
+  avoid_ros_namespace_conventions: false
+"""
+
+
+@dataclass
+class Run:
+    """
+    What a lockstep run publishes: one state and one command per tick.
+
+    ``changes`` are ``(tick, node, name, value)``: the parameter took effect before the command
+    of that tick (controller) or the step from that tick (plant); the event is logged between
+    states ``tick - 1`` and ``tick``.
+    """
+
+    scenario: object
+    rate: float
+    stamp_ns: np.ndarray
+    x1: np.ndarray
+    v1: np.ndarray
+    x2: np.ndarray
+    v2: np.ndarray
+    fw: np.ndarray
+    force: np.ndarray
+    changes: List[Tuple[int, str, str, float]] = field(default_factory=list)
+    result: object = None
+
+    def __len__(self) -> int:
+        return int(self.stamp_ns.size)
+
+    def copy(self, **arrays) -> 'Run':
+        """Return a copy with some arrays replaced (the others copied)."""
+        names = ('stamp_ns', 'x1', 'v1', 'x2', 'v2', 'fw', 'force')
+        values = {name: np.array(arrays.get(name, getattr(self, name))) for name in names}
+        return replace(self, changes=list(self.changes), **values)
+
+
+def run_from_result(result) -> Run:
+    """Turn a sampled-control ``SimulationResult`` output at the tick rate into a ``Run``."""
+    rate = result.sample_rate
+    ticks = np.arange(result.t.size)
+    if not np.allclose(result.t, ticks / rate, rtol=0.0, atol=1e-9 / rate):
+        raise ValueError('the result must be output at the sample rate')
+    stamps = np.array([tick_stamp_ns(int(k), rate) for k in ticks], dtype=np.int64)
+    return Run(scenario=result.scenario, rate=rate, stamp_ns=stamps, x1=result.x1.copy(),
+               v1=result.v1.copy(), x2=result.x2.copy(), v2=result.v2.copy(),
+               fw=result.fw.copy(), force=result.f.copy(), result=result)
+
+
+@functools.lru_cache(maxsize=None)
+def case_run(case: int, duration: float, rate: float = 1000.0) -> Run:
+    """Table 1 case ``case`` in sampled control at ``rate`` (cached for the whole session)."""
+    result = simulate(preset(case), duration, control='sampled', sample_rate=rate,
+                      output_rate=rate)
+    return run_from_result(result)
+
+
+def lockstep_run(scenario, duration: float, rate: float = 1000.0,
+                 changes: Sequence[Tuple[int, str, str, float]] = ()) -> Run:
+    """Step the core ``Plant`` tick by tick as the plant node does, with parameter changes."""
+    plant = Plant(scenario.plant, scenario.initial, rate)
+    gains = scenario.gains
+    ticks = int(round(duration * rate))
+    out = np.empty((ticks + 1, 6))
+    stamps = np.empty(ticks + 1, dtype=np.int64)
+    pending = sorted(changes)
+    for k in range(ticks + 1):
+        for change in [c for c in pending if c[0] == k]:
+            _, node, name, value = change
+            if node == '/plant':
+                plant.set_params(plant.params.replace(**{name: value}))
+            else:
+                gains = gains.replace(**{name: value})
+        x = plant.state
+        fw = plant.fw
+        force = control_force(x[0], x[1], fw, gains)
+        out[k] = (x[0], x[1], x[2], x[3], fw, force)
+        stamps[k] = plant.stamp_ns
+        if k < ticks:
+            plant.step(force)
+    return Run(scenario=scenario, rate=rate, stamp_ns=stamps, x1=out[:, 0], v1=out[:, 1],
+               x2=out[:, 2], v2=out[:, 3], fw=out[:, 4], force=out[:, 5],
+               changes=list(changes))
+
+
+@functools.lru_cache(maxsize=None)
+def encoders() -> Dict[str, object]:
+    """mcap_ros2 CDR encoders for the log's types, from msgdefs.full_definition."""
+    return {name: serialize_dynamic(name, full_definition(name))[name]
+            for name in TOPICS.values()}
+
+
+def _stamp(ns: int) -> Dict[str, int]:
+    sec, nanosec = divmod(int(ns), 1_000_000_000)
+    return {'sec': sec, 'nanosec': nanosec}
+
+
+def state_message(stamp_ns: int, x1, v1, x2, v2, fw) -> dict:
+    """Return the JointState of the plant node, as a dict for mcap_ros2's encoder."""
+    return {'header': {'stamp': _stamp(stamp_ns), 'frame_id': FRAME},
+            'name': ['manipulator', 'wall'], 'position': [float(x1), float(x2)],
+            'velocity': [float(v1), float(v2)], 'effort': [-float(fw), float(fw)]}
+
+
+def command_message(stamp_ns: int, force) -> dict:
+    """Return the WrenchStamped of the controller node, as a dict for mcap_ros2's encoder."""
+    zero = {'x': 0.0, 'y': 0.0, 'z': 0.0}
+    return {'header': {'stamp': _stamp(stamp_ns), 'frame_id': FRAME},
+            'wrench': {'force': {'x': float(force), 'y': 0.0, 'z': 0.0}, 'torque': zero}}
+
+
+def _stamp_bytes(matrix: np.ndarray, stamp_ns: np.ndarray) -> None:
+    sec, nanosec = np.divmod(stamp_ns.astype(np.int64), 1_000_000_000)
+    matrix[:, 4:8] = sec.astype('<i4').view(np.uint8).reshape(-1, 4)
+    matrix[:, 8:12] = nanosec.astype('<u4').view(np.uint8).reshape(-1, 4)
+
+
+def _doubles(matrix: np.ndarray, offset: int, *columns) -> None:
+    values = np.column_stack(columns).astype('<f8')
+    matrix[:, offset:offset + 8 * len(columns)] = values.view(np.uint8).reshape(len(matrix), -1)
+
+
+def state_payloads(run: Run) -> np.ndarray:
+    """All state payloads as an (n, 124) uint8 matrix (a template patched with numpy)."""
+    template = bytes(encoders()[STATE_TYPE](state_message(0, 0, 0, 0, 0, 0)))
+    matrix = np.tile(np.frombuffer(template, dtype=np.uint8), (len(run), 1))
+    _stamp_bytes(matrix, run.stamp_ns)
+    _doubles(matrix, STATE_POSITION, run.x1, run.x2)
+    _doubles(matrix, STATE_VELOCITY, run.v1, run.v2)
+    _doubles(matrix, STATE_EFFORT, -run.fw, run.fw)
+    return matrix
+
+
+def command_payloads(run: Run) -> np.ndarray:
+    """All command payloads as an (n, 76) uint8 matrix."""
+    template = bytes(encoders()[COMMAND_TYPE](command_message(0, 0.0)))
+    matrix = np.tile(np.frombuffer(template, dtype=np.uint8), (len(run), 1))
+    _stamp_bytes(matrix, run.stamp_ns)
+    _doubles(matrix, COMMAND_FORCE, run.force)
+    return matrix
+
+
+def parameters_metadata(scenario, rate: float, mode: str = 'lockstep') -> Dict[str, str]:
+    """Return the ``impact_sim_ros.parameters`` record the recorder writes when it starts."""
+    values = {f'plant.{k}': repr(float(v)) for k, v in scenario.plant.to_dict().items()}
+    for name, attribute in (('x1_0', 'x1'), ('v1_0', 'v1'), ('x2_0', 'x2'), ('v2_0', 'v2')):
+        values[f'plant.{name}'] = repr(float(getattr(scenario.initial, attribute)))
+    values['plant.rate_hz'] = repr(float(rate))
+    values['plant.mode'] = mode
+    values['plant.command_timeout'] = repr(0.05)
+    values.update({f'controller.{k}': repr(float(v)) for k, v in scenario.gains.to_dict().items()})
+    return values
+
+
+def parameter_event(stamp_ns: int, node: str, name: str, value: float) -> dict:
+    """Return a ParameterEvent with one changed double parameter."""
+    return {
+        'stamp': _stamp(stamp_ns), 'node': node, 'new_parameters': [],
+        'changed_parameters': [{'name': name, 'value': {
+            'type': 3, 'bool_value': False, 'integer_value': 0, 'double_value': float(value),
+            'string_value': '', 'byte_array_value': [], 'bool_array_value': [],
+            'integer_array_value': [], 'double_array_value': [], 'string_array_value': []}}],
+        'deleted_parameters': []}
+
+
+def _diagnostics(stamp_ns: int) -> dict:
+    return {'header': {'stamp': _stamp(stamp_ns), 'frame_id': ''}, 'status': [{
+        'level': 0, 'name': 'plant', 'message': 'running', 'hardware_id': 'sim',
+        'values': [{'key': 'tick', 'value': str(stamp_ns)}]}]}
+
+
+def write_log(target, run: Run, *, topics: Optional[Sequence[str]] = None,
+              parameters: bool = True, chunk_size: int = 64 * 1024,
+              compression: CompressionType = CompressionType.ZSTD, mode: str = 'lockstep',
+              finish: bool = True, extra_messages: Sequence[Tuple[str, int, bytes]] = (),
+              **writer_options):
+    """
+    Write ``run`` as a rosbag2-like MCAP to ``target``.
+
+    Parameters
+    ----------
+    target : str, os.PathLike or binary stream
+        Where to write.
+    run : Run
+        The states and commands.
+    topics : sequence of str, optional
+        Topics to write (default all of ``TOPICS``).
+    parameters : bool
+        Write the ``impact_sim_ros.parameters`` metadata record.
+    chunk_size, compression
+        Of the MCAP writer (small chunks: many chunks to cut a file between).
+    mode : str
+        ``plant.mode`` in the parameters record.
+    finish : bool
+        Close the file properly (summary and footer); False leaves the data section open, as a
+        killed recorder does (the writer's buffered chunk is lost).
+    extra_messages : sequence of (topic, tick, payload)
+        Raw payloads written just after the state of ``tick`` (e.g. odd messages).
+    writer_options
+        Passed on to ``mcap.writer.Writer`` (``use_chunking``, ``index_types``, ...).
+
+    Returns
+    -------
+    dict
+        Message counts per topic.
+
+    """
+    topics = list(TOPICS) if topics is None else list(topics)
+    stream = open(target, 'wb') if isinstance(target, (str, os.PathLike)) else target
+    writer = Writer(stream, chunk_size=chunk_size, compression=compression, **writer_options)
+    writer.start(profile='ros2', library='rosbag2_storage_mcap (impact_sim_ros test fixture)')
+    channels = {}
+    for topic in topics:
+        type_name = TOPICS[topic]
+        schema = writer.register_schema(type_name, 'ros2msg',
+                                        full_definition(type_name).encode())
+        channels[topic] = writer.register_channel(
+            topic, 'cdr', schema, metadata={'offered_qos_profiles': QOS_YAML})
+    if parameters:
+        writer.add_metadata('impact_sim_ros.parameters',
+                            parameters_metadata(run.scenario, run.rate, mode))
+    counts = dict.fromkeys(topics, 0)
+    sequence = dict.fromkeys(topics, 0)
+
+    def add(topic: str, log_time: int, payload: bytes) -> None:
+        if topic not in channels:
+            return
+        writer.add_message(channels[topic], log_time=log_time, data=payload,
+                           publish_time=log_time, sequence=sequence[topic])
+        sequence[topic] += 1
+        counts[topic] += 1
+
+    states = state_payloads(run)
+    commands = command_payloads(run)
+    extras: Dict[int, List[Tuple[str, bytes]]] = {}
+    for topic, tick, payload in extra_messages:
+        extras.setdefault(int(tick), []).append((topic, payload))
+    events = {}
+    for tick, node, name, value in run.changes:
+        events.setdefault(int(tick), []).append((node, name, value))
+    encode = encoders()
+    ticks_per_second = max(int(round(run.rate)), 1)
+    for k in range(len(run)):
+        stamp = int(run.stamp_ns[k])
+        wall = WALL_START_NS + stamp
+        for node, name, value in events.get(k, []):
+            add('/parameter_events', wall - 5_000,
+                bytes(encode[PARAMETER_EVENT_TYPE](parameter_event(wall - 5_000, node, name,
+                                                                   value))))
+        if k % 10 == 0:
+            add('/clock', wall + 10_000, bytes(encode[CLOCK_TYPE]({'clock': _stamp(stamp)})))
+        add('/plant/state', wall + 20_000, states[k].tobytes())
+        for topic, payload in extras.get(k, []):
+            add(topic, wall + 30_000, payload)
+        add('/controller/command', wall + 60_000, commands[k].tobytes())
+        if k % ticks_per_second == 0:
+            add('/diagnostics', wall + 80_000,
+                bytes(encode[DIAGNOSTICS_TYPE](_diagnostics(stamp))))
+    if finish:
+        end = WALL_START_NS + int(run.stamp_ns[-1]) + 100_000
+        info = {'rosbag2_bagfile_information': {
+            'version': 9, 'storage_identifier': 'mcap',
+            'duration': {'nanoseconds': end - WALL_START_NS},
+            'starting_time': {'nanoseconds_since_epoch': WALL_START_NS},
+            'message_count': sum(counts.values()),
+            'topics_with_message_count': [
+                {'topic_metadata': {'name': topic, 'type': TOPICS[topic],
+                                    'serialization_format': 'cdr',
+                                    'offered_qos_profiles': QOS_YAML},
+                 'message_count': counts[topic]} for topic in topics]}}
+        writer.add_metadata('rosbag2', {'serialized_metadata': yaml.safe_dump(info),
+                                        'ros_distro': 'jazzy'})
+        writer.finish()
+    else:
+        stream.flush()
+    if stream is not target:
+        stream.close()
+    return counts
+
+
+def log_bytes(run: Run, **options) -> bytes:
+    """Return the bytes ``write_log`` would write."""
+    buffer = io.BytesIO()
+    write_log(buffer, run, **options)
+    return buffer.getvalue()
+
+
+def write_other_package_log(path) -> None:
+    """Write an MCAP of 'another package': ROS 2 profile, other topics only."""
+    with open(path, 'wb') as stream:
+        writer = Writer(stream, compression=CompressionType.ZSTD)
+        writer.start(profile='ros2', library='someone else')
+        schema = writer.register_schema('rosgraph_msgs/msg/Clock', 'ros2msg',
+                                        full_definition(CLOCK_TYPE).encode())
+        channel = writer.register_channel('/clock', 'cdr', schema)
+        for k in range(100):
+            writer.add_message(channel, log_time=k, publish_time=k, data=bytes(
+                encoders()[CLOCK_TYPE]({'clock': _stamp(k * 1_000_000)})))
+        other = writer.register_schema('std_msgs/msg/String', 'ros2msg',
+                                       full_definition('std_msgs/msg/String').encode())
+        chatter = writer.register_channel('/chatter', 'cdr', other)
+        writer.add_message(chatter, log_time=200, publish_time=200,
+                           data=b'\x00\x01\x00\x00\x03\x00\x00\x00hi\x00')
+        writer.finish()

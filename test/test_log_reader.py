@@ -1,0 +1,341 @@
+"""The MCAP log reader and rosbag2's message definitions, on logs written by the tests."""
+
+import os
+import struct
+
+from impact_sim_ros.core.log_reader import LogError, read_log
+from impact_sim_ros.core.msgdefs import (
+    DefinitionNotFoundError, DELIMITER, field_dependencies, full_definition)
+from mcap.records import Schema
+from mcap.writer import CompressionType, IndexType
+from mcap_fixtures import (
+    case_run, command_message, encoders, lockstep_run, log_bytes, state_message,
+    state_payloads, write_log, write_other_package_log)
+from mcap_ros2.decoder import DecoderFactory
+from mcap_ros2.reader import read_ros2_messages
+import numpy as np
+import pytest
+from rosbags.typesys.msg import get_types_from_msg
+
+VENV_PREFIX = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), '.venv')
+LOG_TYPES = ('sensor_msgs/msg/JointState', 'geometry_msgs/msg/WrenchStamped',
+             'rosgraph_msgs/msg/Clock', 'diagnostic_msgs/msg/DiagnosticArray',
+             'rcl_interfaces/msg/ParameterEvent')
+
+
+def delimited(text):
+    return [line[5:] for line in text.split('\n') if line.startswith('MSG: ')]
+
+
+@pytest.fixture(scope='module')
+def run3():
+    return case_run(3, 20.0)
+
+
+@pytest.fixture(scope='module')
+def log3(run3, tmp_path_factory):
+    path = tmp_path_factory.mktemp('reader') / 'case3.mcap'
+    write_log(path, run3)
+    return str(path)
+
+
+# -- msgdefs -----------------------------------------------------------------------------------
+
+def test_joint_state_definition_is_rosbag2s_concatenation():
+    text = full_definition('sensor_msgs/msg/JointState')
+    share = os.path.join(VENV_PREFIX, 'share')
+
+    def msg(package, name):
+        with open(os.path.join(share, package, 'msg', name + '.msg'), 'rb') as stream:
+            return stream.read().decode()
+    expected = (msg('sensor_msgs', 'JointState') + '\n' + DELIMITER + 'MSG: std_msgs/Header\n'
+                + msg('std_msgs', 'Header') + '\n' + DELIMITER + 'MSG: builtin_interfaces/Time\n'
+                + msg('builtin_interfaces', 'Time'))
+    assert text == expected
+    assert DELIMITER == '=' * 80 + '\n'
+
+
+def test_dependencies_are_depth_first_in_set_order():
+    # As rosbag2 writes PoseStamped: Pose (and what it needs) sorts before std_msgs/Header.
+    assert delimited(full_definition('geometry_msgs/msg/PoseStamped')) == [
+        'geometry_msgs/Pose', 'geometry_msgs/Point', 'geometry_msgs/Quaternion',
+        'std_msgs/Header', 'builtin_interfaces/Time']
+    assert delimited(full_definition('geometry_msgs/msg/WrenchStamped')) == [
+        'geometry_msgs/Wrench', 'geometry_msgs/Vector3', 'std_msgs/Header',
+        'builtin_interfaces/Time']
+    assert delimited(full_definition('rcl_interfaces/msg/ParameterEvent')) == [
+        'builtin_interfaces/Time', 'rcl_interfaces/Parameter', 'rcl_interfaces/ParameterValue']
+
+
+@pytest.mark.parametrize('type_name', LOG_TYPES)
+def test_definitions_parse_with_mcap_ros2_and_rosbags(type_name):
+    text = full_definition(type_name)
+    assert type_name in get_types_from_msg(text, type_name)
+    decoder = DecoderFactory().decoder_for(
+        'cdr', Schema(id=1, name=type_name, encoding='ros2msg', data=text.encode()))
+    assert decoder is not None
+
+
+def test_decoder_from_the_definition_reads_the_payloads():
+    decoder = DecoderFactory().decoder_for('cdr', Schema(
+        id=1, name='sensor_msgs/msg/JointState', encoding='ros2msg',
+        data=full_definition('sensor_msgs/msg/JointState').encode()))
+    payload = encoders()['sensor_msgs/msg/JointState'](
+        state_message(1_500_000_000, -0.1, 0.25, 0.0, -0.5, 3.0))
+    message = decoder(bytes(payload))
+    assert list(message.name) == ['manipulator', 'wall']
+    assert list(message.position) == [-0.1, 0.0]
+    assert list(message.velocity) == [0.25, -0.5]
+    assert list(message.effort) == [-3.0, 3.0]
+    assert (message.header.stamp.sec, message.header.stamp.nanosec) == (1, 500_000_000)
+
+
+def test_search_paths_relative_names_and_errors(tmp_path):
+    package = tmp_path / 'demo_msgs' / 'msg'
+    package.mkdir(parents=True)
+    (package / 'Outer.msg').write_text('# outer\nInner a\nInner[] many\nstd_msgs/Empty e\n'
+                                       'int32 X=3\nstring<=5 s\n')
+    (package / 'Inner.msg').write_text('float64 v\n')
+    (tmp_path / 'std_msgs' / 'msg').mkdir(parents=True)
+    (tmp_path / 'std_msgs' / 'msg' / 'Empty.msg').write_text('')
+    assert field_dependencies('Inner a\nInner[] many\nstd_msgs/Empty e\n', 'demo_msgs') == [
+        'demo_msgs/Inner', 'std_msgs/Empty']
+    text = full_definition('demo_msgs/msg/Outer', search_paths=[str(tmp_path)])
+    assert text == ('# outer\nInner a\nInner[] many\nstd_msgs/Empty e\nint32 X=3\nstring<=5 s\n'
+                    '\n' + DELIMITER + 'MSG: demo_msgs/Inner\nfloat64 v\n'
+                    '\n' + DELIMITER + 'MSG: std_msgs/Empty\n')
+    with pytest.raises(DefinitionNotFoundError, match='demo_msgs/msg/Missing'):
+        full_definition('demo_msgs/msg/Missing', search_paths=[str(tmp_path)])
+    with pytest.raises(ValueError, match='pkg/msg/Type'):
+        full_definition('not a type')
+
+
+# -- reading -----------------------------------------------------------------------------------
+
+def test_round_trip_of_every_state_and_command(run3, log3):
+    log = read_log(log3)
+    assert log.profile == 'ros2'
+    assert not log.truncated and log.warnings == []
+    states = log.states
+    assert len(states) == len(run3)
+    np.testing.assert_array_equal(states.stamp_ns, run3.stamp_ns)
+    np.testing.assert_array_equal(states.t, run3.stamp_ns / 1e9)
+    for name in ('x1', 'v1', 'x2', 'v2', 'fw'):
+        np.testing.assert_array_equal(getattr(states, name), getattr(run3, name), err_msg=name)
+    np.testing.assert_array_equal(log.commands.stamp_ns, run3.stamp_ns)
+    np.testing.assert_array_equal(log.commands.f, run3.force)
+    assert log.counts['/plant/state'] == len(run3) == log.counts['/controller/command']
+    assert log.counts['/clock'] == (len(run3) + 9) // 10
+    assert log.decode['/plant/state'].vectorised == len(run3)
+    assert log.parameters.initial['plant.k2'] == 300.0
+    assert log.parameters.initial['controller.Kv'] == 3.0
+    assert log.parameters.initial['plant.mode'] == 'lockstep'
+    assert log.parameters.changes == []
+    info = log.rosbag2['serialized_metadata']['rosbag2_bagfile_information']
+    assert info['storage_identifier'] == 'mcap'
+    assert log.topics['/plant/state'] == 'sensor_msgs/msg/JointState'
+
+
+def test_vectorised_decode_equals_mcap_ros2(log3):
+    log = read_log(log3)
+    stamps, log_times, columns, forces = [], [], [], []
+    for message in read_ros2_messages(log3, topics=['/plant/state', '/controller/command']):
+        stamp = message.ros_msg.header.stamp
+        if message.channel.topic == '/plant/state':
+            stamps.append(stamp.sec * 1_000_000_000 + stamp.nanosec)
+            log_times.append(message.log_time_ns)
+            ros = message.ros_msg
+            columns.append((ros.position[0], ros.velocity[0], ros.position[1], ros.velocity[1],
+                            ros.effort[1]))
+        else:
+            forces.append(message.ros_msg.wrench.force.x)
+    columns = np.array(columns)
+    np.testing.assert_array_equal(log.states.stamp_ns, stamps)
+    np.testing.assert_array_equal(log.states.log_time_ns, log_times)
+    for index, name in enumerate(('x1', 'v1', 'x2', 'v2', 'fw')):
+        np.testing.assert_array_equal(getattr(log.states, name), columns[:, index])
+    np.testing.assert_array_equal(log.commands.f, forces)
+
+
+def test_fixture_payloads_are_mcap_ros2_encodings(run3):
+    matrix = state_payloads(run3)
+    encode = encoders()
+    for k in (0, 1, 401, len(run3) - 1):
+        expected = encode['sensor_msgs/msg/JointState'](state_message(
+            run3.stamp_ns[k], run3.x1[k], run3.v1[k], run3.x2[k], run3.v2[k], run3.fw[k]))
+        assert matrix[k].tobytes() == bytes(expected)
+    command = encode['geometry_msgs/msg/WrenchStamped'](command_message(7, 1.25))
+    assert struct.unpack_from('<d', bytes(command), 28)[0] == 1.25
+
+
+@pytest.mark.parametrize('options', [
+    {'compression': CompressionType.NONE},
+    {'compression': CompressionType.LZ4},
+    {'index_types': IndexType.NONE},
+    {'use_chunking': False},
+], ids=['uncompressed', 'lz4', 'no-index', 'unchunked'])
+def test_file_layouts(tmp_path, options):
+    run = case_run(3, 20.0)
+    short = run.copy(**{name: getattr(run, name)[:1500] for name in (
+        'stamp_ns', 'x1', 'v1', 'x2', 'v2', 'fw', 'force')})
+    path = tmp_path / 'log.mcap'
+    write_log(path, short, **options)
+    log = read_log(str(path))
+    np.testing.assert_array_equal(log.states.v1, short.v1)
+    np.testing.assert_array_equal(log.commands.f, short.force)
+    assert not log.truncated
+
+
+def big_endian_state(stamp_ns, x1, v1, x2, v2, fw, frame='world'):
+    body = bytearray()
+
+    def align(size):
+        body.extend(b'\x00' * ((-len(body)) % size))
+
+    def string(text):
+        align(4)
+        raw = text.encode() + b'\x00'
+        body.extend(struct.pack('>I', len(raw)) + raw)
+    sec, nanosec = divmod(stamp_ns, 1_000_000_000)
+    body.extend(struct.pack('>iI', sec, nanosec))
+    string(frame)
+    align(4)
+    body.extend(struct.pack('>I', 2))
+    string('manipulator')
+    string('wall')
+    for pair in ((x1, x2), (v1, v2), (-fw, fw)):
+        align(4)
+        body.extend(struct.pack('>I', 2))
+        align(8)
+        body.extend(struct.pack('>2d', *pair))
+    return b'\x00\x00\x00\x00' + bytes(body)
+
+
+def test_odd_messages_are_decoded_one_by_one_or_skipped(tmp_path):
+    run = case_run(3, 20.0).copy()
+    run = run.copy(**{name: getattr(run, name)[:300] for name in (
+        'stamp_ns', 'x1', 'v1', 'x2', 'v2', 'fw', 'force')})
+    encode = encoders()['sensor_msgs/msg/JointState']
+    half = 500_000
+    odd_frame = bytes(encode({**state_message(run.stamp_ns[10] + half, 1.0, 2.0, 3.0, 4.0, 5.0),
+                              'header': {'stamp': {'sec': 0, 'nanosec': 10_500_000},
+                                         'frame_id': 'odom'}}))
+    reversed_names = bytes(encode({**state_message(run.stamp_ns[20] + half, 0, 0, 0, 0, 0),
+                                   'name': ['wall', 'manipulator']}))
+    three = bytes(encode({**state_message(run.stamp_ns[30] + half, 0, 0, 0, 0, 0),
+                          'position': [0.0, 0.0, 0.0]}))
+    big = big_endian_state(int(run.stamp_ns[40] + half), 0.5, -0.25, 0.125, 2.0, 7.5)
+    garbage = b'\x00\x01\x00\x00' + b'\xff' * 40
+    path = tmp_path / 'odd.mcap'
+    write_log(path, run, extra_messages=[
+        ('/plant/state', 10, odd_frame), ('/plant/state', 20, reversed_names),
+        ('/plant/state', 30, three), ('/plant/state', 40, big), ('/plant/state', 50, garbage)])
+    log = read_log(str(path))
+    states = log.states
+    assert len(states) == len(run) + 2
+    odd = np.flatnonzero(states.stamp_ns == run.stamp_ns[10] + half)[0]
+    assert (states.x1[odd], states.x2[odd], states.v1[odd], states.v2[odd],
+            states.fw[odd]) == (1.0, 3.0, 2.0, 4.0, 5.0)
+    odd = np.flatnonzero(states.stamp_ns == run.stamp_ns[40] + half)[0]
+    assert (states.x1[odd], states.v1[odd], states.x2[odd], states.v2[odd],
+            states.fw[odd]) == (0.5, -0.25, 0.125, 2.0, 7.5)
+    regular = np.isin(states.stamp_ns, run.stamp_ns)
+    np.testing.assert_array_equal(states.x1[regular], run.x1)
+    text = ' | '.join(log.warnings)
+    assert "name = ['wall', 'manipulator'] must be ['manipulator', 'wall']" in text
+    assert '3/2/2 entries' in text
+    assert log.decode['/plant/state'].skipped == 3
+
+
+def test_repeated_stamps_keep_the_first(tmp_path):
+    run = lockstep_run(case_run(3, 20.0).scenario, 0.1)
+    repeat = state_payloads(run)[5].tobytes()
+    path = tmp_path / 'repeat.mcap'
+    write_log(path, run, extra_messages=[('/plant/state', 5, repeat)])
+    log = read_log(str(path))
+    np.testing.assert_array_equal(log.states.stamp_ns, run.stamp_ns)
+    assert any('repeated stamp (re-sent, identical)' in warning for warning in log.warnings)
+
+
+def test_parameter_events_are_read(tmp_path):
+    scenario = case_run(3, 20.0).scenario
+    run = lockstep_run(scenario, 0.5, changes=[(200, '/controller', 'Kv', 6.0),
+                                               (300, '/plant', 'k2', 400.0)])
+    path = tmp_path / 'changes.mcap'
+    write_log(path, run)
+    changes = read_log(str(path)).parameters.changes
+    assert [(c.node, c.name, c.value) for c in changes] == [
+        ('/controller', 'Kv', 6.0), ('/plant', 'k2', 400.0)]
+    assert changes[0].log_time_ns < changes[1].log_time_ns
+
+
+# -- truncation and unusable input -------------------------------------------------------------
+
+@pytest.mark.parametrize('fraction', [0.25, 0.5, 0.75, 0.95])
+def test_truncated_file_is_read_up_to_the_cut(tmp_path, run3, fraction):
+    data = log_bytes(run3)
+    path = tmp_path / 'cut.mcap'
+    path.write_bytes(data[:int(len(data) * fraction)])
+    log = read_log(str(path))
+    assert log.truncated
+    assert any('truncated' in warning for warning in log.warnings)
+    count = len(log.states)
+    assert 0 < count < len(run3)
+    np.testing.assert_array_equal(log.states.stamp_ns, run3.stamp_ns[:count])
+    np.testing.assert_array_equal(log.states.v1, run3.v1[:count])
+    # About as much as the cut keeps (the cut chunk of 64 KiB is lost).
+    assert count > (fraction - 0.1) * len(run3)
+
+
+def test_cut_in_the_summary_loses_nothing(tmp_path, run3):
+    data = log_bytes(run3)
+    path = tmp_path / 'summary_cut.mcap'
+    path.write_bytes(data[:-20])
+    log = read_log(str(path))
+    assert not log.truncated
+    np.testing.assert_array_equal(log.states.x1, run3.x1)
+
+
+def test_killed_recorder_without_summary(tmp_path, run3):
+    path = tmp_path / 'killed.mcap'
+    write_log(path, run3, finish=False)
+    log = read_log(str(path))
+    assert log.truncated
+    assert any('did not finish' in warning for warning in log.warnings)
+    np.testing.assert_array_equal(log.states.x2, run3.x2[:len(log.states)])
+
+
+def test_cut_before_the_first_chunk_is_unusable(tmp_path, run3):
+    data = log_bytes(run3)
+    path = tmp_path / 'early.mcap'
+    path.write_bytes(data[:3000])
+    with pytest.raises(LogError, match='no /plant/state (messages|topic).*truncated'):
+        read_log(str(path))
+
+
+def one_line_error(path):
+    with pytest.raises(LogError) as error:
+        read_log(str(path))
+    message = str(error.value)
+    assert '\n' not in message and str(path) in message
+    return message
+
+
+def test_unusable_files(tmp_path):
+    empty = tmp_path / 'empty.mcap'
+    empty.write_bytes(b'')
+    assert 'empty file' in one_line_error(empty)
+    noise = tmp_path / 'noise.mcap'
+    noise.write_bytes(np.random.default_rng(7).bytes(5000))
+    assert 'not an MCAP file' in one_line_error(noise)
+    text = tmp_path / 'text.mcap'
+    text.write_text('plant:\n  ros__parameters: {}\n')
+    assert 'not an MCAP file' in one_line_error(text)
+    assert 'cannot read' in one_line_error(tmp_path / 'missing.mcap')
+    other = tmp_path / 'other.mcap'
+    write_other_package_log(other)
+    message = one_line_error(other)
+    assert 'no /plant/state topic' in message and '/chatter' in message
+    no_state = tmp_path / 'no_state.mcap'
+    write_log(no_state, case_run(3, 20.0), topics=['/controller/command', '/clock'])
+    assert 'no /plant/state topic' in one_line_error(no_state)
