@@ -103,7 +103,7 @@ def test_installed_executable_imports_installed_package(workspace, installed_env
     result = subprocess.run([plant, '--ros-args', '-p', 'm1:=-1.0'], env=env,
                             capture_output=True, text=True, timeout=60, check=False)
     assert result.returncode != 0
-    assert 'plant: error: parameter m1' in result.stderr
+    assert 'plant: error: m1 = -1.0 must be > 0' in result.stderr
     package_dir = os.sep + PACKAGE + os.sep
     loaded = [line for line in result.stderr.splitlines()
               if line.startswith('# code object from') and package_dir in line]
