@@ -14,11 +14,11 @@ from typing import List, Optional
 
 from impact_sim_ros.cli import analyze
 from impact_sim_ros.cli import ArgumentParser, CommandError, one_line, USAGE_ERROR, UsageError
-from impact_sim_ros.cli import run, simulate
+from impact_sim_ros.cli import replay, run, simulate
 
 PROG = 'impact-sim'
 # One module per verb (see impact_sim_ros.cli); `impact-sim --help` lists them in this order.
-COMMANDS = (simulate, run, analyze)
+COMMANDS = (simulate, run, analyze, replay)
 
 DESCRIPTION = """\
 Simulation and control of a robot manipulator striking a deformable wall (Shoji, Inaba,
@@ -35,6 +35,7 @@ examples:
   impact-sim run --case 3 --mode lockstep --duration 5 --out runs/case3-ros
   impact-sim run --params-file config/case5.yaml --mode realtime
   impact-sim analyze recording.mcap --json runs/analysis.json --plot runs/analysis.png
+  impact-sim replay recording.mcap --topics /plant/state --fast --pace-topic /controller/command
 
 Run 'impact-sim COMMAND --help' for the options of a command."""
 

@@ -1,0 +1,795 @@
+"""
+``impact-sim replay``: publish the messages of a recorded MCAP log again, raw, over ROS 2.
+
+The messages are not decoded: each CDR payload of the log is published as it was recorded
+(``rclpy`` publishes ``bytes`` as a serialized message), by a publisher of the type that the
+log's schema names (``sensor_msgs/msg/JointState`` -> ``sensor_msgs.msg.JointState``, imported
+from the installed message packages). So a recorded ``/plant/state`` stream can drive a live
+controller, or a recording be watched again with ``ros2 topic echo`` or rviz.
+
+Reading. The log is read by the log reader's record walker
+(``impact_sim_ros.core.log_reader``): a truncated log (killed recorder) is replayed up to its
+last complete record, with a warning; chunks that are corrupt are skipped with a warning. The
+messages are replayed in log-time order.
+
+Timing. With ``--rate-scale X`` (default 1) message ``i`` is published at
+``start + (log_time[i] - log_time[0]) / X`` on the steady clock (``time.monotonic``);
+``--rate-scale 0`` or ``--fast`` publishes as fast as possible. Every publisher is reliable,
+volatile, keep-last with the loop's depth (``LOOP_QOS``, 1000). At the end the replay waits
+(at most ``ACK_TIMEOUT`` s) until the subscribers have acknowledged every message, so that
+none is lost when the node goes; that can take up to Fast DDS's heartbeat period (3 s), which
+is also why acknowledgements are no use as flow control while publishing.
+
+Losses. A reliable publisher keeps its last 1000 messages for a subscriber that has not
+acknowledged them, and a subscriber keeps at most its queue depth of messages it has not
+taken yet. So ``--fast`` loses messages to a node that takes them more slowly than they are
+sent, once its queue is full. ``--pace-topic TOPIC`` prevents that for a node that answers
+each message, as the controller answers each state with a command: at most ``--window``
+(default 500) messages of the primary topic are then published ahead of the messages
+received on TOPIC (subscribed with the type its publishers show in the ROS graph, counted
+raw). With a timing, nothing is lost as long as the subscriber keeps up with the
+(scaled) rate of the log.
+
+Start. The primary topic is the first one given with ``--topics``, else ``/plant/state`` if it
+is replayed, else the first replayed topic in name order. Before the first message the replay
+waits until the primary topic's publisher has matched ``--wait-for`` subscriptions (default 1
+with ``--fast``, 0 with a timing, which, like a live plant, does not wait for anyone: a node
+that appears later misses the messages before it), and with ``--pace-topic`` until a
+publisher of TOPIC has matched this node's subscription. A subscriber whose side of the match
+is still being set up when the first messages go out gets them from the publisher's queue
+once it is.
+
+Exit codes: 0 when every message was published, 1 when a wait timed out or the pacing stalled,
+2 for an unusable log or option (one line on stderr), 130 on Ctrl-C (SIGINT), 143 on SIGTERM.
+"""
+
+import argparse
+from dataclasses import dataclass, field
+import importlib
+import math
+import os
+import signal
+import sys
+import time
+from typing import Callable, Dict, List, Optional, Sequence
+
+from impact_sim_ros.cli import CommandError, one_line
+import numpy as np
+
+NAME = 'replay'
+NODE_NAME = 'impact_sim_replay'
+STATE_TOPIC = '/plant/state'
+# Never replayed unless named with --topics: the nodes' own parameter and log traffic.
+EXCLUDED_TOPICS = ('/parameter_events', '/rosout')
+# The loop's depth (impact_sim_ros.nodes.interface.LOOP_QOS, which imports rclpy).
+QUEUE_DEPTH = 1000
+ACK_TIMEOUT = 5.0
+ANSWER_TIMEOUT = 2.0
+DEFAULT_WINDOW = 500
+STALL_TIMEOUT = 10.0
+MAX_DOMAIN_ID = 232
+# Progress: how often the line is redrawn on a terminal, and printed otherwise [s].
+TTY_PROGRESS_PERIOD = 0.2
+LOG_PROGRESS_PERIOD = 1.0
+WAIT_POLL = 0.02
+
+DESCRIPTION = """\
+Publish the messages of a recorded MCAP log again (raw CDR, each on its topic with the type
+its schema names), with their original timing or as fast as possible: a recorded /plant/state
+stream can drive a live controller. Replays every topic of the log except /parameter_events
+and /rosout, or only those given with --topics. Shows the progress on stderr and a summary on
+stdout. Needs the message packages of the log's types (sensor_msgs, geometry_msgs, ...);
+ROS_DOMAIN_ID and the other ROS variables apply as usual.
+
+Exit code 0 when every message was published, 1 when a wait timed out or the pacing stalled,
+2 for an unusable log or option, 130 on Ctrl-C."""
+
+EPILOG = """\
+The primary topic is the first given with --topics, else /plant/state, else the first replayed
+topic by name; --wait-for and --pace-topic refer to it. Before the first message the replay
+waits for the subscribers (--wait-for) and, with --pace-topic, for a publisher of the answers.
+
+examples:
+  impact-sim replay recording.mcap
+  impact-sim replay recording.mcap --rate-scale 0.5 --topics /plant/state /controller/command
+  impact-sim replay recording.mcap --topics /plant/state --fast \\
+      --pace-topic /controller/command"""
+
+
+class ReplayError(Exception):
+    """The replay failed after it started: a wait timed out, the pacing stalled."""
+
+
+class Stopped(Exception):
+    """SIGINT or SIGTERM arrived."""
+
+    def __init__(self, number: int):
+        super().__init__(number)
+        self.number = number
+
+
+# -- options ------------------------------------------------------------------------------
+
+def _rate_scale(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f'{text!r} is not a number') from None
+    if not (math.isfinite(value) and value >= 0.0):
+        raise argparse.ArgumentTypeError(
+            f'must be a finite number >= 0 (0: as fast as possible), got {text!r}')
+    return value
+
+
+def _count(minimum: int):
+    def convert(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f'{text!r} is not an integer') from None
+        if value < minimum:
+            raise argparse.ArgumentTypeError(f'must be an integer >= {minimum}, got {text!r}')
+        return value
+    convert.__name__ = 'integer'
+    return convert
+
+
+def _seconds(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f'{text!r} is not a number') from None
+    if not (math.isfinite(value) and value > 0.0):
+        raise argparse.ArgumentTypeError(f'must be a finite number > 0 [s], got {text!r}')
+    return value
+
+
+def _topic(text: str) -> str:
+    # ROS 2 topic names: letters, digits, '_' and '/' (a file name has a '.').
+    if not (text.startswith('/') and len(text) > 1 and text.replace('/', '').replace(
+            '_', 'a').isalnum() and text.isascii() and '//' not in text
+            and not text.endswith('/')):
+        hint = ('; give LOG.mcap before --topics, which takes every word after it'
+                if '.' in text else '')
+        raise argparse.ArgumentTypeError(
+            f'{text!r} is not a topic name (absolute, e.g. /plant/state){hint}')
+    return text
+
+
+def add_parser(subparsers):
+    """Add the ``replay`` sub-parser to ``subparsers`` and return it."""
+    parser = subparsers.add_parser(
+        NAME, help='publish the messages of a recorded MCAP log again (original timing or '
+                   'as fast as possible)',
+        description=DESCRIPTION, epilog=EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument('log', metavar='LOG.mcap', help='the recorded log')
+    parser.add_argument(
+        '--topics', nargs='+', type=_topic, metavar='TOPIC',
+        help='replay only these topics (each must be in the log); the first is the primary '
+             f'topic (default: every topic of the log except {", ".join(EXCLUDED_TOPICS)})')
+    timing = parser.add_mutually_exclusive_group()
+    timing.add_argument(
+        '--rate-scale', type=_rate_scale, default=1.0, metavar='X',
+        help='speed factor on the log time: the wait between two messages is their log-time '
+             'difference divided by X (2: twice as fast); 0 means as fast as possible, as '
+             '--fast (default 1)')
+    timing.add_argument(
+        '--fast', dest='rate_scale', action='store_const', const=0.0,
+        help='publish as fast as possible (--rate-scale 0)')
+    parser.add_argument(
+        '--wait-for', type=_count(0), metavar='N',
+        help='before the first message, wait until the primary topic has N matched '
+             'subscriptions (default 1 with --fast or --rate-scale 0, else 0)')
+    parser.add_argument(
+        '--wait-timeout', type=_seconds, metavar='S',
+        help='give up (exit code 1) when the subscribers or the --pace-topic publisher are '
+             'not there after S seconds (default: wait until Ctrl-C)')
+    parser.add_argument(
+        '--pace-topic', type=_topic, metavar='TOPIC',
+        help='count the messages received on TOPIC (e.g. /controller/command, the answers '
+             'of a controller to /plant/state) and publish at most --window messages of the '
+             'primary topic ahead of them: as fast as the answering node goes, losing '
+             f'nothing; exit code 1 if no answer comes for {STALL_TIMEOUT:g} s')
+    parser.add_argument(
+        '--window', type=_count(1), metavar='N',
+        help=f'with --pace-topic: messages of the primary topic that may be unanswered, at '
+             f'most the subscriber queue depth {QUEUE_DEPTH} (default {DEFAULT_WINDOW})')
+    return parser
+
+
+# -- the log (no ROS) ---------------------------------------------------------------------
+
+@dataclass
+class Topic:
+    """One replayed topic."""
+
+    name: str
+    type_name: str
+    channels: List[int]
+    count: int
+    message_type: object = None
+
+
+@dataclass
+class Plan:
+    """
+    What ``replay`` publishes, in order.
+
+    Attributes
+    ----------
+    topics : list of Topic
+        The replayed topics, the primary one first.
+    buffer : bytes
+        The log's message records; payload ``i`` is ``buffer[offset[i]:offset[i] + length[i]]``.
+    topic_index, offset, length, log_time : numpy.ndarray of int64
+        Per message, in replay (log-time) order: its topic (index into ``topics``), payload
+        position and MCAP log time [ns].
+    counts : dict of str to int
+        Messages per topic of the whole log.
+    warnings : list of str
+        Truncation, skipped chunks, topics left out.
+
+    """
+
+    path: str
+    topics: List[Topic]
+    buffer: bytes
+    topic_index: np.ndarray
+    offset: np.ndarray
+    length: np.ndarray
+    log_time: np.ndarray
+    counts: Dict[str, int]
+    truncated: bool
+    warnings: List[str] = field(default_factory=list)
+
+    @property
+    def primary(self) -> Topic:
+        """Return the topic that --wait-for and --pace-topic refer to."""
+        return self.topics[0]
+
+    def __len__(self) -> int:
+        return int(self.offset.size)
+
+    def payload(self, index: int) -> bytes:
+        """Return the CDR payload of message ``index`` (replay order) as ``bytes``."""
+        start = int(self.offset[index])
+        return self.buffer[start:start + int(self.length[index])]
+
+    @property
+    def span_ns(self) -> int:
+        """Log time from the first to the last replayed message [ns]."""
+        return int(self.log_time[-1] - self.log_time[0]) if len(self) else 0
+
+
+def message_class(type_name: str):
+    """
+    Return the Python class of the ROS message type ``type_name`` (``pkg/msg/Type``).
+
+    Raises
+    ------
+    ValueError
+        If the name is not of that form or the class cannot be imported.
+
+    """
+    parts = type_name.split('/')
+    if len(parts) != 3 or parts[1] != 'msg' or not all(part.isidentifier() for part in parts):
+        raise ValueError(f'type {type_name!r} is not of the form package/msg/Type')
+    package, _, name = parts
+    try:
+        module = importlib.import_module(f'{package}.msg')
+    except Exception as error:  # ImportError, or a message package whose libraries are missing
+        raise ValueError(f'message type {type_name} is not available (cannot import '
+                         f'{package}.msg: {one_line(error)})') from None
+    cls = getattr(module, name, None)
+    if not isinstance(cls, type):
+        raise ValueError(f'message type {type_name} is not available (no {name} in '
+                         f'{package}.msg)')
+    return cls
+
+
+def _read(path: str):
+    from impact_sim_ros.core.log_reader import _Scanner, LogError
+    if not os.path.exists(path):
+        raise CommandError(f'{path}: no such file')
+    if os.path.isdir(path):
+        raise CommandError(f'{path}: is a directory (give the .mcap file inside)')
+    scanner = _Scanner(path)
+    try:
+        scanner.scan()
+    except LogError as error:
+        raise CommandError(error) from None
+    except MemoryError:
+        raise CommandError(f'{path}: out of memory while reading the log') from None
+    except Exception as error:  # a malformed file must not end in a traceback
+        raise CommandError(f'{path}: cannot read the log: {type(error).__name__}: '
+                           f'{error}') from None
+    return scanner
+
+
+def _problem(scanner, topic: str, channels: List[int], resolve) -> tuple:
+    """Return (type name, message class, problem or '') of a topic of the log."""
+    encodings = sorted({scanner.channels[cid].message_encoding for cid in channels})
+    if encodings != ['cdr']:
+        return '', None, f'message encoding {", ".join(encodings)}: only cdr can be replayed'
+    names = set()
+    for cid in channels:
+        schema = scanner.schemas.get(scanner.channels[cid].schema_id)
+        names.add(schema.name if schema is not None else '')
+    if '' in names:
+        return '', None, 'no schema: the message type is unknown'
+    if len(names) > 1:
+        return '', None, f'several message types ({", ".join(sorted(names))})'
+    type_name = names.pop()
+    if resolve is None:
+        return type_name, None, ''
+    try:
+        return type_name, resolve(type_name), ''
+    except ValueError as error:
+        return type_name, None, str(error)
+
+
+def load_plan(path: str, topics: Optional[Sequence[str]] = None,
+              resolve: Optional[Callable[[str], object]] = None) -> Plan:
+    """
+    Read the log at ``path`` and select what to replay (see the module docstring).
+
+    Parameters
+    ----------
+    path : str
+        The MCAP file.
+    topics : sequence of str, optional
+        Replay only these (``--topics``); default every topic except ``EXCLUDED_TOPICS``.
+    resolve : callable, optional
+        ``type name -> message class`` (``message_class``), raising ``ValueError``; a topic
+        whose type it rejects is an error if named in ``topics`` and left out with a warning
+        otherwise. None: types are not checked (no ROS needed).
+
+    Raises
+    ------
+    CommandError
+        If the file is no MCAP file, a topic of ``topics`` is not in the log, has no message
+        or cannot be replayed, or there is no message to replay.
+
+    """
+    path = os.fspath(path)
+    scanner = _read(path)
+    warnings = list(scanner.warnings)
+    messages = scanner.messages
+    if messages.channel:
+        channel = np.concatenate(messages.channel)
+        log_time = np.concatenate(messages.log_time)
+        offset = np.concatenate(messages.offset)
+        length = np.concatenate(messages.length)
+    else:
+        channel = log_time = offset = length = np.empty(0, dtype=np.int64)
+    buffer = b''.join(scanner.pieces)
+    scanner.pieces = []
+
+    by_topic: Dict[str, List[int]] = {}
+    for cid, record in sorted(scanner.channels.items()):
+        by_topic.setdefault(record.topic, []).append(cid)
+    ids, tallies = np.unique(channel, return_counts=True)
+    per_channel = dict(zip(ids.tolist(), tallies.tolist()))
+    counts = {topic: sum(per_channel.get(cid, 0) for cid in cids)
+              for topic, cids in by_topic.items()}
+    orphans = sum(tally for cid, tally in per_channel.items() if cid not in scanner.channels)
+    if orphans:
+        warnings.append(f'{orphans} message(s) on channels without a channel record; '
+                        'not replayed')
+    truncated_note = ' (the file is truncated)' if scanner.truncated else ''
+    listed = ', '.join(f'{topic} ({counts[topic]})' for topic in sorted(by_topic)) or 'none'
+
+    explicit = topics is not None
+    if explicit:
+        wanted = list(dict.fromkeys(topics))
+        for topic in wanted:
+            if topic not in by_topic:
+                raise CommandError(f'--topics {topic}: not in the log{truncated_note}; its '
+                                   f'topics (messages): {listed}')
+            if counts[topic] == 0:
+                raise CommandError(f'--topics {topic}: no messages in the log'
+                                   f'{truncated_note}')
+    else:
+        wanted = sorted(topic for topic in by_topic
+                        if topic not in EXCLUDED_TOPICS and counts[topic] > 0)
+        if STATE_TOPIC in wanted:
+            wanted.remove(STATE_TOPIC)
+            wanted.insert(0, STATE_TOPIC)
+    selected: List[Topic] = []
+    for topic in wanted:
+        type_name, cls, problem = _problem(scanner, topic, by_topic[topic], resolve)
+        if problem:
+            if explicit:
+                raise CommandError(f'--topics {topic}: cannot be replayed: {problem}')
+            warnings.append(f'{topic}: not replayed: {problem}')
+            continue
+        selected.append(Topic(name=topic, type_name=type_name, channels=by_topic[topic],
+                              count=counts[topic], message_type=cls))
+    if not selected:
+        raise CommandError(f'{path}: no messages to replay{truncated_note}; topics '
+                           f'(messages): {listed}')
+
+    lookup = np.full(max(max(scanner.channels, default=0), int(channel.max(initial=0))) + 1,
+                     -1, dtype=np.int64)
+    for index, topic in enumerate(selected):
+        lookup[topic.channels] = index
+    topic_index = lookup[channel] if channel.size else channel
+    chosen = np.flatnonzero(topic_index >= 0)
+    order = chosen[np.argsort(log_time[chosen], kind='stable')]
+    return Plan(path=path, topics=selected, buffer=buffer, topic_index=topic_index[order],
+                offset=offset[order], length=length[order], log_time=log_time[order],
+                counts=counts, truncated=scanner.truncated, warnings=warnings)
+
+
+# -- ROS ----------------------------------------------------------------------------------
+
+def _check_domain_id() -> None:
+    """Reject a ROS_DOMAIN_ID that DDS cannot use (Fast DDS ends the process on it)."""
+    text = os.environ.get('ROS_DOMAIN_ID', '').strip()
+    if not text:
+        return
+    try:
+        value = int(text)
+    except ValueError:
+        value = None
+    if value is None or not 0 <= value <= MAX_DOMAIN_ID:
+        raise CommandError(f'ROS_DOMAIN_ID={text!r}: must be an integer from 0 to '
+                           f'{MAX_DOMAIN_ID}')
+
+
+class Signals:
+    """SIGINT and SIGTERM raise ``Stopped`` once (later ones are ignored); restored after."""
+
+    def __init__(self):
+        self.previous = {}
+        self.received: List[int] = []
+
+    def _handle(self, number, frame):
+        self.received.append(number)
+        if len(self.received) == 1:
+            raise Stopped(number)
+
+    def __enter__(self):
+        for number in (signal.SIGINT, signal.SIGTERM):
+            try:
+                self.previous[number] = signal.signal(number, self._handle)
+            except ValueError:  # not the main thread
+                pass
+        return self
+
+    def __exit__(self, *exc_info):
+        for number, handler in self.previous.items():
+            signal.signal(number, handler)
+        return False
+
+
+class Progress:
+    """The progress line on stderr: redrawn on a terminal, a line per second otherwise."""
+
+    def __init__(self, plan: Plan, stream=None):
+        self.stream = stream if stream is not None else sys.stderr
+        self.plan = plan
+        self.tty = self.stream.isatty()
+        self.period = TTY_PROGRESS_PERIOD if self.tty else LOG_PROGRESS_PERIOD
+        self.next_at = time.monotonic() + self.period
+        self.window = (time.monotonic(), 0)
+        self.drawn = False
+
+    def update(self, sent: int, force: bool = False) -> None:
+        """Show the progress after ``sent`` messages if its period has passed (or ``force``)."""
+        now = time.monotonic()
+        if not force and now < self.next_at:
+            return
+        self.next_at = now + self.period
+        plan = self.plan
+        total = len(plan)
+        start, count = self.window
+        rate = (sent - count) / max(now - start, 1e-9)
+        self.window = (now, sent)
+        at = (int(plan.log_time[sent - 1] - plan.log_time[0]) / 1e9) if sent else 0.0
+        text = (f'progress: {sent} of {total} messages ({100.0 * sent / total:3.0f} %), log '
+                f'time {at:.3f} s of {plan.span_ns / 1e9:.3f} s, {rate:.0f} messages/s')
+        if self.tty:
+            self.stream.write('\r\x1b[K' + text)
+            self.drawn = True
+        else:
+            self.stream.write(text + '\n')
+        self.stream.flush()
+
+    def end(self) -> None:
+        """End the redrawn line, if any."""
+        if self.drawn:
+            self.stream.write('\n')
+            self.stream.flush()
+            self.drawn = False
+
+
+class Replayer:
+    """This process's node: one raw publisher per topic, the optional pacing subscription."""
+
+    def __init__(self, context, plan: Plan, pace_topic: Optional[str], window: int):
+        from rclpy.duration import Duration
+        from rclpy.executors import SingleThreadedExecutor
+        from rclpy.node import Node
+        from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+        self.plan = plan
+        self.qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=QUEUE_DEPTH,
+                              reliability=ReliabilityPolicy.RELIABLE,
+                              durability=DurabilityPolicy.VOLATILE)
+        self.ack_timeout = Duration(seconds=ACK_TIMEOUT)
+        self.node = Node(NODE_NAME, context=context, start_parameter_services=False)
+        self.executor = SingleThreadedExecutor(context=context)
+        self.executor.add_node(self.node)
+        self.publishers = [self.node.create_publisher(topic.message_type, topic.name, self.qos)
+                           for topic in plan.topics]
+        self.pace_topic = pace_topic
+        self.window = window
+        self.pace_type = None
+        self.pace_subscription = None
+        self.answers = 0
+        self.last_answer_at = None
+        self.sent = 0
+        self.sent_per_topic = [0] * len(plan.topics)
+        self.unacked: List[str] = []
+        self.drain = True
+
+    # -- waiting --
+
+    def _on_answer(self, message) -> None:
+        self.answers += 1
+        self.last_answer_at = time.monotonic()
+
+    def _subscribe_pace(self, type_name: str) -> None:
+        from rclpy.qos import QoSProfile
+        depth = max(QUEUE_DEPTH, 2 * self.window)
+        qos = QoSProfile(history=self.qos.history, depth=depth, reliability=self.qos.reliability,
+                         durability=self.qos.durability)
+        self.pace_type = type_name
+        self.pace_subscription = self.node.create_subscription(
+            message_class(type_name), self.pace_topic, self._on_answer, qos, raw=True)
+
+    def missing(self, wait_for: int) -> List[str]:
+        """Return what the start still waits for (empty when ready)."""
+        missing = []
+        primary = self.plan.primary.name
+        matched = self.publishers[0].get_subscription_count()
+        if matched < wait_for:
+            missing.append(f'{wait_for} subscriber(s) on {primary} (have {matched})')
+        if self.pace_topic is not None:
+            if self.pace_subscription is None:
+                types = sorted({info.topic_type for info in
+                                self.node.get_publishers_info_by_topic(self.pace_topic)})
+                if len(types) == 1:
+                    try:
+                        self._subscribe_pace(types[0])
+                    except ValueError as error:
+                        raise ReplayError(f'--pace-topic {self.pace_topic}: {error}') from None
+                elif len(types) > 1:
+                    raise ReplayError(f'--pace-topic {self.pace_topic}: publishers of several '
+                                      f'types ({", ".join(types)})')
+            if (self.pace_subscription is None
+                    or self.pace_subscription.get_publisher_count() < 1):
+                missing.append(f'a publisher on {self.pace_topic} (--pace-topic)')
+        return missing
+
+    def wait_until_ready(self, wait_for: int, timeout: Optional[float], stream) -> float:
+        """Wait for the subscribers and the pacing publisher; return the time waited [s]."""
+        started = time.monotonic()
+        announced = False
+        while True:
+            missing = self.missing(wait_for)
+            if not missing:
+                return time.monotonic() - started
+            if not announced:
+                print(f'waiting for:    {", ".join(missing)} ...', file=stream, flush=True)
+                announced = True
+            if timeout is not None and time.monotonic() - started > timeout:
+                raise ReplayError(f'not ready after {timeout:g} s (--wait-timeout), waiting '
+                                  f'for: {", ".join(missing)}')
+            self.executor.spin_once(timeout_sec=WAIT_POLL)
+
+    def other_publishers(self) -> List[str]:
+        """Return the replayed topics that other nodes publish too."""
+        found = []
+        for topic, publisher in zip(self.plan.topics, self.publishers):
+            others = self.node.count_publishers(topic.name) - 1
+            if others > 0:
+                found.append(f'{topic.name} ({others})')
+        return found
+
+    # -- publishing --
+
+    def _drain(self) -> None:
+        """Count the answers already received, without the executor's per-message cost."""
+        subscription = self.pace_subscription
+        taken = 0
+        try:
+            # What the executor does per message (Executor._take_subscription), in a loop.
+            with subscription.handle:
+                while subscription.handle.take_message(subscription.msg_type, True) is not None:
+                    taken += 1
+        except AttributeError:  # another rclpy: the executor alone then
+            self.drain = False
+        if taken:
+            self.answers += taken
+            self.last_answer_at = time.monotonic()
+
+    def _pace(self) -> None:
+        """Block until fewer than ``window`` primary messages are unanswered."""
+        if self.sent_per_topic[0] - self.answers < self.window:
+            return
+        since = time.monotonic()
+        while True:
+            if self.drain:
+                self._drain()
+            if self.sent_per_topic[0] - self.answers < self.window:
+                return
+            # Waits until an answer is there (and takes it), or WAIT_POLL s.
+            self.executor.spin_once(timeout_sec=WAIT_POLL)
+            last = self.last_answer_at if self.last_answer_at is not None else since
+            if time.monotonic() - max(last, since) > STALL_TIMEOUT:
+                raise ReplayError(
+                    f'no message on {self.pace_topic} for {STALL_TIMEOUT:g} s with '
+                    f'{self.sent_per_topic[0] - self.answers} of {self.plan.primary.name} '
+                    f'unanswered ({self.sent_per_topic[0]} sent, {self.answers} answers); '
+                    'is the answering node running?')
+
+    def publish_all(self, scale: float, progress: Progress) -> float:
+        """Publish every message of the plan; return the wall time from the first to the last."""
+        plan = self.plan
+        publish = [publisher.publish for publisher in self.publishers]
+        topic_index = plan.topic_index.tolist()
+        buffer, offsets, lengths = plan.buffer, plan.offset.tolist(), plan.length.tolist()
+        paced = self.pace_topic is not None
+        timed = scale > 0.0
+        first_ns = int(plan.log_time[0]) if len(plan) else 0
+        relative = ((plan.log_time - first_ns) / (1e9 * scale)).tolist() if timed else None
+        sent_per_topic = self.sent_per_topic
+        started = time.monotonic()
+        for k in range(len(plan)):
+            index = topic_index[k]
+            if timed:
+                delay = started + relative[k] - time.monotonic()
+                if delay > 0.0:
+                    time.sleep(delay)
+            if paced and index == 0:
+                self._pace()
+            start = offsets[k]
+            publish[index](buffer[start:start + lengths[k]])
+            sent_per_topic[index] += 1
+            self.sent = k + 1
+            progress.update(self.sent)
+        return time.monotonic() - started
+
+    def flush(self) -> None:
+        """
+        Wait until what was published has reached the subscribers, before the node goes.
+
+        With pacing, the answers confirm the primary topic; every other publisher waits until
+        its reliable subscribers have acknowledged everything (up to ``ACK_TIMEOUT`` s: an
+        acknowledgement may wait for the writer's next heartbeat, 3 s in Fast DDS).
+        """
+        confirmed = set()
+        if self.pace_topic is not None:
+            deadline = time.monotonic() + ANSWER_TIMEOUT
+            while self.answers < self.sent_per_topic[0] and time.monotonic() < deadline:
+                self.executor.spin_once(timeout_sec=WAIT_POLL)
+            if self.answers >= self.sent_per_topic[0]:
+                confirmed.add(0)
+        for index, publisher in enumerate(self.publishers):
+            if index in confirmed or not self.sent_per_topic[index]:
+                continue
+            if not publisher.wait_for_all_acked(self.ack_timeout):
+                self.unacked.append(self.plan.topics[index].name)
+
+    def destroy(self) -> None:
+        """Destroy the node and the executor."""
+        self.executor.remove_node(self.node)
+        self.node.destroy_node()
+        self.executor.shutdown(timeout_sec=0.0)
+
+
+# -- the verb -----------------------------------------------------------------------------
+
+def summary(plan: Plan, replayer: Replayer, wall: float, scale: float) -> str:
+    """Return the summary printed when every message was published."""
+    total = sum(plan.counts.values())
+    span = plan.span_ns / 1e9
+    lines = [f'log:            {plan.path} ({total} messages, {len(plan)} replayed, log time '
+             f'{span:.6g} s{"; truncated" if plan.truncated else ""})']
+    per_topic = ', '.join(f'{topic.name} {count}'
+                          for topic, count in zip(plan.topics, replayer.sent_per_topic))
+    lines.append(f'replayed:       {per_topic}')
+    timing = 'as fast as possible' if scale == 0.0 else f'rate scale {scale:g}'
+    rate = f'{len(plan) / wall:.0f} messages/s, ' if wall > 0.0 else ''
+    speed = f'; {span / wall:.3g} x the log time' if wall > 0.0 and span > 0.0 else ''
+    lines.append(f'wall time:      {wall:.3f} s ({rate}{timing}{speed})')
+    if replayer.pace_topic is not None:
+        lines.append(f'paced by:       {replayer.pace_topic} ({replayer.pace_type}), '
+                     f'{replayer.answers} messages received, window {replayer.window}')
+    return '\n'.join(lines)
+
+
+def run(args) -> int:
+    """Carry out ``impact-sim replay`` (see the module docstring) and return the exit code."""
+    prog = getattr(args, 'handler_prog', None) or f'impact-sim {NAME}'
+    scale = args.rate_scale
+    wait_for = args.wait_for if args.wait_for is not None else (1 if scale == 0.0 else 0)
+    if args.window is not None and args.pace_topic is None:
+        raise CommandError('--window needs --pace-topic')
+    window = args.window if args.window is not None else DEFAULT_WINDOW
+    if window > QUEUE_DEPTH:
+        raise CommandError(f'--window {window}: at most the queue depth {QUEUE_DEPTH}')
+    if args.topics is not None and args.pace_topic in args.topics:
+        raise CommandError(f'--pace-topic {args.pace_topic}: is replayed too (--topics)')
+    _check_domain_id()
+    plan = load_plan(args.log, args.topics, resolve=message_class)
+    if args.pace_topic is not None and args.pace_topic in [t.name for t in plan.topics]:
+        raise CommandError(f'--pace-topic {args.pace_topic}: is replayed too; name the '
+                           'replayed topics with --topics')
+    for warning in plan.warnings:
+        print(f'{prog}: warning: {one_line(warning)}', file=sys.stderr)
+    topics = ', '.join(topic.name for topic in plan.topics)
+    timing = ('as fast as possible' if scale == 0.0
+              else f'at {scale:g} x the log timing ({plan.span_ns / 1e9 / scale:.3g} s)')
+    print(f'replaying:      {len(plan)} messages on {topics} from {plan.path}, {timing}',
+          file=sys.stderr, flush=True)
+
+    failure = None
+    stopped = None
+    wall = None
+    replayer = None
+    progress = None
+    with Signals():
+        try:
+            import rclpy
+            from rclpy.signals import SignalHandlerOptions
+
+            context = rclpy.Context()
+            try:
+                rclpy.init(context=context, signal_handler_options=SignalHandlerOptions.NO)
+            except Exception as error:  # rclpy's RCLError, e.g. a bad ROS environment variable
+                raise CommandError(f'cannot initialize ROS: {one_line(error)}') from None
+            try:
+                replayer = Replayer(context, plan, args.pace_topic, window)
+                waited = replayer.wait_until_ready(wait_for, args.wait_timeout, sys.stderr)
+                others = replayer.other_publishers()
+                if others:
+                    print(f'{prog}: warning: other nodes publish on {", ".join(others)}: '
+                          'subscribers get both streams', file=sys.stderr)
+                print(f'started:        after {waited:.2f} s; '
+                      f'{replayer.publishers[0].get_subscription_count()} subscriber(s) on '
+                      f'{plan.primary.name}', file=sys.stderr, flush=True)
+                progress = Progress(plan)
+                wall = replayer.publish_all(scale, progress)
+                progress.update(replayer.sent, force=True)
+                replayer.flush()
+            except ReplayError as error:
+                failure = str(error)
+            finally:
+                if progress is not None:
+                    progress.end()
+                if replayer is not None:
+                    replayer.destroy()
+                rclpy.try_shutdown(context=context)
+        except Stopped as stop:
+            stopped = stop.number
+            if progress is not None:
+                progress.end()
+    if stopped is not None:
+        sent = replayer.sent if replayer is not None else 0
+        print(f'{prog}: interrupted by {signal.Signals(stopped).name} after {sent} of '
+              f'{len(plan)} messages', file=sys.stderr)
+        return 128 + int(stopped)
+    if failure is not None:
+        sent = replayer.sent if replayer is not None else 0
+        print(f'{prog}: error: {one_line(failure)} ({sent} of {len(plan)} messages '
+              'published)', file=sys.stderr)
+        return 1
+    for name in replayer.unacked:
+        print(f'{prog}: warning: {name}: not every subscriber acknowledged every message '
+              f'within {ACK_TIMEOUT:g} s', file=sys.stderr)
+    print(summary(plan, replayer, wall, scale))
+    return 0
