@@ -61,6 +61,15 @@ TARGETS: Tuple[Target, ...] = (
     Target('offline.case1.V_drift_ours', '<=', 1e-9, 'case-1 V drift <= 1e-9'),
     Target('offline.tick_us_free_flight*', '<=', 20.0, 'free-flight tick <= 20 us'),
     Target('offline.tick_us_contact*', '<=', 200.0, 'contact tick <= 200 us'),
+    # The ROS loop (bench_ros): lockstep at least 80 % of a bare rclpy ping-pong of the same
+    # messages; realtime 1 kHz with a steady timer and every state delivered.
+    Target('ros.lockstep_vs_pingpong', '>=', 0.8, 'lockstep >= 0.8 x ping-pong'),
+    Target('ros.realtime_1khz.period_p99_ms', '<=', 1.5, 'realtime 1 kHz p99 period <= 1.5 ms'),
+    Target('ros.realtime_1khz.lost_ticks', '<=', 0, 'realtime 1 kHz: no lost tick'),
+    # The log analysis (bench_log): read_log + analyze of 1M states at least 10x the states
+    # per second of decoding them with mcap_ros2's read_ros2_messages (also if extrapolated).
+    Target('log.analysis_vs_read_ros2_messages*', '>=', 10.0,
+           'analysis >= 10 x read_ros2_messages'),
 )
 
 
