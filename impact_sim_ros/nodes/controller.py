@@ -12,16 +12,15 @@ import math
 import sys
 import time
 
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import WrenchStamped
 from impact_sim_ros.core.control import control_force, gain_problems
 from impact_sim_ros.core.params import ControllerGains
 from impact_sim_ros.nodes.interface import (
     command_message, COMMAND_TOPIC, DIAGNOSTICS_TOPIC, LOOP_QOS, parse_state, STATE_TOPIC)
+from impact_sim_ros.nodes.lifecycle import diagnostics, spin_node
 from impact_sim_ros.nodes.parameters import declare, ParameterSpec, validate_change
-import rclpy
 from rclpy.clock import Clock, ClockType
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
 
@@ -124,34 +123,14 @@ class ControllerNode(Node):
         silent = math.inf if self.last_state_at is None else now - self.last_state_at
         level = DiagnosticStatus.OK if silent < 1.0 else DiagnosticStatus.WARN
         message = 'running' if silent < 1.0 else f'no state for {silent:.1f} s'
-        status = DiagnosticStatus(level=level, name=f'{self.get_name()}: loop',
-                                  message=message, hardware_id='impact_sim_ros')
         figures = {'commands': self.commands, 'command_rate_hz': rate,
                    'ignored_states': self.ignored_states, 'Kp': self.gains.Kp,
                    'Kv': self.gains.Kv, 'Kf': self.gains.Kf, 'xd': self.gains.xd}
-        status.values = [KeyValue(key=key, value=str(value)) for key, value in figures.items()]
-        array = DiagnosticArray()
-        array.header.stamp = self.get_clock().now().to_msg()
-        array.status = [status]
-        self.diagnostics_publisher.publish(array)
+        self.diagnostics_publisher.publish(diagnostics(self, level, message, figures))
 
 
 def main(args=None):
-    rclpy.init(args=args)
-    node = None
-    try:
-        node = ControllerNode()
-        rclpy.spin(node)
-    except ValueError as error:
-        print(f'controller: error: {error}', file=sys.stderr)
-        return 1
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
+    return spin_node(ControllerNode, 'controller', args)
 
 
 if __name__ == '__main__':

@@ -24,7 +24,7 @@ import sys
 import time
 from typing import Dict, Optional
 
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import WrenchStamped
 from impact_sim_ros.core.params import InitialState, PlantParams
 from impact_sim_ros.core.plant import Plant
@@ -32,10 +32,9 @@ from impact_sim_ros.core.scenario import INITIAL_STATE_NAMES
 from impact_sim_ros.nodes.interface import (
     CLOCK_QOS, CLOCK_TOPIC, COMMAND_TOPIC, DIAGNOSTICS_TOPIC, LOOP_QOS, ns_from_stamp,
     parse_command, stamp_from_ns, state_message, STATE_TOPIC)
+from impact_sim_ros.nodes.lifecycle import diagnostics, spin_node
 from impact_sim_ros.nodes.parameters import declare, ParameterSpec, validate_change
-import rclpy
 from rclpy.clock import Clock, ClockType
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rosgraph_msgs.msg import Clock as ClockMessage
 from sensor_msgs.msg import JointState
@@ -410,8 +409,6 @@ class PlantNode(Node):
             message = f'{self.status}; no command for {age:.3f} s: holding f = 0'
         elif self.status.startswith('waiting'):
             level = DiagnosticStatus.WARN
-        status = DiagnosticStatus(level=level, name=f'{self.get_name()}: loop',
-                                  message=message, hardware_id='impact_sim_ros')
         figures = {
             'mode': self.mode, 'rate_hz': self.rate_hz, 'achieved_rate_hz': achieved,
             'period_p50_s': quantile(0.5), 'period_p99_s': quantile(0.99),
@@ -430,30 +427,11 @@ class PlantNode(Node):
             'run_period_p99_s': stats.periods.run.quantile(0.99),
             'run_period_max_s': stats.periods.run.max,
         }
-        status.values = [KeyValue(key=key, value=str(value)) for key, value in figures.items()]
-        array = DiagnosticArray()
-        array.header.stamp = self.get_clock().now().to_msg()
-        array.status = [status]
-        self.diagnostics_publisher.publish(array)
+        self.diagnostics_publisher.publish(diagnostics(self, level, message, figures))
 
 
 def main(args=None):
-    rclpy.init(args=args)
-    node = None
-    try:
-        node = PlantNode()
-        rclpy.spin(node)
-    except ValueError as error:
-        print(f'plant: error: {error}', file=sys.stderr)
-        rclpy.try_shutdown()
-        return 1
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
+    return spin_node(PlantNode, 'plant', args)
 
 
 if __name__ == '__main__':

@@ -1,0 +1,47 @@
+"""
+What every node of the package does the same way: its entry point and its diagnostics.
+
+``spin_node`` is the Jazzy idiom around ``rclpy.spin``: a ``ValueError`` raised while the node
+is built (a parameter that breaks its rule) ends the process with one line and exit code 1;
+Ctrl-C and an external shutdown end it quietly; the node is destroyed and rclpy shut down in
+every case.
+"""
+
+import sys
+from typing import Callable, Dict
+
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+import rclpy
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+
+
+def spin_node(factory: Callable[[], Node], name: str, args=None) -> int:
+    """Build the node with ``factory``, spin it until shutdown and return the exit code."""
+    rclpy.init(args=args)
+    node = None
+    try:
+        node = factory()
+        rclpy.spin(node)
+    except ValueError as error:
+        print(f'{name}: error: {error}', file=sys.stderr)
+        return 1
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+def diagnostics(node: Node, level: bytes, message: str,
+                figures: Dict[str, object]) -> DiagnosticArray:
+    """Return a one-status DiagnosticArray named after ``node`` with ``figures`` as values."""
+    status = DiagnosticStatus(level=level, name=f'{node.get_name()}: loop', message=message,
+                              hardware_id='impact_sim_ros')
+    status.values = [KeyValue(key=key, value=str(value)) for key, value in figures.items()]
+    array = DiagnosticArray()
+    array.header.stamp = node.get_clock().now().to_msg()
+    array.status = [status]
+    return array
