@@ -28,6 +28,7 @@ console_scripts = [
     # ROS 2 executables: `ros2 run impact_sim_ros <name>` finds them in lib/impact_sim_ros/.
     'plant = impact_sim_ros.nodes.plant:main',
     'controller = impact_sim_ros.nodes.controller:main',
+    'recorder = impact_sim_ros.nodes.recorder:main',
 ]
 
 setup(

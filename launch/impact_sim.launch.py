@@ -1,14 +1,22 @@
 """
-Launch the plant and the controller of impact_sim_ros (ROS 2 Jazzy).
+Launch the recorder, the plant and the controller of impact_sim_ros (ROS 2 Jazzy).
 
     ros2 launch impact_sim_ros impact_sim.launch.py
     ros2 launch impact_sim_ros impact_sim.launch.py mode:=realtime duration:=10.0
     ros2 launch impact_sim_ros impact_sim.launch.py params_file:=/path/to/case5.yaml
+    ros2 launch impact_sim_ros impact_sim.launch.py output:=runs/a/recording.mcap
+    ros2 launch impact_sim_ros impact_sim.launch.py record:=false
 
 The plant publishes /clock; the controller runs on that simulation time (use_sim_time), the
-plant on the wall clock. Unlike ``impact-sim run`` this starts the plant at once (not paused):
-in lockstep it waits by itself for ``min_subscribers`` state subscribers (the controller) and a
-command publisher; in realtime it ticks from the start. Stop it with Ctrl-C.
+plant on the wall clock. The recorder (``record``, default true) writes every message of the
+loop to ``output`` (an existing file is never overwritten: give a new name each time); it runs
+on the wall clock, so that it does not also deserialize /clock. Unlike ``impact-sim run`` this
+starts the plant at once (not paused): in lockstep it waits by itself for ``min_subscribers``
+state subscribers (the controller, and the recorder when recording) and a command publisher;
+in realtime it ticks from the start, so the recorder may miss the first states. The recorder's
+start parameters come from the plant's and the controller's parameter services as soon as they
+answer. Stop it with Ctrl-C: the recorder, stopped with the others, first takes what it has
+received and then finishes its file.
 """
 
 import os
@@ -16,7 +24,8 @@ import os
 from ament_index_python.packages import get_package_share_directory
 from launch import LaunchDescription
 from launch.actions import DeclareLaunchArgument
-from launch.substitutions import LaunchConfiguration
+from launch.conditions import IfCondition
+from launch.substitutions import LaunchConfiguration, PythonExpression
 from launch_ros.actions import Node
 from launch_ros.parameter_descriptions import ParameterValue
 
@@ -24,12 +33,14 @@ PACKAGE = 'impact_sim_ros'
 
 
 def generate_launch_description():
-    """Return the launch description: the arguments, the plant and the controller nodes."""
+    """Return the launch description: the arguments, the recorder, plant and controller."""
     default_params = os.path.join(get_package_share_directory(PACKAGE), 'config', 'case3.yaml')
     params_file = LaunchConfiguration('params_file')
     mode = LaunchConfiguration('mode')
     rate_hz = LaunchConfiguration('rate_hz')
     duration = LaunchConfiguration('duration')
+    record = LaunchConfiguration('record')
+    output = LaunchConfiguration('output')
     arguments = [
         DeclareLaunchArgument(
             'params_file', default_value=default_params,
@@ -42,7 +53,21 @@ def generate_launch_description():
         DeclareLaunchArgument(
             'duration', default_value='0.0',
             description='simulation time after which the plant stops [s] (0: never)'),
+        DeclareLaunchArgument(
+            'record', default_value='true', choices=['true', 'false'],
+            description='record the loop with the recorder node'),
+        DeclareLaunchArgument(
+            'output', default_value='recording.mcap',
+            description='the recording (MCAP; must not exist), relative to the working '
+                        'directory'),
     ]
+    # The controller, plus the recorder when recording.
+    min_subscribers = PythonExpression(['2 if "', record, '" == "true" else 1'])
+    # Listed before the plant, the recorder is up first.
+    recorder = Node(
+        package=PACKAGE, executable='recorder', name='recorder', output='screen',
+        parameters=[{'output': ParameterValue(output, value_type=str)}],
+        condition=IfCondition(record))
     # The file first, then the launch arguments: a later definition of a parameter wins.
     plant = Node(
         package=PACKAGE, executable='plant', name='plant', output='screen',
@@ -50,15 +75,9 @@ def generate_launch_description():
             'mode': ParameterValue(mode, value_type=str),
             'rate_hz': ParameterValue(rate_hz, value_type=float),
             'duration': ParameterValue(duration, value_type=float),
+            'min_subscribers': ParameterValue(min_subscribers, value_type=int),
         }])
     controller = Node(
         package=PACKAGE, executable='controller', name='controller', output='screen',
         parameters=[params_file, {'use_sim_time': True}])
-    # The recorder (next issue) goes here, conditional on a launch argument, e.g.
-    #   DeclareLaunchArgument('record', default_value='true'), and
-    #   Node(package=PACKAGE, executable='recorder', name='recorder', output='screen',
-    #        parameters=[params_file, {'use_sim_time': True}],
-    #        condition=IfCondition(LaunchConfiguration('record')))
-    # with `from launch.conditions import IfCondition`. Listed before the plant, it is up
-    # first; raise the plant's min_subscribers by one so that lockstep waits for it too.
-    return LaunchDescription([*arguments, plant, controller])
+    return LaunchDescription([*arguments, recorder, plant, controller])

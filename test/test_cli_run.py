@@ -32,7 +32,7 @@ VENV_PREFIX = os.path.join(ROOT, '.venv')
 LAUNCH_FILE = os.path.join(ROOT, 'launch', 'impact_sim.launch.py')
 HEADER = ['t', 'x1', 'v1', 'x2', 'v2', 'fw']
 ERROR_PREFIX = 'impact-sim run: error: '
-EXECUTABLES = ('plant', 'controller')
+EXECUTABLES = ('recorder', 'plant', 'controller')
 # Upper bounds on wall time for a subprocess [s]; a run of 1 s takes about 3 s to 7 s.
 RUN_TIMEOUT = 60.0
 

@@ -1,5 +1,5 @@
 """
-``impact-sim run``: the ROS 2 closed loop, plant and controller as separate processes.
+``impact-sim run``: the ROS 2 closed loop, recorded: recorder, plant, controller as processes.
 
 The processes are the executables that ``ros2 run impact_sim_ros <exe>`` starts, found the
 same way: ``<prefix>/lib/impact_sim_ros/<exe>``, the prefix from the ament index (so
@@ -13,30 +13,44 @@ Start sequence (``_start`` and ``_wait_until_ready``):
 
 1. The run folder gets ``params.yaml``, the only parameter file the processes read.
 2. This node subscribes to ``/plant/state`` before any state exists.
-3. The processes of ``_processes`` start in that order (a recorder before the plant, the
-   controller after it). The plant starts paused (``start_paused:=true``) and, in lockstep,
-   with ``min_subscribers`` = every ``/plant/state`` subscriber of the run, this node included.
+3. The processes of ``_processes`` start in that order: the recorder (writing
+   ``recording.mcap`` into the run folder), the plant, the controller. The plant starts paused
+   (``start_paused:=true``) and, in lockstep, with ``min_subscribers`` = every
+   ``/plant/state`` subscriber of the run, this node and the recorder included.
 4. Ready: every process is alive, the endpoints each one lists in ``ready`` are in the ROS
    graph (see ``Monitor.missing_endpoints``), this node's subscription is matched to the
-   plant, ``/plant/pause`` is served, and no second plant or controller is in the domain.
+   plant, ``/plant/pause`` is served, and no second plant or controller is in the domain. The
+   recorder creates its ``/diagnostics`` publisher only once it has stored the plant's and the
+   controller's parameters, which also proves that their publishers matched its subscriptions
+   (see ``impact_sim_ros.nodes.recorder``); the plant's and the controller's ``/diagnostics``
+   publishers are listed too, so that one whose node name is not known yet cannot stand in
+   for the recorder's.
 5. ``/plant/pause false`` starts the loop. In lockstep the plant then also waits until it has
    matched ``min_subscribers`` state subscribers itself, so no subscriber misses state 0.
 
 The pause is the gate rather than ``min_subscribers`` alone because the realtime mode ignores
 ``min_subscribers``, and because only a process's endpoints (not a subscriber count) tell that
-a given process, such as a recorder with its file open, is ready. A recorder is one more
+a given process, such as a recorder with its file open, is ready. The recorder is one more
 ``Process`` in ``_processes`` (before the plant, with its subscriptions in ``ready``): it is
-then started, waited for and counted in ``min_subscribers`` like the controller.
+started, waited for and counted in ``min_subscribers`` like the controller.
 
 Stop sequence (``_stop``): when the last state received is stamped at the duration, on Ctrl-C
 (SIGINT), on SIGTERM, when a process exits early or a wait times out. Each process gets SIGINT
-in the reverse order of starting (the controller, then the plant; a recorder started first
-would be stopped last and see every message) and STOP_TIMEOUT s to exit, then SIGKILL; a second
+in the reverse order of starting (the controller, the plant, then the recorder, which so sees
+every message and then finishes its file) and STOP_TIMEOUT s to exit, then SIGKILL; a second
 Ctrl-C kills at once. The processes run in process groups of their own, so a Ctrl-C in the
 terminal reaches only this process, which stops them in that order; on Linux they also get
 SIGTERM if this process dies without stopping them (PR_SET_PDEATHSIG).
+
+Results: ``states.csv`` (the states this node received) and, after a complete run, the
+analysis of the recording (``impact_sim_ros.core.log_analysis``, as ``impact-sim analyze``):
+its summary printed, ``analysis.json`` and ``analysis.png`` beside the log. The verdict does
+not change the exit code (0 for a complete run; ``impact-sim analyze LOG`` exits 1 on a
+violation): a realtime run's verdict depends on how well the analysis can tell the force the
+plant held. A recording that is missing or cannot be analysed is an error (exit code 1).
 """
 
+import argparse
 import collections
 import ctypes
 import datetime
@@ -49,6 +63,7 @@ import threading
 import time
 from typing import Dict, List, NamedTuple, Optional, Tuple
 
+from impact_sim_ros.cli import analyze as analyze_verb
 from impact_sim_ros.cli import CommandError, one_line, positive_float, prepare_output
 from impact_sim_ros.core.scenario import CASES, load_scenario, preset
 
@@ -60,11 +75,18 @@ DEFAULT_RATE = 1000.0
 DEFAULT_MODE = 'lockstep'
 PARAMS_FILE = 'params.yaml'
 STATES_FILE = 'states.csv'
+RECORDING_FILE = 'recording.mcap'
+ANALYSIS_JSON = 'analysis.json'
+ANALYSIS_PLOT = 'analysis.png'
+EXECUTABLES = ('recorder', 'plant', 'controller')
 CSV_HEADER = ('t', 'x1', 'v1', 'x2', 'v2', 'fw')
 NODE_NAME = 'impact_sim_run'
 # Topic and service names (as in impact_sim_ros.nodes.interface, which imports rclpy).
 STATE_TOPIC = '/plant/state'
 COMMAND_TOPIC = '/controller/command'
+CLOCK_TOPIC = '/clock'
+DIAGNOSTICS_TOPIC = '/diagnostics'
+PARAMETER_EVENTS_TOPIC = '/parameter_events'
 PAUSE_SERVICE = '/plant/pause'
 # The graph's name for the node of an endpoint whose node is not known yet (rmw_dds_common).
 UNKNOWN_NODE = '_NODE_NAME_UNKNOWN_'
@@ -82,13 +104,16 @@ SPIN_PERIOD = 0.05
 STATE_QUEUE_DEPTH = 10000
 
 DESCRIPTION = """\
-Run the closed loop as ROS 2 nodes: the plant and the controller in processes of their own
-(the executables 'ros2 run impact_sim_ros plant|controller' starts), this command as a third
-node that follows /plant/state. It starts the plant paused, waits until every node is up and
-matched, starts the loop, shows the progress and stops the processes when the plant reaches
---duration (or on Ctrl-C). The run folder receives params.yaml (the scenario the nodes read),
-states.csv (t [s], x1 [m], v1 [m/s], x2 [m], v2 [m/s], fw [N] of every state received) and the
-nodes' output (plant.log, controller.log). Needs AMENT_PREFIX_PATH to name the prefix the
+Run the closed loop as ROS 2 nodes: the recorder, the plant and the controller in processes of
+their own (the executables 'ros2 run impact_sim_ros recorder|plant|controller' starts), this
+command as a fourth node that follows /plant/state. It starts the recorder first and the plant
+paused, waits until every node is up and matched, starts the loop, shows the progress and
+stops the processes when the plant reaches --duration (or on Ctrl-C), the recorder last. The
+run folder receives params.yaml (the scenario the nodes read), states.csv (t [s], x1 [m],
+v1 [m/s], x2 [m], v2 [m/s], fw [N] of every state received), recording.mcap (every message of
+the loop, a ROS 2 bag with metadata.yaml beside it), the analysis of the recording as
+'impact-sim analyze' makes it (printed, analysis.json, analysis.png) and the nodes' output
+(recorder.log, plant.log, controller.log). Needs AMENT_PREFIX_PATH to name the prefix the
 package is installed into; ROS_DOMAIN_ID and the other ROS variables apply as usual."""
 
 
@@ -247,7 +272,7 @@ def _run_folder(args, name: str) -> str:
     folder = args.out if args.out is not None else _default_folder(name)
     if not folder:
         raise CommandError('--out: empty folder name')
-    for used in (PARAMS_FILE, STATES_FILE):
+    for used in (PARAMS_FILE, STATES_FILE, RECORDING_FILE):
         if os.path.isdir(folder) and os.path.lexists(os.path.join(folder, used)):
             raise CommandError(f'--out {folder}: holds a run already ({used}); choose a new '
                                'folder')
@@ -295,10 +320,17 @@ def _processes(args, scenario, params_path: str) -> List[Process]:
     ``/plant/state`` subscription in ``ready``: ``min_subscribers`` of the plant counts the
     ``ready`` subscriptions on ``/plant/state`` of every other process, plus this node.
     """
-    # The recorder of the next issue: Process('recorder', 'recorder', <ros arguments>,
-    # (Endpoint(STATE_TOPIC, 'subscription', 'recorder'), Endpoint(COMMAND_TOPIC,
-    # 'subscription', 'recorder'), ...)) in this list.
-    before_plant: List[Process] = []
+    recording = os.path.join(os.path.dirname(params_path), RECORDING_FILE)
+    recorder = Process(
+        'recorder', 'recorder',
+        # No use_sim_time: a time source would deserialize every /clock message as well.
+        _ros_arguments(params_path, {'output': recording}),
+        (*(Endpoint(topic, 'subscription', 'recorder') for topic in (
+            STATE_TOPIC, COMMAND_TOPIC, CLOCK_TOPIC, DIAGNOSTICS_TOPIC,
+            PARAMETER_EVENTS_TOPIC)),
+         # Created once the start parameters are stored (see the module docstring).
+         Endpoint(DIAGNOSTICS_TOPIC, 'publisher', 'recorder')))
+    before_plant: List[Process] = [recorder]
     controller = Process(
         'controller', 'controller',
         _ros_arguments(params_path, {
@@ -306,7 +338,8 @@ def _processes(args, scenario, params_path: str) -> List[Process]:
             # The plant's k1 and c1, for the controller's check of the stability conditions.
             'k1': float(scenario.plant.k1), 'c1': float(scenario.plant.c1)}),
         (Endpoint(STATE_TOPIC, 'subscription', 'controller'),
-         Endpoint(COMMAND_TOPIC, 'publisher', 'controller')))
+         Endpoint(COMMAND_TOPIC, 'publisher', 'controller'),
+         Endpoint(DIAGNOSTICS_TOPIC, 'publisher', 'controller')))
     after_plant = [controller]
     state_subscribers = 1 + sum(  # 1: this node
         1 for process in before_plant + after_plant for endpoint in process.ready
@@ -319,7 +352,8 @@ def _processes(args, scenario, params_path: str) -> List[Process]:
             # with the simulation time, as every other message of the run.
             'use_sim_time': True, 'start_paused': True,
             'min_subscribers': state_subscribers}),
-        (Endpoint(STATE_TOPIC, 'publisher', 'plant'),))
+        (Endpoint(STATE_TOPIC, 'publisher', 'plant'),
+         Endpoint(DIAGNOSTICS_TOPIC, 'publisher', 'plant')))
     return [*before_plant, plant, *after_plant]
 
 
@@ -775,7 +809,7 @@ def run(args) -> int:
     scenario = _scenario(args)
     _check_domain_id()
     # Every executable before anything is written or started: a wrong environment fails here.
-    for executable in ('plant', 'controller'):
+    for executable in EXECUTABLES:
         find_executable(executable)
     folder = _run_folder(args, scenario.name)
     params_path = _write_params(args, scenario, folder)
@@ -844,5 +878,32 @@ def run(args) -> int:
         # 130 for SIGINT, as main returns on KeyboardInterrupt; 143 for SIGTERM.
         return 128 + int(interrupted)
     print(summary(monitor, scenario, args))
-    print(f'wrote:          {states_path}')
-    return 0
+    print(f'wrote:          {states_path}', flush=True)
+    return _analyze_recording(children, folder, args)
+
+
+def _analyze_recording(children, folder: str, args) -> int:
+    """
+    Analyse the recording of a complete run as ``impact-sim analyze`` does; return 0 or 1.
+
+    The summary goes to stdout, then the files written (the log, analysis.json and
+    analysis.png). Any verdict gives 0; a recorder that failed or a log that cannot be
+    analysed is an error (1).
+    """
+    log_path = os.path.join(folder, RECORDING_FILE)
+    recorder = next((child for child in children if child.name == 'recorder'), None)
+    if recorder is not None and recorder.popen.returncode != 0:
+        print(f'{_prog(args)}: error: recorder {recorder.exit_text()}: {recorder.last_line()} '
+              f'(see {recorder.log_path})', file=sys.stderr)
+        return 1
+    request = argparse.Namespace(
+        log=log_path, params_file=None, json=os.path.join(folder, ANALYSIS_JSON),
+        plot=os.path.join(folder, ANALYSIS_PLOT), handler_prog=_prog(args))
+    print(f'wrote:          {log_path}', flush=True)
+    try:
+        analyze_verb.run(request)
+        return 0
+    except CommandError as error:
+        print(f'{_prog(args)}: error: analysis of {log_path}: {one_line(error)}',
+              file=sys.stderr)
+        return 1
