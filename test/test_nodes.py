@@ -142,8 +142,9 @@ def test_parameters_at_run_time(ros):
     switch = laws.index('new') if 'new' in laws else len(laws)
     assert laws[switch:] == ['new'] * (len(laws) - switch), 'a command went back to Kp = 15'
     assert len(laws) - switch >= 150, f'only {len(laws) - switch} commands with Kp = 20'
-    # The change took effect within the commands in flight when the response came.
-    assert switch <= after_response - before + 5
+    # The change took effect promptly. The probe only takes messages while it waits, so its
+    # count at the response lags the loop by however long the call took: allow 0.2 s of it.
+    assert switch <= after_response - before + int(0.2 * RATE)
     assert ros.get_parameter(controller, 'Kp') == 20.0
 
     # Rejected updates: the reason names the parameter or the rule; nothing changes.
