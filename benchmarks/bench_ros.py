@@ -265,9 +265,20 @@ class Probe:
         """Call ``/plant/pause``; a response also shows the plant matched this node's readers."""
         from std_srvs.srv import SetBool
         self.wait_until(self.pause_client.service_is_ready, READY_TIMEOUT, PAUSE_SERVICE)
-        future = self.pause_client.call_async(SetBool.Request(data=paused))
-        response = self.wait_until(lambda: future.done() and future.result(), READY_TIMEOUT,
-                                   f'the response of {PAUSE_SERVICE}')
+        # Pausing is idempotent: re-send when a response is lost (Fast DDS drops the reply of
+        # a service whose response writer has not matched this client's reader yet).
+        deadline = time.monotonic() + READY_TIMEOUT
+        response = None
+        while response is None:
+            future = self.pause_client.call_async(SetBool.Request(data=paused))
+            attempt_end = min(deadline, time.monotonic() + 2.0)
+            while not future.done() and time.monotonic() < attempt_end:
+                self.executor.spin_once(timeout_sec=SPIN_PERIOD)
+            if future.done():
+                response = future.result()
+            elif time.monotonic() >= deadline:
+                raise BenchError(f'{self.children.label}: no response of {PAUSE_SERVICE} '
+                                 f'in {READY_TIMEOUT:g} s')
         if not response.success:
             raise BenchError(f'{PAUSE_SERVICE} {paused}: {response.message}')
 

@@ -126,17 +126,23 @@ def run_modules(names: List[str]) -> Tuple[Dict[str, float], Dict[str, float]]:
         sys.path.insert(0, HERE)
     figures: Dict[str, float] = {}
     elapsed: Dict[str, float] = {}
+    failed: List[str] = []
     for name in names:
         module = importlib.import_module(name)
         print(f'running {name} ...', flush=True)
         start = time.perf_counter()
-        result = _numbers(name, module.run())
+        try:
+            result = _numbers(name, module.run())
+        except Exception as error:  # noqa: B902 - one failing module must not lose the rest
+            print(f'error: {name} failed: {type(error).__name__}: {error}', file=sys.stderr)
+            failed.append(name)
+            continue
         elapsed[name] = time.perf_counter() - start
         clashes = sorted(set(result) & set(figures))
         if clashes:
             raise ValueError(f'{name}: figures already reported by another module: {clashes}')
         figures.update(result)
-    return figures, elapsed
+    return figures, elapsed, failed
 
 
 def _format(value: float) -> str:
@@ -203,7 +209,7 @@ def main(argv: Optional[List[str]] = None) -> int:
     if not names:
         raise SystemExit(f'no {PREFIX}*.py module in {HERE}')
     load_before = os.getloadavg()[0]
-    figures, elapsed = run_modules(names)
+    figures, elapsed, failed = run_modules(names)
     with open(args.output, 'w', encoding='utf-8') as stream:
         json.dump(figures, stream, sort_keys=True, indent=2, allow_nan=False)
         stream.write('\n')
@@ -218,6 +224,9 @@ def main(argv: Optional[List[str]] = None) -> int:
     print(f'BLAS threads: {threads}')
     print(f'load average (1 min) before {load_before:.2f}, after {os.getloadavg()[0]:.2f}')
     print(f'{len(figures)} figures written to {args.output}; {missed} target(s) missed')
+    if failed:
+        print(f'failed (no figures): {", ".join(failed)}', file=sys.stderr)
+        return 1
     return 0
 
 
