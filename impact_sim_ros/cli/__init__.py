@@ -18,6 +18,8 @@ import argparse
 import math
 import os
 
+from impact_sim_ros.core.scenario import CASES, load_scenario, preset
+
 # argparse's exit code for a usage error; file and value errors use it too.
 USAGE_ERROR = 2
 
@@ -134,3 +136,32 @@ def prepare_output(path: str, option: str, suffix: str = None) -> str:
     if not os.access(directory, os.W_OK | os.X_OK):
         raise CommandError(f'{option} {path}: directory {directory} is not writable')
     return path
+
+
+def add_scenario_arguments(parser: argparse.ArgumentParser, params_file_note: str = '') -> None:
+    """Add the required choice ``--case N | --params-file FILE`` (see ``scenario_from_args``)."""
+    source = parser.add_argument_group('scenario (exactly one)')
+    choice = source.add_mutually_exclusive_group(required=True)
+    choice.add_argument(
+        '--case', type=int, choices=CASES, metavar='N',
+        help=f'Table 1 case of the paper, one of {", ".join(map(str, CASES))}, starting at rest '
+             'with x1(0) = -0.1 m')
+    choice.add_argument(
+        '--params-file', metavar='FILE',
+        help='ROS 2 parameter file (YAML) with sections plant and controller, as in '
+             'config/caseN.yaml' + params_file_note)
+
+
+def scenario_from_args(args):
+    """Return the scenario ``add_scenario_arguments`` chose; a bad one is a ``CommandError``."""
+    if args.case is not None:
+        try:
+            return preset(args.case)
+        except ValueError as error:
+            raise CommandError(f'--case: {error}') from None
+    try:
+        return load_scenario(args.params_file)
+    except UnicodeDecodeError:
+        raise CommandError(f'{args.params_file}: not a UTF-8 text file') from None
+    except ValueError as error:
+        raise CommandError(error) from None

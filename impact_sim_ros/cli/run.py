@@ -63,9 +63,9 @@ import threading
 import time
 from typing import Dict, List, NamedTuple, Optional, Tuple
 
+from impact_sim_ros.cli import add_scenario_arguments, CommandError, one_line, positive_float
 from impact_sim_ros.cli import analyze as analyze_verb
-from impact_sim_ros.cli import CommandError, one_line, positive_float, prepare_output
-from impact_sim_ros.core.scenario import CASES, load_scenario, preset
+from impact_sim_ros.cli import prepare_output, scenario_from_args
 
 NAME = 'run'
 PACKAGE = 'impact_sim_ros'
@@ -146,16 +146,7 @@ def add_parser(subparsers):
     parser = subparsers.add_parser(
         NAME, help='run the ROS 2 nodes (plant, controller) in closed loop and record the states',
         description=DESCRIPTION)
-    source = parser.add_argument_group('scenario (exactly one)')
-    choice = source.add_mutually_exclusive_group(required=True)
-    choice.add_argument(
-        '--case', type=int, choices=CASES, metavar='N',
-        help=f'Table 1 case of the paper, one of {", ".join(map(str, CASES))}, starting at rest '
-             'with x1(0) = -0.1 m')
-    choice.add_argument(
-        '--params-file', metavar='FILE',
-        help='ROS 2 parameter file (YAML) with sections plant and controller, as in '
-             'config/caseN.yaml; copied into the run folder')
+    add_scenario_arguments(parser, '; copied into the run folder')
     parser.add_argument(
         '--duration', type=positive_float('s'), default=DEFAULT_DURATION, metavar='S',
         help=f'simulated time [s]: the plant stops there and the run ends '
@@ -181,20 +172,6 @@ def add_parser(subparsers):
 
 
 # -- preparation (no ROS) -----------------------------------------------------------------
-
-def _scenario(args):
-    if args.case is not None:
-        try:
-            return preset(args.case)
-        except ValueError as error:
-            raise CommandError(f'--case: {error}') from None
-    try:
-        return load_scenario(args.params_file)
-    except UnicodeDecodeError:
-        raise CommandError(f'{args.params_file}: not a UTF-8 text file') from None
-    except ValueError as error:
-        raise CommandError(error) from None
-
 
 def find_executable(executable: str, package: str = PACKAGE) -> str:
     """
@@ -806,7 +783,7 @@ def _prog(args) -> str:
 
 def run(args) -> int:
     """Carry out ``impact-sim run`` (see the module docstring) and return the exit code."""
-    scenario = _scenario(args)
+    scenario = scenario_from_args(args)
     _check_domain_id()
     # Every executable before anything is written or started: a wrong environment fails here.
     for executable in EXECUTABLES:

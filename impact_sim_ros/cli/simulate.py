@@ -8,9 +8,9 @@ the format of ``impact_sim_ros.core.scenario``).
 import os
 import time
 
-from impact_sim_ros.cli import CommandError, positive_float, prepare_output
+from impact_sim_ros.cli import add_scenario_arguments, CommandError, positive_float
+from impact_sim_ros.cli import prepare_output, scenario_from_args
 from impact_sim_ros.core.params import stability_conditions
-from impact_sim_ros.core.scenario import CASES, load_scenario, preset
 from impact_sim_ros.core.simulation import simulate
 
 NAME = 'simulate'
@@ -31,16 +31,7 @@ def add_parser(subparsers):
     parser = subparsers.add_parser(
         NAME, help='run one simulation (Table 1 case or parameter file)',
         description=DESCRIPTION)
-    source = parser.add_argument_group('scenario (exactly one)')
-    choice = source.add_mutually_exclusive_group(required=True)
-    choice.add_argument(
-        '--case', type=int, choices=CASES, metavar='N',
-        help=f'Table 1 case of the paper, one of {", ".join(map(str, CASES))}, starting at rest '
-             'with x1(0) = -0.1 m')
-    choice.add_argument(
-        '--params-file', metavar='FILE',
-        help='ROS 2 parameter file (YAML) with sections plant and controller, as in '
-             'config/caseN.yaml')
+    add_scenario_arguments(parser)
     parser.add_argument(
         '--duration', type=positive_float('s'), default=DEFAULT_DURATION, metavar='S',
         help=f'simulated time [s] (default {DEFAULT_DURATION:g})')
@@ -65,20 +56,6 @@ def add_parser(subparsers):
         help='write the figure (x1, x2 [m]; fw [N]; V [J] on a log axis; contact shaded) as '
              'PNG, 1200 x 900 px; parent directories are created')
     return parser
-
-
-def _scenario(args):
-    if args.case is not None:
-        try:
-            return preset(args.case)
-        except ValueError as error:
-            raise CommandError(f'--case: {error}') from None
-    try:
-        return load_scenario(args.params_file)
-    except UnicodeDecodeError:
-        raise CommandError(f'{args.params_file}: not a UTF-8 text file') from None
-    except ValueError as error:
-        raise CommandError(error) from None
 
 
 def _check_outputs(args) -> None:
@@ -138,7 +115,7 @@ def run(args) -> int:
     """Carry out ``impact-sim simulate`` (see ``add_parser``) and return the exit code."""
     # Output paths first: a typo there should not cost a whole simulation.
     _check_outputs(args)
-    scenario = _scenario(args)
+    scenario = scenario_from_args(args)
     started = time.perf_counter()
     try:
         result = simulate(scenario, duration=args.duration, control=args.control,
