@@ -159,9 +159,54 @@ def scenario_from_args(args):
             return preset(args.case)
         except ValueError as error:
             raise CommandError(f'--case: {error}') from None
+    return load_scenario_file(args.params_file)
+
+
+def load_scenario_file(path: str):
+    """Load a ROS 2 parameter file as a scenario; a bad file is a ``CommandError``."""
     try:
-        return load_scenario(args.params_file)
+        return load_scenario(path)
     except UnicodeDecodeError:
-        raise CommandError(f'{args.params_file}: not a UTF-8 text file') from None
+        raise CommandError(f'{path}: not a UTF-8 text file') from None
     except ValueError as error:
         raise CommandError(error) from None
+
+
+def read_log_file(path: str, read):
+    """
+    Call ``read()`` to read the log at ``path``; unusable input becomes a ``CommandError``.
+
+    A malformed file must end in one line, never a traceback.
+    """
+    from impact_sim_ros.core.log_reader import LogError
+    if not os.path.exists(path):
+        raise CommandError(f'{path}: no such file')
+    if os.path.isdir(path):
+        raise CommandError(f'{path}: is a directory (give the .mcap file inside)')
+    try:
+        return read()
+    except LogError as error:
+        raise CommandError(error) from None
+    except MemoryError:
+        raise CommandError(f'{path}: out of memory while reading the log') from None
+    except Exception as error:  # noqa: B902 - any failure of a malformed file is one line
+        raise CommandError(f'{path}: cannot read the log: {type(error).__name__}: '
+                           f'{error}') from None
+
+
+# The RTPS port mapping (7400 + 250 domain + offsets) leaves 0..MAX_DOMAIN_ID.
+MAX_DOMAIN_ID = 232
+
+
+def check_domain_id() -> None:
+    """Reject a ROS_DOMAIN_ID that DDS cannot use (Fast DDS ends the process on it)."""
+    text = os.environ.get('ROS_DOMAIN_ID', '').strip()
+    if not text:
+        return
+    try:
+        value = int(text)
+    except ValueError:
+        value = None
+    if value is None or not 0 <= value <= MAX_DOMAIN_ID:
+        raise CommandError(f'ROS_DOMAIN_ID={text!r}: must be an integer from 0 to '
+                           f'{MAX_DOMAIN_ID}')

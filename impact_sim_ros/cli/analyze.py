@@ -12,7 +12,8 @@ import json
 import os
 import sys
 
-from impact_sim_ros.cli import CommandError, one_line, prepare_output
+from impact_sim_ros.cli import CommandError, load_scenario_file, one_line, prepare_output
+from impact_sim_ros.cli import read_log_file
 
 NAME = 'analyze'
 VIOLATED = 1
@@ -45,32 +46,12 @@ def add_parser(subparsers):
 
 
 def _scenario(path):
-    if path is None:
-        return None
-    from impact_sim_ros.core.scenario import load_scenario
-    try:
-        return load_scenario(path)
-    except UnicodeDecodeError:
-        raise CommandError(f'{path}: not a UTF-8 text file') from None
-    except ValueError as error:
-        raise CommandError(error) from None
+    return None if path is None else load_scenario_file(path)
 
 
 def _read(path):
-    from impact_sim_ros.core.log_reader import LogError, read_log
-    if not os.path.exists(path):
-        raise CommandError(f'{path}: no such file')
-    if os.path.isdir(path):
-        raise CommandError(f'{path}: is a directory (give the .mcap file inside)')
-    try:
-        return read_log(path)
-    except LogError as error:
-        raise CommandError(error) from None
-    except MemoryError:
-        raise CommandError(f'{path}: out of memory while reading the log') from None
-    except Exception as error:  # a malformed file must not end in a traceback
-        raise CommandError(f'{path}: cannot read the log: {type(error).__name__}: '
-                           f'{error}') from None
+    from impact_sim_ros.core.log_reader import read_log
+    return read_log_file(path, lambda: read_log(path))
 
 
 def _plot(analysis, path) -> None:

@@ -53,7 +53,7 @@ import sys
 import time
 from typing import Callable, Dict, List, Optional, Sequence
 
-from impact_sim_ros.cli import CommandError, one_line
+from impact_sim_ros.cli import check_domain_id, CommandError, one_line, read_log_file
 import numpy as np
 
 NAME = 'replay'
@@ -67,7 +67,6 @@ ACK_TIMEOUT = 5.0
 ANSWER_TIMEOUT = 2.0
 DEFAULT_WINDOW = 500
 STALL_TIMEOUT = 10.0
-MAX_DOMAIN_ID = 232
 # Progress: how often the line is redrawn on a terminal, and printed otherwise [s].
 TTY_PROGRESS_PERIOD = 0.2
 LOG_PROGRESS_PERIOD = 1.0
@@ -289,21 +288,9 @@ def message_class(type_name: str):
 
 
 def _read(path: str):
-    from impact_sim_ros.core.log_reader import _Scanner, LogError
-    if not os.path.exists(path):
-        raise CommandError(f'{path}: no such file')
-    if os.path.isdir(path):
-        raise CommandError(f'{path}: is a directory (give the .mcap file inside)')
+    from impact_sim_ros.core.log_reader import _Scanner
     scanner = _Scanner(path)
-    try:
-        scanner.scan()
-    except LogError as error:
-        raise CommandError(error) from None
-    except MemoryError:
-        raise CommandError(f'{path}: out of memory while reading the log') from None
-    except Exception as error:  # a malformed file must not end in a traceback
-        raise CommandError(f'{path}: cannot read the log: {type(error).__name__}: '
-                           f'{error}') from None
+    read_log_file(path, scanner.scan)
     return scanner
 
 
@@ -423,20 +410,6 @@ def load_plan(path: str, topics: Optional[Sequence[str]] = None,
 
 
 # -- ROS ----------------------------------------------------------------------------------
-
-def _check_domain_id() -> None:
-    """Reject a ROS_DOMAIN_ID that DDS cannot use (Fast DDS ends the process on it)."""
-    text = os.environ.get('ROS_DOMAIN_ID', '').strip()
-    if not text:
-        return
-    try:
-        value = int(text)
-    except ValueError:
-        value = None
-    if value is None or not 0 <= value <= MAX_DOMAIN_ID:
-        raise CommandError(f'ROS_DOMAIN_ID={text!r}: must be an integer from 0 to '
-                           f'{MAX_DOMAIN_ID}')
-
 
 class Signals:
     """SIGINT and SIGTERM raise ``Stopped`` once (later ones are ignored); restored after."""
@@ -724,7 +697,7 @@ def run(args) -> int:
         raise CommandError(f'--window {window}: at most the queue depth {QUEUE_DEPTH}')
     if args.topics is not None and args.pace_topic in args.topics:
         raise CommandError(f'--pace-topic {args.pace_topic}: is replayed too (--topics)')
-    _check_domain_id()
+    check_domain_id()
     plan = load_plan(args.log, args.topics, resolve=message_class)
     if args.pace_topic is not None and args.pace_topic in [t.name for t in plan.topics]:
         raise CommandError(f'--pace-topic {args.pace_topic}: is replayed too; name the '

@@ -63,9 +63,9 @@ import threading
 import time
 from typing import Dict, List, NamedTuple, Optional, Tuple
 
-from impact_sim_ros.cli import add_scenario_arguments, CommandError, one_line, positive_float
+from impact_sim_ros.cli import add_scenario_arguments, check_domain_id, CommandError, one_line
 from impact_sim_ros.cli import analyze as analyze_verb
-from impact_sim_ros.cli import prepare_output, scenario_from_args
+from impact_sim_ros.cli import positive_float, prepare_output, scenario_from_args
 
 NAME = 'run'
 PACKAGE = 'impact_sim_ros'
@@ -90,7 +90,6 @@ PARAMETER_EVENTS_TOPIC = '/parameter_events'
 PAUSE_SERVICE = '/plant/pause'
 # The graph's name for the node of an endpoint whose node is not known yet (rmw_dds_common).
 UNKNOWN_NODE = '_NODE_NAME_UNKNOWN_'
-MAX_DOMAIN_ID = 232
 # Wall-clock limits [s].
 READY_TIMEOUT = 30.0
 STALL_TIMEOUT = 10.0
@@ -217,21 +216,6 @@ def find_executable(executable: str, package: str = PACKAGE) -> str:
         raise CommandError(f'several executables {executable!r} in package {package!r}: '
                            f'{", ".join(found)}')
     return found[0]
-
-
-def _check_domain_id() -> None:
-    """Reject a ROS_DOMAIN_ID that DDS cannot use (Fast DDS ends the process on it)."""
-    text = os.environ.get('ROS_DOMAIN_ID', '').strip()
-    if not text:
-        return
-    try:
-        value = int(text)
-    except ValueError:
-        value = None
-    # The RTPS port mapping (7400 + 250 domain + offsets) leaves 0..MAX_DOMAIN_ID.
-    if value is None or not 0 <= value <= MAX_DOMAIN_ID:
-        raise CommandError(f'ROS_DOMAIN_ID={text!r}: must be an integer from 0 to '
-                           f'{MAX_DOMAIN_ID}')
 
 
 def _default_folder(name: str) -> str:
@@ -784,7 +768,7 @@ def _prog(args) -> str:
 def run(args) -> int:
     """Carry out ``impact-sim run`` (see the module docstring) and return the exit code."""
     scenario = scenario_from_args(args)
-    _check_domain_id()
+    check_domain_id()
     # Every executable before anything is written or started: a wrong environment fails here.
     for executable in EXECUTABLES:
         find_executable(executable)
