@@ -124,6 +124,11 @@ def test_parameters_at_run_time(ros):
     after_response = len(loop.commands)
     ros.wait_until(lambda: len(loop.commands) >= after_response + 200, 20.0,
                    '200 commands after the change')
+    # The probe's two subscriptions are taken independently: wait until every state that
+    # a recorded command answers has arrived too.
+    answered = [stamp for stamp, _, _ in commands_of(loop.commands, before)]
+    ros.wait_until(lambda: set(answered) <= {state.stamp_ns for state in states_of(loop.states)},
+                   20.0, 'the states of the recorded commands')
     by_stamp = {state.stamp_ns: state for state in states_of(loop.states)}
     laws = []
     for stamp, force, _ in commands_of(loop.commands, before):
