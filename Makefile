@@ -5,6 +5,7 @@
 #   make lint    only the linter tests (flake8, pep257)
 #   make run     the closed loop as ROS 2 nodes (case 3, lockstep, 20 s) into runs/<stamp>-case3/
 #   make bench   benchmarks/run_all.py
+#   make test-data  re-record test/data/: lockstep logs of cases 2, 3, 5 (2.5 s each)
 #   make clean   build and run artefacts; `make distclean` also removes .venv/
 
 SHELL := /bin/bash
@@ -27,7 +28,7 @@ VENV_ENV := AMENT_PREFIX_PATH=$(CURDIR)/$(VENV)
 INSTALL_INPUTS := requirements/ros-jazzy.txt requirements/dev.txt setup.py setup.cfg package.xml \
 	resource/impact_sim_ros $(wildcard config) $(wildcard launch)
 
-.PHONY: help venv test lint run bench clean distclean
+.PHONY: help venv test lint run bench test-data clean distclean
 
 help:
 	@sed -n 's/^#   //p' Makefile
@@ -67,6 +68,22 @@ run: $(STAMP)
 
 bench: $(STAMP)
 	$(VENV_ENV) $(VENV_PY) benchmarks/run_all.py
+
+# The logs the tests replay (test/test_recorded_logs.py): recorded by this package's own nodes
+# through `impact-sim run`, lockstep so that their states are the core's sampled simulation.
+TEST_DATA_CASES := 2 3 5
+TEST_DATA_DURATION := 2.5
+TEST_DATA_TMP := build/test-data
+
+test-data: $(STAMP)
+	rm -rf $(TEST_DATA_TMP)
+	@mkdir -p test/data
+	@set -e; for case in $(TEST_DATA_CASES); do \
+	  $(VENV_ENV) $(VENV)/bin/impact-sim run --case $$case --mode lockstep \
+	    --duration $(TEST_DATA_DURATION) --out $(TEST_DATA_TMP)/case$$case; \
+	  cp $(TEST_DATA_TMP)/case$$case/recording.mcap test/data/case$$case-lockstep.mcap; \
+	done
+	rm -rf $(TEST_DATA_TMP)
 
 clean:
 	rm -rf runs build install log bench-results.json .pytest_cache .hypothesis *.egg-info
