@@ -256,7 +256,10 @@ def _clock_stamps(path):
 def test_a_signal_finishes_the_file_with_every_message(ros, tmp_path, stop_signal):
     recorder, plant, controller, states, commands, clock, output = _start_recorded_loop(
         ros, tmp_path, 'realtime')
-    ros.wait_until(lambda: len(states) >= 1500, 30.0, '1.5 s of states')
+    # Realtime ticks from the start: on a loaded machine the controller may match the plant
+    # only later, so wait for the commands too.
+    ros.wait_until(lambda: len(states) >= 1500 and len(commands) >= 1500, 30.0,
+                   '1.5 s of states and commands')
     signalled_ns = time.time_ns()
     recorder.expected_running = False
     recorder.process.send_signal(stop_signal)
@@ -267,17 +270,20 @@ def test_a_signal_finishes_the_file_with_every_message(ros, tmp_path, stop_signa
     assert not log.truncated and log.warnings == [], log.warnings
     ros.wait_until(lambda: len(states) >= len(log.states) and len(commands) >= len(log.commands)
                    and len(clock) >= log.counts['/clock'], 10.0, 'the probe to catch up')
-    # Every message up to the stop, none lost on the way: a prefix of what the probe got, and
-    # one received after the signal (so every earlier one was taken).
+    # Every message up to the stop, none lost on the way, and one received after the signal
+    # (so every earlier one was taken). The realtime plant publishes every tick.
+    states_recorded = log.states.stamp_ns.tolist()
+    assert states_recorded == _gapless(states_recorded[-1])
     for topic, received in (('/plant/state', _stamps(states)),
                             ('/controller/command', _stamps(commands))):
         samples = log.states if topic == '/plant/state' else log.commands
         recorded = samples.stamp_ns.tolist()
         assert log.counts[topic] == len(recorded) > 1500
-        assert recorded == received[:len(recorded)], topic
+        _assert_holds_what_the_probe_got(recorded, received, topic)
         assert samples.log_time_ns[-1] > signalled_ns, topic
     clocks = _clock_stamps(str(output))
-    assert clocks == _stamps_clock(clock)[:len(clocks)] and len(clocks) > 1500
+    assert clocks == _gapless(clocks[-1]) and len(clocks) > 1500
+    _assert_holds_what_the_probe_got(clocks, _stamps_clock(clock), '/clock')
     counts = _metadata(output)[COUNTS_METADATA]
     assert {topic: int(counts[topic]) for topic in TOPICS} == {
         topic: log.counts.get(topic, 0) for topic in TOPICS}
@@ -287,6 +293,23 @@ def test_a_signal_finishes_the_file_with_every_message(ros, tmp_path, stop_signa
     initial = log.parameters.initial
     assert initial['plant.mode'] == 'realtime' and initial['plant.rate_hz'] == 1000.0
     assert initial['controller.Kp'] == preset(3).gains.Kp
+
+
+def _gapless(last_stamp_ns: int, period_ns: int = 1_000_000):
+    return list(range(0, last_stamp_ns + 1, period_ns))
+
+
+def _assert_holds_what_the_probe_got(recorded, received, topic):
+    """
+    Check that ``recorded`` is ordered, unique and has every stamp the probe received.
+
+    Up to its end; not simply equal to the probe's: on a loaded machine the probe, a Python
+    subscription beside the test's waits, may itself miss messages that the recorder has.
+    """
+    assert recorded == sorted(set(recorded)), topic
+    missing = sorted({stamp for stamp in received if stamp <= recorded[-1]} - set(recorded))
+    assert not missing, f'{topic}: {len(missing)} received by the probe but not recorded, ' \
+                        f'the first at {missing[0]} ns'
 
 
 def _stamps_clock(clock):
@@ -303,12 +326,16 @@ def test_sigkill_loses_at_most_the_last_chunks(ros, tmp_path):
     ros.spin_for(0.2)  # the probe keeps up with the plant until the kill
     recorder.expected_running = False
     recorder.process.kill()
-    published = len(states)
+    # The probe may have missed some (see _assert_holds_what_the_probe_got): its latest stamp
+    # tells how many the gapless stream had.
+    published = _stamps(states)[-1] // 1_000_000 + 1
     recorder.process.wait(10.0)
     log = read_log(str(output))
     recorded = log.states.stamp_ns.tolist()
     ros.wait_until(lambda: len(states) >= len(recorded), 10.0, 'the probe to catch up')
-    assert recorded == _stamps(states)[:len(recorded)]
+    # What the file keeps is the run from its start, without a gap.
+    assert recorded == _gapless(recorded[-1])
+    _assert_holds_what_the_probe_got(recorded, _stamps(states), '/plant/state')
     lost = published - len(recorded)
     rate = 1000.0
     print(f'SIGKILL after {published} states: {len(recorded)} recorded, {lost} lost '

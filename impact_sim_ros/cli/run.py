@@ -21,8 +21,8 @@ Start sequence (``_start`` and ``_wait_until_ready``):
    graph (see ``Monitor.missing_endpoints``), this node's subscription is matched to the
    plant, ``/plant/pause`` is served, and no second plant or controller is in the domain. The
    recorder creates its ``/diagnostics`` publisher only once it has stored the plant's and the
-   controller's parameters, which also proves that their publishers matched its subscriptions
-   (see ``impact_sim_ros.nodes.recorder``); the plant's and the controller's ``/diagnostics``
+   controller's parameters and its subscriptions have matched their publishers (see
+   ``impact_sim_ros.nodes.recorder``); the plant's and the controller's ``/diagnostics``
    publishers are listed too, so that one whose node name is not known yet cannot stand in
    for the recorder's.
 5. ``/plant/pause false`` starts the loop. In lockstep the plant then also waits until it has
@@ -309,9 +309,10 @@ def _processes(args, scenario, params_path: str) -> List[Process]:
         'plant', 'plant',
         _ros_arguments(params_path, {
             'mode': args.mode, 'rate_hz': float(args.rate), 'duration': float(args.duration),
-            # Its timers run on the steady clock; use_sim_time only stamps its diagnostics
-            # with the simulation time, as every other message of the run.
-            'use_sim_time': True, 'start_paused': True,
+            # The clock's source: no use_sim_time, which would make it subscribe to its own
+            # /clock and deserialize every message it publishes there (up to +48 % CPU a
+            # step in lockstep, benchmarks/bench_ros.py). Its timers run on the steady clock.
+            'start_paused': True,
             'min_subscribers': state_subscribers}),
         (Endpoint(STATE_TOPIC, 'publisher', 'plant'),
          Endpoint(DIAGNOSTICS_TOPIC, 'publisher', 'plant')))

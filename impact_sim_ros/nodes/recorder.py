@@ -12,13 +12,16 @@ get_parameters) and stored as the metadata record ``impact_sim_ros.parameters``:
 ``plant.<name>`` and ``controller.<name>``, values as text (floats as ``repr``). Every later
 change is in the recorded ``/parameter_events``.
 
-Ready. The recorder creates its ``/diagnostics`` publisher only once that record is on disk;
-``impact-sim run`` waits for that publisher before it starts the loop. A parameter service
-answering also proves that its node's publishers have matched the recorder's subscriptions:
-the subscriptions are created before the service clients, and a participant learns the
-endpoints of another in the order they were created (reliable, ordered discovery data), so a
-node that has matched the client's response reader has matched the subscriptions too. Topics
-whose type is not known (not one of the loop's) are subscribed once the graph shows their type.
+Ready. The recorder creates its ``/diagnostics`` publisher only once that record is on disk
+and its subscriptions have matched their publishers (``_unmatched_topics``): every publisher
+of a recorded topic the graph shows with a compatible QoS, and at least one of the states and
+the clock when it fetched the plant's parameters, of the commands when it fetched the
+controller's. ``impact-sim run`` waits for that publisher before it starts the loop. A
+parameter service answering is not enough: a node creates its parameter services before its
+own publishers, and discovery announces them in that order, so the recorder may have heard
+from the controller's services and not yet from its command publisher (a test once lost the
+first second of commands that way on a loaded machine). Topics whose type is not known (not
+one of the loop's) are subscribed once the graph shows their type.
 
 Nothing lost, little work per message. The subscriptions are in a callback group that the
 executor never puts in its wait set (``_Polled``): rclpy's executor takes one message per wait
@@ -82,6 +85,12 @@ KNOWN_TYPES = {
     PARAMETER_EVENTS_TOPIC: 'rcl_interfaces/msg/ParameterEvent',
 }
 PARAMETERS_METADATA = 'impact_sim_ros.parameters'
+# What the plant and the controller publish for the loop, by the prefix of their parameters:
+# the recorder is ready only once it has matched a publisher of each that it records.
+LOOP_PUBLISHED_TYPES = {
+    'plant': (KNOWN_TYPES[STATE_TOPIC], KNOWN_TYPES[CLOCK_TOPIC]),
+    'controller': (KNOWN_TYPES[COMMAND_TOPIC],),
+}
 SPECS = (
     ParameterSpec('output', 'recording.mcap',
                   'the MCAP file to write (relative to the working directory; missing folders '
@@ -326,6 +335,7 @@ class RecorderNode(Node):
             (values['plant_node'], 'plant'), (values['controller_node'], 'controller'))
             if remote]
         self.diagnostics_publisher = None
+        self.parameters_stored = False
         self.started_at = time.monotonic()
         self.last_waiting_log = self.started_at
         self.window = (time.monotonic(), 0)
@@ -484,15 +494,31 @@ class RecorderNode(Node):
             if all(self.types):
                 self.startup_timer.cancel()
             return
-        pending = [fetch for fetch in self.fetches if not fetch.poll()]
-        if pending:
-            now = time.monotonic()
-            if now - self.last_waiting_log > WAITING_LOG_PERIOD:
-                self.last_waiting_log = now
-                self.get_logger().info(
-                    'waiting for ' + ', '.join(fetch.waiting_for for fetch in pending)
-                    + ' (the start parameters of the recording)')
+        if not self.parameters_stored:
+            pending = [fetch for fetch in self.fetches if not fetch.poll()]
+            if pending:
+                self._log_waiting(', '.join(fetch.waiting_for for fetch in pending)
+                                  + ' (the start parameters of the recording)')
+                return
+            if not self._store_parameters():
+                return
+        unmatched = self._unmatched_topics()
+        if unmatched:
+            self._log_waiting('publishers to match: ' + ', '.join(unmatched))
             return
+        self.diagnostics_publisher = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC,
+                                                           10)
+        stored = ', '.join(f'{fetch.remote} ({len(fetch.values)})' for fetch in self.fetches)
+        self.get_logger().info(f'ready after {time.monotonic() - self.started_at:.2f} s; '
+                               f'parameters stored: {stored or "none"}')
+
+    def _log_waiting(self, what: str) -> None:
+        now = time.monotonic()
+        if now - self.last_waiting_log > WAITING_LOG_PERIOD:
+            self.last_waiting_log = now
+            self.get_logger().info(f'waiting for {what}')
+
+    def _store_parameters(self) -> bool:
         values: Dict[str, str] = {}
         for fetch in self.fetches:
             values.update(fetch.values)
@@ -505,12 +531,34 @@ class RecorderNode(Node):
             except OSError as error:
                 self.failed = f'cannot write {self.output}: {error.strerror or error}'
                 self.get_logger().error(self.failed)
-                return
-        self.diagnostics_publisher = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC,
-                                                           10)
-        stored = ', '.join(f'{fetch.remote} ({len(fetch.values)})' for fetch in self.fetches)
-        self.get_logger().info(f'ready after {time.monotonic() - self.started_at:.2f} s; '
-                               f'parameters stored: {stored or "none"}')
+                return False
+        self.parameters_stored = True
+        return True
+
+    def _unmatched_topics(self) -> List[str]:
+        """
+        Return the recorded topics whose publishers are not all matched yet (see "Ready").
+
+        A topic is matched when its subscription has matched at least as many publishers as
+        the graph shows with a compatible QoS, and at least one if a fetched node is the loop's
+        publisher of its type (the plant's states and clock, the controller's commands).
+        """
+        expected = set()
+        for fetch in self.fetches:
+            expected.update(LOOP_PUBLISHED_TYPES.get(fetch.prefix, ()))
+        unmatched = []
+        for key, subscription in self.polled:
+            name = self.names[key]
+            matched = subscription.get_publisher_count()
+            # A best-effort publisher never matches a reliable subscription.
+            reliable = subscription.qos_profile.reliability == ReliabilityPolicy.RELIABLE
+            compatible = sum(
+                1 for info in self.get_publishers_info_by_topic(name)
+                if not reliable or info.qos_profile.reliability == ReliabilityPolicy.RELIABLE)
+            needed = max(compatible, int(self.types[key] in expected))
+            if matched < needed:
+                unmatched.append(f'{name} ({matched} of {needed})')
+        return unmatched
 
     # -- diagnostics ----------------------------------------------------------------------
 
