@@ -5,6 +5,7 @@
 #   make lint    only the linter tests (flake8, pep257)
 #   make run     the closed loop as ROS 2 nodes (case 3, lockstep, 20 s) into runs/<stamp>-case3/
 #   make bench   benchmarks/run_all.py
+#   make soak    10 min of the recorded realtime loop at 1 kHz (benchmarks/soak.py)
 #   make test-data  re-record test/data/: lockstep logs of cases 2, 3, 5 (2.5 s each)
 #   make clean   build and run artefacts; `make distclean` also removes .venv/
 
@@ -28,7 +29,7 @@ VENV_ENV := AMENT_PREFIX_PATH=$(CURDIR)/$(VENV)
 INSTALL_INPUTS := requirements/ros-jazzy.txt requirements/dev.txt setup.py setup.cfg package.xml \
 	resource/impact_sim_ros $(wildcard config) $(wildcard launch)
 
-.PHONY: help venv test lint run bench test-data clean distclean
+.PHONY: help venv test lint run bench soak test-data clean distclean
 
 help:
 	@sed -n 's/^#   //p' Makefile
@@ -68,6 +69,9 @@ run: $(STAMP)
 
 bench: $(STAMP)
 	$(VENV_ENV) $(VENV_PY) benchmarks/run_all.py
+
+soak: $(STAMP)
+	$(VENV_ENV) $(VENV_PY) benchmarks/soak.py
 
 # The logs the tests replay (test/test_recorded_logs.py): recorded by this package's own nodes
 # through `impact-sim run`, lockstep so that their states are the core's sampled simulation.

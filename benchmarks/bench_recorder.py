@@ -27,12 +27,13 @@ Run alone with ``.venv/bin/python benchmarks/run_all.py --only recorder`` (about
 """
 
 import os
+import signal
 import tempfile
 import time
-from typing import Dict
+from typing import Callable, Dict, NamedTuple, Optional
 
 from bench_ros import (
-    BenchError, Children, executable, isolated_dds, PLANT_STATUS, Probe, READY_TIMEOUT,
+    BenchError, Children, executable, isolated_dds, Probe, READY_TIMEOUT,
     SPIN_PERIOD, STATE_TOPIC)
 from impact_sim_ros.core.log_reader import read_log
 import numpy as np
@@ -67,8 +68,26 @@ class _Diagnostics:
         return float(self.latest.get(status, {}).get(key, 'nan'))
 
 
-def _loop(context, log_dir: str, name: str, rate: float) -> Dict[str, float]:
-    label = f'recorder-{name}'
+class LoopRun(NamedTuple):
+    """What one recorded realtime loop left: the plant's last diagnostics, the log, the rest."""
+
+    plant: dict
+    commands_published: int
+    log: object  # RecordedLog
+    output: str
+    elapsed: float
+    recorder_cpu: float
+    pids: Dict[str, int]
+
+
+def record_realtime_loop(context, log_dir: str, label: str, rate: float, duration: float,
+                         watch: Optional[Callable[[Dict[str, int]], None]] = None) -> LoopRun:
+    """
+    Run recorder, controller and plant (realtime, ``duration`` s) and read the recording back.
+
+    ``watch(pids)``, if given, is called at every pass of the wait for the plant to finish
+    (about every ``SPIN_PERIOD`` s), with the PIDs of the three processes by name.
+    """
     output = os.path.join(log_dir, f'{label}.mcap')
     with Children(log_dir, label) as children:
         probe = Probe(context, children)
@@ -78,21 +97,27 @@ def _loop(context, log_dir: str, name: str, rate: float) -> Dict[str, float]:
             recorder = children.start('recorder', [
                 executable('recorder'), '--ros-args', '-p', f'output:={output}',
                 '-p', 'metadata_yaml:=false'])
-            children.start('controller', [executable('controller'), '--ros-args',
-                                          '--params-file', CASE_FILE])
-            children.start('plant', [
+            controller = children.start('controller', [
+                executable('controller'), '--ros-args', '--params-file', CASE_FILE])
+            plant = children.start('plant', [
                 executable('plant'), '--ros-args', '--params-file', CASE_FILE,
                 '-p', 'mode:=realtime', '-p', f'rate_hz:={rate!r}',
-                '-p', f'duration:={DURATION!r}', '-p', 'start_paused:=true'])
+                '-p', f'duration:={duration!r}', '-p', 'start_paused:=true'])
+            pids = {'recorder': recorder.pid, 'controller': controller.pid, 'plant': plant.pid}
             probe.wait_until(lambda: RECORDER_STATUS in seen.latest, READY_TIMEOUT,
                              'the recorder ready (its diagnostics)')
             probe.wait_for_graph(STATE_TOPIC, 1, 2)
             recorder_cpu = cpu_seconds(recorder.pid)
             probe.set_paused(False)
             start = time.monotonic()
-            values = probe.plant_values_after(
-                start, DURATION + 60.0, 'the plant to finish',
-                lambda values: values.get('finished') == 'True')
+
+            def finished(values):
+                if watch is not None:
+                    watch(pids)
+                return values.get('finished') == 'True'
+
+            values = probe.plant_values_after(start, duration + 60.0, 'the plant to finish',
+                                              finished)
             # The controller's count settles once the last state has been answered.
             stable_since, count = time.monotonic(), seen.value(CONTROLLER_STATUS, 'commands')
             while time.monotonic() - stable_since < SETTLE:
@@ -102,8 +127,10 @@ def _loop(context, log_dir: str, name: str, rate: float) -> Dict[str, float]:
                     stable_since, count = time.monotonic(), now_count
             elapsed = time.monotonic() - start
             recorder_cpu = cpu_seconds(recorder.pid) - recorder_cpu
+            if watch is not None:
+                watch(pids)
             children.finished_ok.add('recorder')
-            recorder.send_signal(2)
+            recorder.send_signal(signal.SIGINT)
             recorder.wait(RECORDER_STOP_TIMEOUT)
             if recorder.returncode != 0:
                 raise BenchError(f'{label}: the recorder exited with {recorder.returncode}\n'
@@ -113,23 +140,29 @@ def _loop(context, log_dir: str, name: str, rate: float) -> Dict[str, float]:
     log = read_log(output)
     if log.truncated or log.warnings:
         raise BenchError(f'{label}: the recording is not clean: {log.warnings}')
+    return LoopRun(plant=values, commands_published=int(count), log=log, output=output,
+                   elapsed=elapsed, recorder_cpu=recorder_cpu, pids=pids)
+
+
+def loss_figures(run: LoopRun, rate: float, key: str) -> Dict[str, float]:
+    """Return the loss figures of one loop (module docstring), named ``key`` + name."""
+    log = run.log
     # ``ticks`` counts the advances; state 0 is published before the first.
-    published = int(values['ticks']) + 1
+    published = int(run.plant['ticks']) + 1
     stamps = log.states.stamp_ns
     step_ns = round(1e9 / rate)
     gaps = int(np.count_nonzero(np.diff(stamps) > 1.5 * step_ns)) if stamps.size > 1 else 0
-    key = f'recorder.{name}.'
     return {
         key + 'states_published': published,
         key + 'states_recorded': len(log.states),
         key + 'states_lost': published - len(log.states),
-        key + 'commands_published': int(count),
+        key + 'commands_published': run.commands_published,
         key + 'commands_recorded': len(log.commands),
-        key + 'commands_lost': int(count) - len(log.commands),
+        key + 'commands_lost': run.commands_published - len(log.commands),
         key + 'gaps': gaps,
-        key + 'bytes_per_state': os.path.getsize(output) / max(len(log.states), 1),
-        key + 'recorder_cpu_share': recorder_cpu / elapsed,
-        key + 'plant_late_ticks': int(values['late_ticks']),
+        key + 'bytes_per_state': os.path.getsize(run.output) / max(len(log.states), 1),
+        key + 'recorder_cpu_share': run.recorder_cpu / run.elapsed,
+        key + 'plant_late_ticks': int(run.plant['late_ticks']),
     }
 
 
@@ -144,7 +177,8 @@ def run() -> Dict[str, float]:
         rclpy.init(context=context, signal_handler_options=SignalHandlerOptions.NO)
         try:
             for name, rate in RATES.items():
-                figures.update(_loop(context, log_dir, name, rate))
+                run = record_realtime_loop(context, log_dir, f'recorder-{name}', rate, DURATION)
+                figures.update(loss_figures(run, rate, f'recorder.{name}.'))
         finally:
             rclpy.try_shutdown(context=context)
     return figures
