@@ -5,10 +5,12 @@ A lockstep run publishes state k (stamp k / rate) and waits for the command answ
 is the control law at that state; the plant then holds that force for one tick. ``run_from_result``
 takes these from a ``simulate(..., control='sampled')`` result sampled at the tick rate;
 ``lockstep_run`` steps the core ``Plant`` itself (the code path of the plant node), which also
-allows parameter changes during the run. ``write_log`` writes what the recorder would: profile
-``ros2``, ``ros2msg`` schemas from ``msgdefs.full_definition``, CDR payloads, channel metadata
-``offered_qos_profiles``, the ``impact_sim_ros.parameters`` metadata at the start, /clock,
-/diagnostics and /parameter_events, and rosbag2's ``rosbag2`` metadata record at the end.
+allows parameter changes during the run; ``realtime_run`` steps it as the realtime plant node
+does, stalls and catch-up bursts included, with the recorder's receive times. ``write_log``
+writes what the recorder would: profile ``ros2``, ``ros2msg`` schemas from
+``msgdefs.full_definition``, CDR payloads, channel metadata ``offered_qos_profiles``, the
+``impact_sim_ros.parameters`` metadata at the start, /clock, /diagnostics and
+/parameter_events, and rosbag2's ``rosbag2`` metadata record at the end.
 
 State and command payloads are built from a template with numpy (fast); the templates' field
 offsets are checked against mcap_ros2's encoder in the tests.
@@ -89,6 +91,12 @@ class Run:
     force: np.ndarray
     changes: List[Tuple[int, str, str, float]] = field(default_factory=list)
     result: object = None
+    # Of a realtime run (``realtime_run``), else None: when the recorder received each state
+    # and the command answering it [ns from the start of the run], and per tick the state
+    # whose command the plant held (-1: none, or stale, so f = 0).
+    state_receipt_ns: Optional[np.ndarray] = None
+    command_receipt_ns: Optional[np.ndarray] = None
+    held_command: Optional[np.ndarray] = None
 
     def __len__(self) -> int:
         return int(self.stamp_ns.size)
@@ -97,6 +105,10 @@ class Run:
         """Return a copy with some arrays replaced (the others copied)."""
         names = ('stamp_ns', 'x1', 'v1', 'x2', 'v2', 'fw', 'force')
         values = {name: np.array(arrays.get(name, getattr(self, name))) for name in names}
+        for name in ('state_receipt_ns', 'command_receipt_ns', 'held_command'):
+            value = arrays.get(name, getattr(self, name))
+            if value is not None:
+                values[name] = np.array(value)
         return replace(self, changes=list(self.changes), **values)
 
 
@@ -146,6 +158,70 @@ def lockstep_run(scenario, duration: float, rate: float = 1000.0,
     return Run(scenario=scenario, rate=rate, stamp_ns=stamps, x1=out[:, 0], v1=out[:, 1],
                x2=out[:, 2], v2=out[:, 3], fw=out[:, 4], force=out[:, 5],
                changes=list(changes))
+
+
+def realtime_run(scenario, duration: float, rate: float = 1000.0,
+                 stalls: Sequence[Tuple[int, float]] = (), answer_latency: float = 4e-4,
+                 command_timeout: float = 0.05, commands_per_tick: Optional[int] = None,
+                 tick_compute: float = 2e-5) -> Run:
+    """
+    Step the core ``Plant`` as the realtime plant node does, on a simulated wall clock.
+
+    The plant's timer is due every 1 / ``rate`` s of wall time from 0, when state 0 is
+    published. A stall ``(tick, seconds)`` delays the callback that would advance from ``tick``
+    by ``seconds``; like every callback it integrates every tick due by then, here in a burst
+    of ``tick_compute`` s per tick, publishing each state, with the force held. The controller
+    answers state k with the control law at it; the answer reaches the plant and the recorder
+    ``answer_latency`` s after the state was published. Before a callback advances, the plant
+    takes the commands that have reached it, in order, at most ``commands_per_tick`` of them
+    (None: all; 1: an executor that takes one message per cycle and has no idle time, as the
+    node's on a loaded machine), and holds the last one taken; it applies f = 0 while that
+    one was taken more than ``command_timeout`` s before, or none has come. The recorder
+    receives each state 20 us after it was published.
+
+    Returns a ``Run`` with ``state_receipt_ns``, ``command_receipt_ns`` and ``held_command``.
+    """
+    plant = Plant(scenario.plant, scenario.initial, rate)
+    gains = scenario.gains
+    ticks = int(round(duration * rate))
+    period_ns = int(round(1e9 / rate))
+    latency_ns = int(round(answer_latency * 1e9))
+    timeout_ns = int(round(command_timeout * 1e9))
+    compute_ns = int(round(tick_compute * 1e9))
+    rows, stamps, published = [], [], []
+    held_command = np.full(ticks, -1, dtype=np.int64)
+
+    def publish(now_ns: int) -> None:
+        x, fw = plant.state, plant.fw
+        rows.append((x[0], x[1], x[2], x[3], fw, control_force(x[0], x[1], fw, gains)))
+        stamps.append(plant.stamp_ns)
+        published.append(now_ns)
+
+    publish(0)
+    late = dict(stalls)
+    taken = 0  # commands the plant has taken (answers to states 0 .. taken - 1)
+    taken_at: Optional[int] = None
+    callback = 1
+    while plant.tick < ticks:
+        now = callback * period_ns + int(round(late.pop(plant.tick, 0.0) * 1e9))
+        limit = len(published) if commands_per_tick is None else taken + commands_per_tick
+        while taken < min(limit, len(published)) and published[taken] + latency_ns <= now:
+            taken += 1
+            taken_at = now
+        clock = now
+        while plant.tick < min(now // period_ns, ticks):
+            fresh = taken_at is not None and now - taken_at <= timeout_ns
+            held_command[plant.tick] = taken - 1 if fresh else -1
+            plant.step(rows[taken - 1][5] if fresh else 0.0)
+            clock += compute_ns
+            publish(clock)
+        callback = now // period_ns + 1
+    out = np.array(rows)
+    published = np.array(published, dtype=np.int64)
+    return Run(scenario=scenario, rate=rate, stamp_ns=np.array(stamps, dtype=np.int64),
+               x1=out[:, 0], v1=out[:, 1], x2=out[:, 2], v2=out[:, 3], fw=out[:, 4],
+               force=out[:, 5], state_receipt_ns=published + 20_000,
+               command_receipt_ns=published + latency_ns, held_command=held_command)
 
 
 @functools.lru_cache(maxsize=None)
@@ -286,14 +362,23 @@ def write_log(target, run: Run, *, topics: Optional[Sequence[str]] = None,
                             parameters_metadata(run.scenario, run.rate, mode))
     counts = dict.fromkeys(topics, 0)
     sequence = dict.fromkeys(topics, 0)
+    # A realtime run's messages are written in the order the recorder received them.
+    timed = run.state_receipt_ns is not None
+    received: List[Tuple[int, int, str, bytes]] = []
 
-    def add(topic: str, log_time: int, payload: bytes) -> None:
-        if topic not in channels:
-            return
+    def write(topic: str, log_time: int, payload: bytes) -> None:
         writer.add_message(channels[topic], log_time=log_time, data=payload,
                            publish_time=log_time, sequence=sequence[topic])
         sequence[topic] += 1
         counts[topic] += 1
+
+    def add(topic: str, log_time: int, payload: bytes) -> None:
+        if topic not in channels:
+            return
+        if timed:
+            received.append((log_time, len(received), topic, payload))
+        else:
+            write(topic, log_time, payload)
 
     states = state_payloads(run)
     commands = command_payloads(run)
@@ -307,7 +392,7 @@ def write_log(target, run: Run, *, topics: Optional[Sequence[str]] = None,
     ticks_per_second = max(int(round(run.rate)), 1)
     for k in range(len(run)):
         stamp = int(run.stamp_ns[k])
-        wall = WALL_START_NS + stamp
+        wall = WALL_START_NS + (int(run.state_receipt_ns[k]) - 20_000 if timed else stamp)
         for node, name, value in events.get(k, []):
             add('/parameter_events', wall - 5_000,
                 bytes(encode[PARAMETER_EVENT_TYPE](parameter_event(wall - 5_000, node, name,
@@ -317,10 +402,14 @@ def write_log(target, run: Run, *, topics: Optional[Sequence[str]] = None,
         add('/plant/state', wall + 20_000, states[k].tobytes())
         for topic, payload in extras.get(k, []):
             add(topic, wall + 30_000, payload)
-        add('/controller/command', wall + 60_000, commands[k].tobytes())
+        answered = (WALL_START_NS + int(run.command_receipt_ns[k]) if timed
+                    else wall + 60_000)
+        add('/controller/command', answered, commands[k].tobytes())
         if k % ticks_per_second == 0:
             add('/diagnostics', wall + 80_000,
                 bytes(encode[DIAGNOSTICS_TYPE](_diagnostics(stamp))))
+    for log_time, _, topic, payload in sorted(received):
+        write(topic, log_time, payload)
     if finish:
         end = WALL_START_NS + int(run.stamp_ns[-1]) + 100_000
         info = {'rosbag2_bagfile_information': {

@@ -24,7 +24,7 @@ from impact_sim_ros.core.lyapunov import check_decrease
 from impact_sim_ros.core.params import ControllerGains
 from impact_sim_ros.core.plant import Plant
 from impact_sim_ros.core.scenario import preset, Scenario
-from mcap_fixtures import case_run, lockstep_run, log_bytes, Run, write_log
+from mcap_fixtures import case_run, lockstep_run, log_bytes, realtime_run, Run, write_log
 import numpy as np
 import pytest
 
@@ -237,6 +237,57 @@ def test_realtime_logs_allow_any_recent_command(tmp_path):
     assert any('realtime log' in warning for warning in analysis.warnings)
 
 
+COMMAND_TIMEOUT_TICKS = 50  # the fixture's plant.command_timeout, 0.05 s, at 1 kHz
+
+
+@pytest.fixture(scope='module')
+def stalled_run():
+    # Case 2 has no damping: a held force taken wrongly shows at once. The plant's timer stalls
+    # 0.12 s at t = 0.3 s; the late callback takes the command answering state 300, fresh by
+    # its receipt, and integrates the 120 missed ticks with it. Then, as on a loaded machine,
+    # the plant takes one command per callback: it holds commands 120 ticks old from then on.
+    return realtime_run(preset(2), 2.0, stalls=[(300, 0.12)], commands_per_tick=1)
+
+
+def test_realtime_catch_up_burst_after_a_stall_is_no_violation(tmp_path, stalled_run):
+    held = stalled_run.held_command
+    ticks = np.arange(held.size)
+    old = (held >= 0) & (ticks - held > COMMAND_TIMEOUT_TICKS)
+    # The scenario: many ticks hold a command stamped more than command_timeout before them
+    # (which a check of the commands stamped in the last command_timeout misses).
+    assert np.count_nonzero(old) > 1000
+    assert np.all(held[300:420] == 300)
+    analysis = analyse_run(stalled_run, tmp_path / 'stall.mcap', mode='realtime')
+    assert analysis.verdict == 'decrease', analysis.summary()
+    assert any('realtime log' in warning for warning in analysis.warnings)
+    # As a lockstep log (the command answering state k held in tick k) it is no valid run.
+    assert analyse_run(stalled_run, tmp_path / 'stall_lockstep.mcap',
+                       mode='lockstep').verdict == 'violated'
+
+
+def test_planted_increase_in_a_realtime_log_is_a_violation(tmp_path, stalled_run):
+    planted = stalled_run.copy()
+    index = 200  # before the first impact: the wall rests
+    assert planted.v2[index] == 0.0
+    planted.v2[index] = 0.05
+    analysis = analyse_run(planted, tmp_path / 'planted_realtime.mcap', mode='realtime')
+    assert analysis.verdict == 'violated'
+    assert [violation['t'] for violation in analysis.violations] == [0.2]
+    # No candidate force explains it: the excess is still most of the planted m2 x2'^2.
+    assert analysis.violations[0]['excess'] > 0.9 * 10.0 * 0.05 ** 2
+
+
+def test_realtime_commands_count_from_their_receipt(tmp_path):
+    # The controller answers 20 ms late; the plant holds each command from its receipt on, so
+    # the log (the recorder's receive times) explains every tick. Logged as received 30 ms
+    # later than the plant used them, the commands held cannot explain the ticks any more.
+    run = realtime_run(preset(2), 2.0, answer_latency=0.02)
+    assert analyse_run(run, tmp_path / 'late.mcap', mode='realtime').verdict == 'decrease'
+    shifted = run.copy(command_receipt_ns=run.command_receipt_ns + 30_000_000)
+    analysis = analyse_run(shifted, tmp_path / 'shifted.mcap', mode='realtime')
+    assert analysis.verdict == 'violated'
+
+
 def test_lost_messages_are_gaps_not_violations(tmp_path):
     run = case_run(3, DURATION)
     keep = np.r_[0:1000, 1100:len(run)]
@@ -261,3 +312,41 @@ def test_parameters_from_a_scenario(tmp_path):
     wrong = Scenario(plant=preset(3).plant.replace(H=2e4), gains=preset(3).gains,
                      initial=preset(3).initial)
     assert any('recorded fw differs' in warning for warning in analyze(log, wrong).warnings)
+
+
+class _Samples:
+    def __init__(self, stamps_ms, received_ms):
+        self.stamp_ns = np.asarray(stamps_ms, dtype=np.int64) * 1_000_000
+        self.log_time_ns = (np.asarray(received_ms, dtype=np.float64) * 1e6).astype(np.int64)
+
+    def __len__(self):
+        return self.stamp_ns.size
+
+
+def test_command_outages_follow_the_plants_rule():
+    from impact_sim_ros.core.log_analysis import command_outages
+    ticks = np.arange(400)
+    # States every 1 ms of wall time; each answered 0.4 ms later, except states 100..249
+    # (the controller dead), and a 70 ms stall of the plant itself after state 300.
+    published = ticks + 1000.0
+    published[301:] += 70.0
+    states = _Samples(ticks, published)
+    answered = [k for k in ticks if not 100 <= k < 250]
+    commands = _Samples(answered, published[answered] + 0.4)
+    outages = command_outages(states, commands, 0.05)
+    assert len(outages) == 1, outages
+    outage = outages[0]
+    # Silent after the command answering state 99 (received at 1099.4 ms); f = 0 from the
+    # tick after state 150 (published more than 50 ms after it) to the tick after state 249;
+    # from state 250 on its answer is held. The plant's own stall is no outage.
+    assert outage['t_start'] == pytest.approx(0.099)
+    assert outage['t_end'] == pytest.approx(0.250)
+    assert outage['ticks'] == 250 - 150
+    assert outage['wall_s'] == pytest.approx(0.1496, abs=1e-6)
+    assert not outage['ongoing']
+    # None yet at the start: the plant holds 0 until the first command; and dead at the end.
+    late = _Samples(answered[60:], published[answered[60:]] + 0.4)
+    found = command_outages(states, late, 0.05)
+    assert found[0]['t_start'] == 0.0 and found[0]['ticks'] > 0
+    dead = _Samples(ticks[:50], published[:50] + 0.4)
+    assert command_outages(states, dead, 0.05)[-1]['ongoing']

@@ -1,16 +1,19 @@
 """The MCAP log reader and rosbag2's message definitions, on logs written by the tests."""
 
 import os
+import re
 import struct
 
-from impact_sim_ros.core.log_reader import LogError, read_log
+from impact_sim_ros.core import log_reader
+from impact_sim_ros.core.log_reader import LogError, read_log, scan_log
 from impact_sim_ros.core.msgdefs import (
     DefinitionNotFoundError, DELIMITER, field_dependencies, full_definition)
 from mcap.records import Schema
 from mcap.writer import CompressionType, IndexType
 from mcap_fixtures import (
-    case_run, command_message, encoders, lockstep_run, log_bytes, state_message,
-    state_payloads, write_log, write_other_package_log)
+    case_run, command_message, command_payloads, encoders, lockstep_run, log_bytes,
+    state_message, state_payloads, STATE_POSITION, STATE_VELOCITY, write_log,
+    write_other_package_log)
 from mcap_ros2.decoder import DecoderFactory
 from mcap_ros2.reader import read_ros2_messages
 import numpy as np
@@ -245,6 +248,161 @@ def test_odd_messages_are_decoded_one_by_one_or_skipped(tmp_path):
     assert "name = ['wall', 'manipulator'] must be ['manipulator', 'wall']" in text
     assert '3/2/2 entries' in text
     assert log.decode['/plant/state'].skipped == 3
+
+
+def short_run(ticks):
+    run = case_run(3, 20.0)
+    return run.copy(**{name: getattr(run, name)[:ticks] for name in (
+        'stamp_ns', 'x1', 'v1', 'x2', 'v2', 'fw', 'force')})
+
+
+def patched(payload, offset, value):
+    data = bytearray(payload)
+    data[offset] = value
+    return bytes(data)
+
+
+@pytest.mark.parametrize('block_rows', [None, 7], ids=['default-blocks', 'blocks-of-7'])
+def test_a_layout_byte_that_differs_splits_the_group(tmp_path, monkeypatch, block_rows):
+    # Payloads of one length are compared as 8-byte words with the value bytes masked out.
+    # Each message below differs from the regular ones in one byte outside the values, some
+    # in a word shared with values (the sequence lengths at 56 and 76 sit next to doubles):
+    # none may be decoded with the regular layout.
+    if block_rows is not None:
+        monkeypatch.setattr(log_reader, '_BLOCK_ROWS', block_rows)
+    run = short_run(300)
+    regular = state_payloads(run)
+    half = 500_000
+
+    def variant(tick, offset, value):
+        payload = bytearray(regular[tick].tobytes())
+        payload[4:12] = regular[tick, 4:12].tobytes()
+        stamp = int(run.stamp_ns[tick] + half)
+        payload[4:8] = struct.pack('<i', stamp // 1_000_000_000)
+        payload[8:12] = struct.pack('<I', stamp % 1_000_000_000)
+        return patched(bytes(payload), offset, value), stamp
+
+    other_frame, frame_stamp = variant(100, 16, ord('W'))  # frame_id 'World'
+    padded, padded_stamp = variant(120, 22, 0xAB)  # the padding after frame_id
+    wrong_name, _ = variant(140, 48, ord('W'))  # name 'Wall'
+    three_positions, _ = variant(160, 56, 3)  # position has 3 entries: CDR for another layout
+    three_velocities, _ = variant(180, STATE_VELOCITY - 8, 3)  # the word holds x2's end
+    assert STATE_POSITION - 4 == 56
+    path = tmp_path / 'one_byte.mcap'
+    write_log(path, run, extra_messages=[
+        ('/plant/state', 100, other_frame), ('/plant/state', 120, padded),
+        ('/plant/state', 140, wrong_name), ('/plant/state', 160, three_positions),
+        ('/plant/state', 180, three_velocities)])
+    log = read_log(str(path))
+    states = log.states
+    assert len(states) == len(run) + 2
+    for tick, stamp in ((100, frame_stamp), (120, padded_stamp)):
+        row = np.flatnonzero(states.stamp_ns == stamp)[0]
+        assert (states.x1[row], states.v1[row], states.x2[row], states.v2[row],
+                states.fw[row]) == (run.x1[tick], run.v1[tick], run.x2[tick], run.v2[tick],
+                                    run.fw[tick])
+    regular_rows = np.isin(states.stamp_ns, run.stamp_ns)
+    for name in ('x1', 'v1', 'x2', 'v2', 'fw'):
+        np.testing.assert_array_equal(getattr(states, name)[regular_rows], getattr(run, name))
+    stats = log.decode['/plant/state']
+    assert stats.skipped == 3
+    assert stats.vectorised == len(run) and stats.single == 2
+    text = ' | '.join(log.warnings)
+    assert "name = ['manipulator', 'Wall']" in text
+
+
+def test_scan_log_gives_every_message_undecoded(tmp_path):
+    run = short_run(1500)
+    path = tmp_path / 'scan.mcap'
+    counts = write_log(path, run, chunk_size=8192)
+    records = scan_log(str(path))
+    assert not records.truncated and records.warnings == [] and records.chunks > 10
+    assert records.profile == 'ros2'
+    assert records.counts() == {topic: count for topic, count in counts.items() if count}
+    assert len(records) == sum(counts.values())
+    topics = {channel.topic: channel for channel in records.channels.values()}
+    assert topics['/plant/state'].schema_name == 'sensor_msgs/msg/JointState'
+    assert topics['/plant/state'].message_encoding == 'cdr'
+    assert 'offered_qos_profiles' in topics['/plant/state'].metadata
+    states = np.flatnonzero(records.channel_id == topics['/plant/state'].channel_id)
+    commands = np.flatnonzero(records.channel_id == topics['/controller/command'].channel_id)
+    expected_states, expected_commands = state_payloads(run), command_payloads(run)
+    for k in (0, 1, 700, len(run) - 1):
+        assert records.payload(states[k]) == expected_states[k].tobytes()
+        assert records.payload(commands[k]) == expected_commands[k].tobytes()
+    assert np.all(np.diff(records.log_time_ns[states]) > 0)
+    assert [record.name for record in records.metadata] == ['impact_sim_ros.parameters',
+                                                            'rosbag2']
+    data = path.read_bytes()
+    path.write_bytes(data[:len(data) // 2])
+    cut = scan_log(str(path))
+    assert cut.truncated and 0 < len(cut) < len(records)
+    np.testing.assert_array_equal(cut.log_time_ns, records.log_time_ns[:len(cut)])
+
+
+def chunk_records(data):
+    """(position, body start, body length) of every top-level chunk record of a log."""
+    found, position = [], 8
+    while position + 9 <= len(data):
+        opcode, length = struct.unpack_from('<BQ', data, position)
+        if opcode == 0x06:
+            found.append((position, position + 9, length))
+        if opcode in (0x0F, 0x02):
+            break
+        position += 9 + length
+    return found
+
+
+@pytest.mark.parametrize('compression', [CompressionType.ZSTD, CompressionType.NONE],
+                         ids=['zstd', 'uncompressed'])
+def test_broken_chunks_are_skipped_with_a_warning(tmp_path, compression):
+    run = short_run(1500)
+    data = bytearray(log_bytes(run, chunk_size=8192, compression=compression))
+    chunks = chunk_records(data)
+    assert len(chunks) > 10
+    # Chunk 3: a flipped byte in its records (CRC mismatch, or no zstd frame any more).
+    _, body, length = chunks[3]
+    data[body + length - 40] ^= 0xFF
+    # Chunks 6 and 8: their uncompressed size claims a byte more, a byte less than there is.
+    for chunk, change in ((6, 1), (8, -1)):
+        _, body, _ = chunks[chunk]
+        size = struct.unpack_from('<Q', data, body + 16)[0]
+        struct.pack_into('<Q', data, body + 16, size + change)
+    path = tmp_path / 'broken.mcap'
+    path.write_bytes(bytes(data))
+    log = read_log(str(path))
+    assert not log.truncated
+    skipped = {int(re.search(r'at byte (\d+)', warning).group(1)): warning
+               for warning in log.warnings if warning.startswith('skipped a')}
+    assert sorted(skipped) == [chunks[chunk][0] for chunk in (3, 6, 8)], log.warnings
+    for chunk in (6, 8):
+        assert 'size or CRC mismatch' in skipped[chunks[chunk][0]]
+    # Every state of the other chunks is there, in order and exact.
+    assert 0.7 * len(run) < len(log.states) < len(run)
+    rows = np.searchsorted(run.stamp_ns, log.states.stamp_ns)
+    np.testing.assert_array_equal(run.stamp_ns[rows], log.states.stamp_ns)
+    np.testing.assert_array_equal(run.x1[rows], log.states.x1)
+
+
+def test_a_wrong_message_index_falls_back_to_walking_the_chunk(tmp_path):
+    run = short_run(1500)
+    data = bytearray(log_bytes(run, chunk_size=8192))
+    chunks = chunk_records(data)
+    # The message index records follow their chunk: shift one entry's offset by a byte.
+    position, body, length = chunks[4]
+    index = body + length
+    opcode, _ = struct.unpack_from('<BQ', data, index)
+    assert opcode == 0x07
+    offset_field = index + 9 + 2 + 4 + 8  # channel id, array length, first log time
+    struct.pack_into('<Q', data, offset_field,
+                     struct.unpack_from('<Q', data, offset_field)[0] + 1)
+    path = tmp_path / 'index.mcap'
+    path.write_bytes(bytes(data))
+    log = read_log(str(path))
+    assert log.warnings == []
+    np.testing.assert_array_equal(log.states.stamp_ns, run.stamp_ns)
+    np.testing.assert_array_equal(log.states.v2, run.v2)
+    np.testing.assert_array_equal(log.commands.f, run.force)
 
 
 def test_repeated_stamps_keep_the_first(tmp_path):

@@ -8,9 +8,9 @@ from the installed message packages). So a recorded ``/plant/state`` stream can 
 controller, or a recording be watched again with ``ros2 topic echo`` or rviz.
 
 Reading. The log is read by the log reader's record walker
-(``impact_sim_ros.core.log_reader``): a truncated log (killed recorder) is replayed up to its
-last complete record, with a warning; chunks that are corrupt are skipped with a warning. The
-messages are replayed in log-time order.
+(``impact_sim_ros.core.log_reader.scan_log``): a truncated log (killed recorder) is replayed
+up to its last complete record, with a warning; chunks that are corrupt are skipped with a
+warning. The messages are replayed in log-time order.
 
 Timing. With ``--rate-scale X`` (default 1) message ``i`` is published at
 ``start + (log_time[i] - log_time[0]) / X`` on the steady clock (``time.monotonic``);
@@ -51,10 +51,13 @@ import os
 import signal
 import sys
 import time
-from typing import Callable, Dict, List, Optional, Sequence
+from typing import Callable, Dict, List, Optional, Sequence, TYPE_CHECKING
 
 from impact_sim_ros.cli import check_domain_id, CommandError, one_line, read_log_file
 import numpy as np
+
+if TYPE_CHECKING:  # imported when a log is read: mcap and yaml are not needed for --help
+    from impact_sim_ros.core.log_reader import LogRecords
 
 NAME = 'replay'
 NODE_NAME = 'impact_sim_replay'
@@ -219,8 +222,9 @@ class Plan:
     ----------
     topics : list of Topic
         The replayed topics, the primary one first.
-    buffer : bytes
-        The log's message records; payload ``i`` is ``buffer[offset[i]:offset[i] + length[i]]``.
+    buffer : numpy.ndarray of uint8
+        The log's payloads (``LogRecords.buffer``); payload ``i`` is
+        ``buffer[offset[i]:offset[i] + length[i]]``.
     topic_index, offset, length, log_time : numpy.ndarray of int64
         Per message, in replay (log-time) order: its topic (index into ``topics``), payload
         position and MCAP log time [ns].
@@ -233,7 +237,7 @@ class Plan:
 
     path: str
     topics: List[Topic]
-    buffer: bytes
+    buffer: np.ndarray
     topic_index: np.ndarray
     offset: np.ndarray
     length: np.ndarray
@@ -253,7 +257,7 @@ class Plan:
     def payload(self, index: int) -> bytes:
         """Return the CDR payload of message ``index`` (replay order) as ``bytes``."""
         start = int(self.offset[index])
-        return self.buffer[start:start + int(self.length[index])]
+        return self.buffer[start:start + int(self.length[index])].tobytes()
 
     @property
     def span_ns(self) -> int:
@@ -287,22 +291,17 @@ def message_class(type_name: str):
     return cls
 
 
-def _read(path: str):
-    from impact_sim_ros.core.log_reader import _Scanner
-    scanner = _Scanner(path)
-    read_log_file(path, scanner.scan)
-    return scanner
+def _read(path: str) -> 'LogRecords':
+    from impact_sim_ros.core.log_reader import scan_log
+    return read_log_file(path, lambda: scan_log(path))
 
 
-def _problem(scanner, topic: str, channels: List[int], resolve) -> tuple:
+def _problem(records: 'LogRecords', topic: str, channels: List[int], resolve) -> tuple:
     """Return (type name, message class, problem or '') of a topic of the log."""
-    encodings = sorted({scanner.channels[cid].message_encoding for cid in channels})
+    encodings = sorted({records.channels[cid].message_encoding for cid in channels})
     if encodings != ['cdr']:
         return '', None, f'message encoding {", ".join(encodings)}: only cdr can be replayed'
-    names = set()
-    for cid in channels:
-        schema = scanner.schemas.get(scanner.channels[cid].schema_id)
-        names.add(schema.name if schema is not None else '')
+    names = {records.channels[cid].schema_name for cid in channels}
     if '' in names:
         return '', None, 'no schema: the message type is unknown'
     if len(names) > 1:
@@ -340,31 +339,23 @@ def load_plan(path: str, topics: Optional[Sequence[str]] = None,
 
     """
     path = os.fspath(path)
-    scanner = _read(path)
-    warnings = list(scanner.warnings)
-    messages = scanner.messages
-    if messages.channel:
-        channel = np.concatenate(messages.channel)
-        log_time = np.concatenate(messages.log_time)
-        offset = np.concatenate(messages.offset)
-        length = np.concatenate(messages.length)
-    else:
-        channel = log_time = offset = length = np.empty(0, dtype=np.int64)
-    buffer = b''.join(scanner.pieces)
-    scanner.pieces = []
+    records = _read(path)
+    warnings = list(records.warnings)
+    channel, log_time = records.channel_id, records.log_time_ns
+    offset, length = records.offset, records.length
 
     by_topic: Dict[str, List[int]] = {}
-    for cid, record in sorted(scanner.channels.items()):
+    for cid, record in sorted(records.channels.items()):
         by_topic.setdefault(record.topic, []).append(cid)
     ids, tallies = np.unique(channel, return_counts=True)
     per_channel = dict(zip(ids.tolist(), tallies.tolist()))
     counts = {topic: sum(per_channel.get(cid, 0) for cid in cids)
               for topic, cids in by_topic.items()}
-    orphans = sum(tally for cid, tally in per_channel.items() if cid not in scanner.channels)
+    orphans = sum(tally for cid, tally in per_channel.items() if cid not in records.channels)
     if orphans:
         warnings.append(f'{orphans} message(s) on channels without a channel record; '
                         'not replayed')
-    truncated_note = ' (the file is truncated)' if scanner.truncated else ''
+    truncated_note = ' (the file is truncated)' if records.truncated else ''
     listed = ', '.join(f'{topic} ({counts[topic]})' for topic in sorted(by_topic)) or 'none'
 
     explicit = topics is not None
@@ -385,7 +376,7 @@ def load_plan(path: str, topics: Optional[Sequence[str]] = None,
             wanted.insert(0, STATE_TOPIC)
     selected: List[Topic] = []
     for topic in wanted:
-        type_name, cls, problem = _problem(scanner, topic, by_topic[topic], resolve)
+        type_name, cls, problem = _problem(records, topic, by_topic[topic], resolve)
         if problem:
             if explicit:
                 raise CommandError(f'--topics {topic}: cannot be replayed: {problem}')
@@ -397,16 +388,17 @@ def load_plan(path: str, topics: Optional[Sequence[str]] = None,
         raise CommandError(f'{path}: no messages to replay{truncated_note}; topics '
                            f'(messages): {listed}')
 
-    lookup = np.full(max(max(scanner.channels, default=0), int(channel.max(initial=0))) + 1,
+    lookup = np.full(max(max(records.channels, default=0), int(channel.max(initial=0))) + 1,
                      -1, dtype=np.int64)
     for index, topic in enumerate(selected):
         lookup[topic.channels] = index
     topic_index = lookup[channel] if channel.size else channel
     chosen = np.flatnonzero(topic_index >= 0)
     order = chosen[np.argsort(log_time[chosen], kind='stable')]
-    return Plan(path=path, topics=selected, buffer=buffer, topic_index=topic_index[order],
-                offset=offset[order], length=length[order], log_time=log_time[order],
-                counts=counts, truncated=scanner.truncated, warnings=warnings)
+    return Plan(path=path, topics=selected, buffer=records.buffer,
+                topic_index=topic_index[order], offset=offset[order], length=length[order],
+                log_time=log_time[order], counts=counts, truncated=records.truncated,
+                warnings=warnings)
 
 
 # -- ROS ----------------------------------------------------------------------------------
@@ -614,7 +606,9 @@ class Replayer:
         plan = self.plan
         publish = [publisher.publish for publisher in self.publishers]
         topic_index = plan.topic_index.tolist()
-        buffer, offsets, lengths = plan.buffer, plan.offset.tolist(), plan.length.tolist()
+        # rclpy publishes ``bytes`` as a serialized message: one copy of each payload.
+        buffer = memoryview(plan.buffer)
+        offsets, lengths = plan.offset.tolist(), plan.length.tolist()
         paced = self.pace_topic is not None
         timed = scale > 0.0
         first_ns = int(plan.log_time[0]) if len(plan) else 0
@@ -630,7 +624,7 @@ class Replayer:
             if paced and index == 0:
                 self._pace()
             start = offsets[k]
-            publish[index](buffer[start:start + lengths[k]])
+            publish[index](bytes(buffer[start:start + lengths[k]]))
             sent_per_topic[index] += 1
             self.sent = k + 1
             progress.update(self.sent)

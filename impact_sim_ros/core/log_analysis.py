@@ -75,10 +75,41 @@ tick in cases 1 and 2) are explained by M_k and not flagged. The check does not 
 smaller than the tick's own dissipation (V still falls): the energy balance residual does.
 
 The force held in each tick: in lockstep (``plant.mode`` = lockstep, or unknown) the command
-stamped with the state's stamp, else the latest earlier command, else the law at the state. In
-realtime the log does not say which command a tick held; every command of the last
-``command_timeout`` before the state and 0 (the stale-command fallback) are possible, and the
-check takes the one that explains the most (it is weaker for realtime logs).
+stamped with the state's stamp, else the latest earlier command, else the law at the state.
+
+Realtime logs
+-------------
+In realtime the log does not say which command a tick held. The plant holds the last command
+it has taken from its subscription (the commands come in their stamp order) and f = 0 once that
+one is older than ``command_timeout``; a late tick integrates the missed ticks in a burst with
+the command held then. When the plant took a command is in no log. The plant now takes every
+queued command at each tick, by its DDS reception time; plants before that took them one per
+executor cycle, so on a loaded machine they held commands that arrived seconds before (3.4 s
+seen), each fresh by its taking, whatever its stamp. The check holds for both. So the
+candidates of tick k -> k+1 are 0 and the commands
+
+a. answering a state published before the tick was computed: stamp <= t_k;
+b. that had reached the plant before it published state k+1. A command reaches the plant and
+   the recorder at nearly the same time, and the recorder's log time is the DDS reception
+   time, which its executor does not delay: the recorder received them before it received
+   state k+1, give or take ``RECEIPT_MARGIN``;
+c. not older than a command the plant held at an earlier tick: the held command only moves
+   forward.
+
+The check passes if some sequence of held forces, each a candidate of its tick and the commands
+in order, explains every tick. That is decided exactly, tick by tick: the earliest command the
+plant can still hold moves forward only at a tick that neither it nor 0 explains, to the first
+command that does; a tick that no candidate explains is a violation. The check is weaker than in
+lockstep: it catches energy that no command the plant can have held explains (an impulse, a rise
+beyond ``2 max|F| |dx1|``), not a held force that is off by less than the spread of the
+candidates. The excess and the energy balance reported for a realtime log are those of one
+explaining candidate per tick, the one of a few (0, the command the check settled on, the newest
+ones) that closes the tick's energy balance best.
+
+Each time the plant held f = 0 because the controller had been silent for longer than
+``command_timeout`` after a state (``command_outages``: the plant's rule on the recorder's
+receive times) is listed ("controller silent" in the summary): a controller that died or
+stalled, or none yet at the start.
 
 Energy balance
 --------------
@@ -117,7 +148,16 @@ MAX_LISTED_VIOLATIONS = 1000
 _PLANT_DEFAULTS = inspect.signature(Plant.__init__).parameters
 DEFAULT_RTOL = float(_PLANT_DEFAULTS['rtol'].default)
 DEFAULT_ATOL = float(_PLANT_DEFAULTS['atol'].default)
+# Realtime logs: the plant and the recorder receive a command at (nearly) the same time; the
+# recorder's receive time (the log time) may lag the plant's by at most this [s].
+RECEIPT_MARGIN = 0.005
+MAX_LISTED_OUTAGES = 10
+# The plant's command_timeout when the log does not say [s] (the node's default).
 DEFAULT_COMMAND_TIMEOUT = 0.05
+# Realtime check: commands tried one by one before the rest of a tick's candidates at once, and
+# the newest candidates tried for the force reported.
+_SCAN_AHEAD = 32
+_REPORT_DEPTH = 8
 _CONTROLLER_DEFAULTS = {'Kf': 0.0, 'xd': 0.0}
 
 
@@ -198,6 +238,8 @@ class Analysis:
     energy_balance: Dict[str, object]
     impacts: List[Impact]
     convergence: Dict[str, object]
+    # Realtime: each time the commands stopped for longer than command_timeout (f = 0 held).
+    command_outages: List[Dict[str, object]]
     segments: List[Dict[str, object]]
     params: Dict[str, object]
     log: Dict[str, object]
@@ -247,6 +289,7 @@ class Analysis:
             'energy_balance': self.energy_balance,
             'impacts': self.impact_json(),
             'convergence': self.convergence,
+            'command_outages': self.command_outages,
             'segments': self.segments,
             'params': self.params,
             'log': self.log,
@@ -317,6 +360,14 @@ class Analysis:
         if pressed is not None:
             lines.append(f'final force:    fw = {pressed["fw_end"]:.6g} N, equilibrium '
                          f'{pressed["fw_equilibrium"]:.6g} N')
+        for outage in self.command_outages[:MAX_LISTED_OUTAGES]:
+            end = ('the end of the log' if outage['ongoing']
+                   else f't = {outage["t_end"]:.6g} s')
+            lines.append(f'controller silent: t = {outage["t_start"]:.6g} s .. {end} '
+                         f'({outage["wall_s"]:.3g} s without a command; f = 0 held after '
+                         f'{outage["command_timeout"]:g} s)')
+        if len(self.command_outages) > MAX_LISTED_OUTAGES:
+            lines.append(f'  ... {len(self.command_outages) - MAX_LISTED_OUTAGES} more')
         return '\n'.join(lines)
 
 
@@ -427,9 +478,9 @@ def _segment(index, start, stop, states, plant, gains, notes) -> Segment:
 
 # -- the held force ----------------------------------------------------------------------------
 
-def _held_forces(stamp_ns: np.ndarray, commands, law: np.ndarray, dx1: np.ndarray,
-                 realtime: bool, timeout_ns: int, counts: Dict[str, int]) -> np.ndarray:
-    """Force held over each tick k -> k+1 (see the module docstring), one per tick."""
+def _held_forces(stamp_ns: np.ndarray, commands, law: np.ndarray,
+                 counts: Dict[str, int]) -> np.ndarray:
+    """Force held over each tick k -> k+1 of a lockstep log (module docstring), one per tick."""
     ticks = stamp_ns[:-1]
     if len(commands) == 0:
         counts['law'] += ticks.size
@@ -438,25 +489,118 @@ def _held_forces(stamp_ns: np.ndarray, commands, law: np.ndarray, dx1: np.ndarra
     latest = np.searchsorted(cstamp, ticks, side='right') - 1
     has = latest >= 0
     safe = np.maximum(latest, 0)
-    if not realtime:
-        exact = has & (cstamp[safe] == ticks)
-        counts['exact'] += int(np.count_nonzero(exact))
-        counts['held'] += int(np.count_nonzero(has & ~exact))
-        counts['law'] += int(np.count_nonzero(~has))
-        return np.where(has, cforce[safe], law[:-1])
-    earliest = np.searchsorted(cstamp, ticks - timeout_ns, side='left')
-    width = np.where(has, latest - earliest + 1, 0)
-    high = np.zeros(ticks.size)
-    low = np.zeros(ticks.size)
-    for offset in range(int(width.max()) if width.size else 0):
-        index = earliest + offset
-        valid = offset < width
-        value = cforce[np.minimum(index, cforce.size - 1)]
-        high = np.where(valid, np.maximum(high, value), high)
-        low = np.where(valid, np.minimum(low, value), low)
-    counts['window'] += ticks.size
-    # The excess dV - M falls with 2 F dx1: take the candidate that explains the most.
-    return np.where(dx1 > 0.0, high, low)
+    exact = has & (cstamp[safe] == ticks)
+    counts['exact'] += int(np.count_nonzero(exact))
+    counts['held'] += int(np.count_nonzero(has & ~exact))
+    counts['law'] += int(np.count_nonzero(~has))
+    return np.where(has, cforce[safe], law[:-1])
+
+
+@dataclass
+class _Held:
+    """What the realtime check carries from one segment to the next."""
+
+    # The earliest command the plant can still hold (index into the log's commands): the
+    # plant holds commands in the order it receives them, which is their stamp order.
+    earliest: int = 0
+
+
+def _newest_receivable(stamp_ns: np.ndarray, log_time_ns: np.ndarray, commands) -> np.ndarray:
+    """
+    Per tick k -> k+1: the newest command the plant can have applied in it (-1: none).
+
+    That command answers a state published before the tick was computed (stamp <= the tick's
+    stamp) and reached the plant before state k+1 was published, so the recorder received it
+    before state k+1 (log times), within ``RECEIPT_MARGIN`` for the two receptions.
+    """
+    by_stamp = np.searchsorted(commands.stamp_ns, stamp_ns[:-1], side='right') - 1
+    # Largest j with log_time[j] <= limit: search the suffix minima (non-decreasing).
+    suffix_minimum = np.minimum.accumulate(commands.log_time_ns[::-1])[::-1]
+    limit = log_time_ns[1:] + int(RECEIPT_MARGIN * 1e9)
+    by_receipt = np.searchsorted(suffix_minimum, limit, side='right') - 1
+    return np.maximum.accumulate(np.minimum(by_stamp, by_receipt))
+
+
+def _realtime_forces(excess0: np.ndarray, dx1: np.ndarray, tolerance: np.ndarray,
+                     newest: np.ndarray, force: np.ndarray, residual0: np.ndarray, held: _Held,
+                     counts: Dict[str, int]) -> np.ndarray:
+    """
+    Force taken for each tick of a realtime log (see the module docstring), one per tick.
+
+    A force F explains tick k if ``excess0[k] - 2 F dx1[k] <= tolerance[k]`` (the excess is
+    linear in the held force). The candidates of tick k are 0 and the commands ``earliest ..
+    newest[k]``; the plant's commands go in order, so ``earliest`` only moves forward, to the
+    first command that explains a tick that neither it nor 0 explains (the least it must have
+    reached: a check that some monotone sequence of held commands explains every tick).
+    Ticks with a non-finite excess are left alone.
+
+    Returned: the force of each tick (for the reported excess and the energy balance). Of an
+    explained tick, the candidate that closes the tick's energy balance best (``residual0`` is
+    its residual with F = 0; F adds ``-2 F dx1``) among those that explain it: 0, the command
+    the check settled on and the last ``_REPORT_DEPTH`` candidates (among them the one held
+    when the loop keeps up). Of an unexplained tick (a violation), the candidate that explains
+    the most.
+    """
+    ticks = excess0.size
+    forces = force.tolist()
+    low = np.empty(ticks, dtype=np.int64)  # ``earliest`` at each tick
+    choice = np.full(ticks, -1, dtype=np.int64)  # command index, -1 for 0
+    unexplained: List[int] = []
+    earliest = held.earliest
+    for k, (e0, d, tol, top) in enumerate(zip(excess0.tolist(), dx1.tolist(),
+                                              tolerance.tolist(), newest.tolist())):
+        low[k] = earliest
+        if not (math.isfinite(e0) and math.isfinite(tol)):
+            continue
+        if earliest <= top and e0 - 2.0 * forces[earliest] * d <= tol:
+            choice[k] = earliest
+            continue
+        if e0 <= tol:
+            continue  # 0: the command held had gone stale, or none had come yet
+        found = -1
+        end = min(top, earliest + _SCAN_AHEAD)
+        for j in range(earliest + 1, end + 1):
+            if e0 - 2.0 * forces[j] * d <= tol:
+                found = j
+                break
+        if found < 0 and top > end:
+            rest = np.flatnonzero(e0 - 2.0 * force[end + 1:top + 1] * d <= tol)
+            if rest.size:
+                found = end + 1 + int(rest[0])
+        if found < 0:
+            unexplained.append(k)
+            continue
+        earliest = found
+        low[k] = earliest
+        choice[k] = found
+    held.earliest = earliest
+    counts['window'] += ticks
+
+    # Reported: of the explaining candidates tried, the one with the smallest residual.
+    values = np.where(choice >= 0, force[np.clip(choice, 0, max(force.size - 1, 0))], 0.0)
+    explained = np.isfinite(excess0) & np.isfinite(tolerance) & np.isfinite(residual0)
+    explained[unexplained] = False
+    score = np.where(explained, np.abs(residual0 - 2.0 * values * dx1), np.inf)
+    better = explained & (excess0 <= tolerance) & (np.abs(residual0) < score)
+    values[better], score[better] = 0.0, np.abs(residual0[better])
+    for depth in range(_REPORT_DEPTH):
+        candidate = newest - depth
+        usable = explained & (candidate >= low) & (candidate >= 0)
+        if not np.any(usable):
+            break
+        tried = force[np.clip(candidate, 0, force.size - 1)]
+        fit = np.abs(residual0 - 2.0 * tried * dx1)
+        better = usable & (excess0 - 2.0 * tried * dx1 <= tolerance) & (fit < score)
+        values[better], score[better] = tried[better], fit[better]
+    for k in unexplained:
+        span = force[low[k]:newest[k] + 1] if newest[k] >= low[k] else force[:0]
+        best = 0.0
+        if span.size:
+            extreme = float(span.max() if dx1[k] > 0.0 else span.min())
+            if extreme * dx1[k] > 0.0:
+                best = extreme
+        values[k] = best
+    return values
 
 
 # -- one segment -------------------------------------------------------------------------------
@@ -498,7 +642,52 @@ def _contact_fraction(contact: np.ndarray, u: np.ndarray, w: np.ndarray) -> np.n
     return fraction
 
 
-def _analyse_segment(segment: Segment, states, commands, realtime: bool, timeout_ns: int,
+def _tolerance(segment: Segment, x1, v1, x2, v2, fw, V, rest, hertz, h, dx1, own_trapezoid,
+               force_size, force: Optional[np.ndarray], rtol: float,
+               atol: float) -> np.ndarray:
+    """
+    Return the tolerance of each tick (module docstring) for the held ``force``.
+
+    ``force_size`` is ``|force|``; with ``force`` None (a realtime log, the force not known)
+    it is a bound on ``|force|`` and the spring term takes ``|k1 x1 + H u^1.5| + force_size``.
+    """
+    plant, gains = segment.plant, segment.gains
+    n = x1.size
+    if rest is not None:
+        stiffness = plant.k1 + gains.Kp
+        rounding = 2.0 * EPS * (
+            8.0 * np.abs(V) + 2.0 * stiffness * np.abs(x1 - rest.x1) * np.abs(x1)
+            + 2.0 * plant.k2 * np.abs(x2 - rest.x2) * np.abs(x2)
+            + 2.0 * np.abs(hertz - rest.fw) * (np.abs(x1) + np.abs(x2)))
+    else:
+        rounding = np.zeros(n)
+    mismatch_rounding = ROUNDING_FACTOR / 2.0 * EPS * (
+        np.abs(dx1) * (force_size + abs(gains.Kp) * (np.abs(x1[:-1]) + abs(gains.xd))
+                       + np.abs(gains.Kv * v1[:-1]) + np.abs(gains.Kf * fw[:-1] * v1[:-1])
+                       + abs(gains.Kp) * np.abs(dx1))
+        + np.abs(own_trapezoid))
+    end = slice(1, None)
+    steps = np.maximum(1.0, h / STEP_BUDGET_PERIOD)
+    spring = plant.k1 * x1[end] + hertz[end]
+    spring = np.abs(spring - force) if force is not None else np.abs(spring) + force_size
+    integrator = INTEGRATOR_FACTOR * steps * (
+        2.0 * spring * (rtol * np.abs(x1[end]) + atol)
+        + 2.0 * plant.m1 * np.abs(v1[end]) * (rtol * np.abs(v1[end]) + atol)
+        + 2.0 * np.abs(plant.k2 * x2[end] - hertz[end]) * (rtol * np.abs(x2[end]) + atol)
+        + 2.0 * plant.m2 * np.abs(v2[end]) * (rtol * np.abs(v2[end]) + atol))
+    tolerance = rounding[:-1] + rounding[1:] + mismatch_rounding + integrator
+    negative = max(-gains.Kv, 0.0) + max(-gains.Kf, 0.0) * np.maximum(fw[:-1], fw[1:])
+    if np.any(negative > 0.0) and n > 2:
+        dv1 = np.diff(v1)
+        curvature = np.zeros(n - 1)
+        curvature[1:] = np.abs(np.diff(dv1))
+        curvature[:-1] = np.maximum(curvature[:-1], np.abs(np.diff(dv1)))
+        tolerance = tolerance + (2.0 / 3.0) * h * negative * (
+            dv1 ** 2 + np.abs(v1[:-1]) * curvature)
+    return tolerance
+
+
+def _analyse_segment(segment: Segment, states, commands, realtime: bool, held: _Held,
                      rtol: float, atol: float, period: float, counts: Dict[str, int]) -> _Tick:
     span = slice(segment.start, segment.stop)
     t = states.t[span]
@@ -524,17 +713,13 @@ def _analyse_segment(segment: Segment, states, commands, realtime: bool, timeout
 
     h = np.diff(t)
     dx1 = np.diff(x1)
+    dV = np.diff(V)
     law = -gains.Kp * (x1 - gains.xd) - gains.Kv * v1 - gains.Kf * fw * v1
-    force = _held_forces(states.stamp_ns[span], commands, law, dx1, realtime, timeout_ns,
-                         counts)
     own = 2.0 * (gains.Kv + gains.Kf * fw) * v1 ** 2
     own_trapezoid = 0.5 * h * (own[:-1] + own[1:])
-    closed_form = dx1 * (gains.Kp * dx1 + 2.0 * (force - law[:-1])
-                         - 2.0 * (gains.Kv + gains.Kf * fw[:-1]) * v1[:-1])
-    mismatch = closed_form + own_trapezoid
-    dV = np.diff(V)
-    excess = dV - mismatch
-
+    # A tick longer than 1.5 periods is a gap (lost messages): the held force is unknown there.
+    gap = h > GAP_FACTOR * period
+    hertz = plant.H * np.where(contact, np.maximum(u, 0.0), 0.0) ** 1.5
     # Dissipation terms; contact terms only over the part of the tick in contact.
     terms = dissipation(v1, v2, u, du, fw, contact, plant, gains)
     smooth = np.broadcast_to(terms.damping_manipulator + terms.damping_wall, (n,))
@@ -542,45 +727,32 @@ def _analyse_segment(segment: Segment, states, commands, realtime: bool, timeout
     fraction = _contact_fraction(contact, u, 1.0 + plant.p * du)
     impact_sum = np.where(contact[:-1], impact[:-1], 0.0) + np.where(contact[1:], impact[1:], 0.0)
     dissipated = 0.5 * h * (smooth[:-1] + smooth[1:]) + 0.5 * h * fraction * impact_sum
+    if realtime and len(commands):
+        # The excess falls by 2 F dx1 with the held force F; the tolerance is taken at the
+        # largest |F| of any candidate, so that it bounds the one of every candidate.
+        excess0 = dV - (dx1 * (gains.Kp * dx1 - 2.0 * law[:-1]
+                               - 2.0 * (gains.Kv + gains.Kf * fw[:-1]) * v1[:-1])
+                        + own_trapezoid)
+        largest = float(np.max(np.abs(commands.f)))
+        tolerance = _tolerance(segment, x1, v1, x2, v2, fw, V, rest, hertz, h, dx1,
+                               own_trapezoid, largest, None, rtol, atol)
+        newest = _newest_receivable(states.stamp_ns[span], states.log_time_ns[span], commands)
+        force = _realtime_forces(np.where(gap, np.nan, excess0), dx1, tolerance, newest,
+                                 commands.f, excess0 + dissipated, held, counts)
+        excess = excess0 - 2.0 * force * dx1
+        mismatch = dV - excess
+    else:
+        force = _held_forces(states.stamp_ns[span], commands, law, counts)
+        closed_form = dx1 * (gains.Kp * dx1 + 2.0 * (force - law[:-1])
+                             - 2.0 * (gains.Kv + gains.Kf * fw[:-1]) * v1[:-1])
+        mismatch = closed_form + own_trapezoid
+        excess = dV - mismatch
+        tolerance = _tolerance(segment, x1, v1, x2, v2, fw, V, rest, hertz, h, dx1,
+                               own_trapezoid, np.abs(force), force, rtol, atol)
     residual = dV + dissipated - mismatch
     penetrated = (u[:-1] > 0.0) & (u[1:] > 0.0)
     jump_down = contact[:-1] & ~contact[1:] & penetrated
     jump_up = ~contact[:-1] & contact[1:] & penetrated
-
-    # Tolerance (module docstring).
-    if rest is not None:
-        stiffness = plant.k1 + gains.Kp
-        hertz = plant.H * np.where(contact, np.maximum(u, 0.0), 0.0) ** 1.5
-        rounding = 2.0 * EPS * (
-            8.0 * np.abs(V) + 2.0 * stiffness * np.abs(x1 - rest.x1) * np.abs(x1)
-            + 2.0 * plant.k2 * np.abs(x2 - rest.x2) * np.abs(x2)
-            + 2.0 * np.abs(hertz - rest.fw) * (np.abs(x1) + np.abs(x2)))
-    else:
-        hertz = plant.H * np.where(contact, np.maximum(u, 0.0), 0.0) ** 1.5
-        rounding = np.zeros(n)
-    mismatch_rounding = ROUNDING_FACTOR / 2.0 * EPS * (
-        np.abs(dx1) * (np.abs(force) + abs(gains.Kp) * (np.abs(x1[:-1]) + abs(gains.xd))
-                       + np.abs(gains.Kv * v1[:-1]) + np.abs(gains.Kf * fw[:-1] * v1[:-1])
-                       + abs(gains.Kp) * np.abs(dx1))
-        + np.abs(own_trapezoid))
-    end = slice(1, None)
-    steps = np.maximum(1.0, h / STEP_BUDGET_PERIOD)
-    integrator = INTEGRATOR_FACTOR * steps * (
-        2.0 * np.abs(plant.k1 * x1[end] + hertz[end] - force) * (rtol * np.abs(x1[end]) + atol)
-        + 2.0 * plant.m1 * np.abs(v1[end]) * (rtol * np.abs(v1[end]) + atol)
-        + 2.0 * np.abs(plant.k2 * x2[end] - hertz[end]) * (rtol * np.abs(x2[end]) + atol)
-        + 2.0 * plant.m2 * np.abs(v2[end]) * (rtol * np.abs(v2[end]) + atol))
-    tolerance = rounding[:-1] + rounding[1:] + mismatch_rounding + integrator
-    negative = max(-gains.Kv, 0.0) + max(-gains.Kf, 0.0) * np.maximum(fw[:-1], fw[1:])
-    if np.any(negative > 0.0) and n > 2:
-        dv1 = np.diff(v1)
-        curvature = np.zeros(n - 1)
-        curvature[1:] = np.abs(np.diff(dv1))
-        curvature[:-1] = np.maximum(curvature[:-1], np.abs(np.diff(dv1)))
-        tolerance = tolerance + (2.0 / 3.0) * h * negative * (
-            dv1 ** 2 + np.abs(v1[:-1]) * curvature)
-    # A tick longer than 1.5 periods is a gap (lost messages): the held force is unknown there.
-    gap = h > GAP_FACTOR * period
     if np.any(gap):
         excess = np.where(gap, np.nan, excess)
         residual = np.where(gap, 0.0, residual)
@@ -592,7 +764,7 @@ def _analyse_segment(segment: Segment, states, commands, realtime: bool, timeout
 
 # -- contact intervals -------------------------------------------------------------------------
 
-def _hermite(s: float, ua: float, da: float, ub: float, db: float, h: float):
+def _hermite(s, ua, da, ub, db, h):
     """Cubic Hermite interpolant of u on [0, 1] (u' = d) and its time derivative at s."""
     s2, s3 = s * s, s * s * s
     value = ((2 * s3 - 3 * s2 + 1) * ua + (s3 - 2 * s2 + s) * h * da
@@ -602,51 +774,69 @@ def _hermite(s: float, ua: float, da: float, ub: float, db: float, h: float):
     return value, slope
 
 
-def _crossing(ta, tb, ua, da, ub, db, p) -> Tuple[float, float, str]:
-    """Time and u' where contact changes between two samples, and the cause."""
+def _crossings(ta, tb, ua, da, ub, db, p) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """
+    Time and u' where contact changes between samples a and b, and whether by penetration.
+
+    Element-wise over arrays, one element per contact change: a change of sign of u is found
+    by bisection of the Hermite interpolant (80 halvings, all elements at once), else the
+    velocity condition 1 + p u' = 0 is interpolated linearly.
+    """
     h = tb - ta
-    if (ua < 0.0) != (ub < 0.0) and h > 0.0:
-        low, high = 0.0, 1.0
-        negative_at_low = ua < 0.0
-        for _ in range(80):
-            middle = 0.5 * (low + high)
-            value, _ = _hermite(middle, ua, da, ub, db, h)
-            if (value < 0.0) == negative_at_low:
-                low = middle
-            else:
-                high = middle
-        s = 0.5 * (low + high)
-        return ta + s * h, _hermite(s, ua, da, ub, db, h)[1], 'penetration'
+    by_u = ((ua < 0.0) != (ub < 0.0)) & (h > 0.0)
+    width = np.where(h > 0.0, h, 1.0)
+    low = np.zeros(ta.size)
+    high = np.ones(ta.size)
+    negative_at_low = ua < 0.0
+    for _ in range(80):
+        middle = 0.5 * (low + high)
+        value, _ = _hermite(middle, ua, da, ub, db, width)
+        below = (value < 0.0) == negative_at_low
+        low = np.where(below, middle, low)
+        high = np.where(below, high, middle)
+    s_u = 0.5 * (low + high)
+    slope_u = _hermite(s_u, ua, da, ub, db, width)[1]
     wa, wb = 1.0 + p * da, 1.0 + p * db
-    s = wa / (wa - wb) if wa != wb else 0.5
-    s = min(max(s, 0.0), 1.0)
-    return ta + s * h, da + s * (db - da), 'velocity'
+    same = wa == wb
+    s_v = np.where(same, 0.5, wa / np.where(same, 1.0, wa - wb))
+    s_v = np.minimum(np.maximum(s_v, 0.0), 1.0)
+    t = np.where(by_u, ta + s_u * h, ta + s_v * h)
+    slope = np.where(by_u, slope_u, da + s_v * (db - da))
+    return t, slope, by_u
 
 
 def _impacts(t, u, du, contact, fw, V, p) -> List[Impact]:
     n = t.size
     edges = np.diff(contact.astype(np.int8))
-    starts = list(np.flatnonzero(edges == 1) + 1)
-    stops = list(np.flatnonzero(edges == -1))
+    starts = np.flatnonzero(edges == 1) + 1
+    stops = np.flatnonzero(edges == -1)
     if contact[0]:
-        starts.insert(0, 0)
+        starts = np.concatenate([[0], starts])
     if contact[-1]:
-        stops.append(n - 1)
+        stops = np.concatenate([stops, [n - 1]])
+    # The changes into contact (sample first - 1 -> first) and out of it (last -> last + 1).
+    enter = starts[starts > 0]
+    t_in, v_in, u_in = _crossings(t[enter - 1], t[enter], u[enter - 1], du[enter - 1],
+                                  u[enter], du[enter], p[enter])
+    leave = stops[stops < n - 1]
+    t_out, slope_out, u_out = _crossings(t[leave], t[leave + 1], u[leave], du[leave],
+                                         u[leave + 1], du[leave + 1], p[leave])
+    entering = dict(zip(enter.tolist(), zip(t_in.tolist(), v_in.tolist(), u_in.tolist())))
+    leaving = dict(zip(leave.tolist(), zip(t_out.tolist(), slope_out.tolist(),
+                                           u_out.tolist())))
+    cause = {True: 'penetration', False: 'velocity'}
     impacts = []
-    for first, last in zip(starts, stops):
-        first, last = int(first), int(last)
+    for first, last in zip(starts.tolist(), stops.tolist()):
         if first == 0:
             t_start, v_approach, start_cause = float(t[0]), None, 'log start'
         else:
-            a = first - 1
-            t_start, v_approach, start_cause = _crossing(
-                t[a], t[first], u[a], du[a], u[first], du[first], p[first])
+            t_start, v_approach, penetration = entering[first]
+            start_cause = cause[penetration]
         if last == n - 1:
             t_end, v_rebound, end_cause = float(t[-1]), None, 'ongoing'
         else:
-            t_end, slope, end_cause = _crossing(
-                t[last], t[last + 1], u[last], du[last], u[last + 1], du[last + 1], p[last])
-            v_rebound = -slope
+            t_end, slope, penetration = leaving[last]
+            v_rebound, end_cause = -slope, cause[penetration]
         e_measured = e_predicted = None
         if v_approach is not None and v_approach > 0.0:
             e_predicted = restitution_coefficient(float(p[first]), float(v_approach))
@@ -710,6 +900,13 @@ def analyze(log, scenario=None, *, rtol: Optional[float] = None,
         If the log has too few states or no usable parameters and no scenario is given.
 
     """
+    # Values beyond the floating-point range of V overflow (inf, NaN): reported once below,
+    # not as NumPy warnings.
+    with np.errstate(over='ignore', invalid='ignore', divide='ignore'):
+        return _analyze(log, scenario, rtol, atol)
+
+
+def _analyze(log, scenario, rtol: Optional[float], atol: Optional[float]) -> Analysis:
     states = log.states
     n = len(states)
     if n < 2:
@@ -722,13 +919,13 @@ def analyze(log, scenario=None, *, rtol: Optional[float] = None,
     mode = values.get('plant.mode')
     mode = mode if isinstance(mode, str) else None
     realtime = mode == 'realtime'
-    timeout = _float_parameter(values, 'plant.command_timeout', DEFAULT_COMMAND_TIMEOUT)
     segments = _segments(log, plant, gains, warnings)
 
     counts = {'exact': 0, 'held': 0, 'law': 0, 'window': 0}
     period = float(np.median(np.diff(states.t)))
-    ticks = [_analyse_segment(segment, states, log.commands, realtime, int(timeout * 1e9),
-                              rtol, atol, period, counts) for segment in segments]
+    held = _Held()
+    ticks = [_analyse_segment(segment, states, log.commands, realtime, held, rtol, atol,
+                              period, counts) for segment in segments]
     gaps = sum(tick.gaps for tick in ticks)
     if gaps:
         warnings.append(f'{gaps} gap(s) in the state stream (a step over {GAP_FACTOR:g} '
@@ -739,14 +936,20 @@ def analyze(log, scenario=None, *, rtol: Optional[float] = None,
     elif counts['held'] or counts['law']:
         warnings.append(f'{counts["held"] + counts["law"]} tick(s) without the command '
                         'answering their state: the previous command (or the law) is assumed')
-    if realtime:
+    if realtime and len(log.commands):
         warnings.append('realtime log: the force held in each tick is not recorded; the check '
-                        'accepts any command of the last command_timeout (or 0)')
+                        'accepts 0 or any command the plant can have held in the tick (one it '
+                        'had received, in the order it received them)')
 
     t = states.t
     nan = np.full(1, np.nan)
     contact = np.concatenate([tick.contact for tick in ticks])
     V = np.concatenate([tick.V for tick in ticks])
+    overflow = sum(int(np.count_nonzero(~np.isfinite(tick.V))) for tick in ticks
+                   if tick.lyapunov_ok)
+    if overflow:
+        warnings.append(f'V is not finite at {overflow} state(s) (values beyond its '
+                        'floating-point range): the ticks next to them are not checked')
 
     def joined(name: str) -> np.ndarray:
         # Per-tick arrays at t[k+1]; NaN at sample 0 and at each segment's first sample.
@@ -859,6 +1062,11 @@ def analyze(log, scenario=None, *, rtol: Optional[float] = None,
         except ValueError:
             pass
 
+    outages = []
+    if realtime:
+        timeout = _float_parameter(values, 'plant.command_timeout', DEFAULT_COMMAND_TIMEOUT)
+        outages = command_outages(states, log.commands, timeout)
+
     first = segments[0]
     step = np.diff(t)
     params = {
@@ -886,10 +1094,58 @@ def analyze(log, scenario=None, *, rtol: Optional[float] = None,
         tolerance_median=float(np.median(finite_tolerance)) if finite_tolerance.size else 0.0,
         violation_count=int(violation_index.size), violations=violations,
         max_increase=max_increase, max_excess=max_excess, energy_balance=energy_balance,
-        impacts=impacts, convergence=convergence, segments=segment_json, params=params,
+        impacts=impacts, convergence=convergence, command_outages=outages,
+        segments=segment_json, params=params,
         log=log_json, warnings=warnings, t=t, x1=states.x1, x2=states.x2, fw=states.fw, V=V,
         contact=contact, dV=dV, mismatch=mismatch, dissipated=dissipated, excess=excess,
         tolerances=tolerances)
+
+
+def command_outages(states, commands, timeout: float) -> List[Dict[str, object]]:
+    """
+    Return the times a realtime plant held f = 0 because the controller had gone silent.
+
+    The plant's rule, on the recorder's receive times (wall clock, within a millisecond of the
+    plant's): the tick after state k holds 0 if the newest command received before state k+1
+    came more than ``timeout`` before state k was published (or none came yet). A stall of the
+    plant itself, during which no state went out, is not silence: the command answering the
+    last state before it is held. Each outage is ``t_start`` (the stamp of the last command
+    before it, or of the first state), ``t_end`` (the stamp of the state from which commands
+    were held again, or of the last state: ``ongoing``), both simulation time [s],
+    ``duration`` = t_end - t_start, ``wall_s`` (the longest silence, receive time [s]),
+    ``ticks`` (held at 0) and ``command_timeout``.
+    """
+    n = len(states)
+    if n < 2:
+        return []
+    timeout_ns = int(round(timeout * 1e9))
+    order = np.argsort(commands.log_time_ns, kind='stable')
+    received = commands.log_time_ns[order]
+    answered = commands.stamp_ns[order]
+    published = states.log_time_ns
+    newest = np.searchsorted(received, published[1:], side='left') - 1
+    heard = np.where(newest >= 0, received[np.maximum(newest, 0)], published[0])
+    silence = published[:-1] - heard
+    stale = (silence > timeout_ns) | (newest < 0)
+    outages = []
+    if not np.any(stale):
+        return outages
+    change = np.diff(stale.astype(np.int8))
+    starts = np.flatnonzero(change == 1) + 1
+    ends = np.flatnonzero(change == -1) + 1
+    if stale[0]:
+        starts = np.concatenate([[0], starts])
+    if stale[-1]:
+        ends = np.concatenate([ends, [stale.size]])
+    for first, stop in zip(starts, ends):
+        index = newest[first]
+        start = int(answered[index]) if index >= 0 else int(states.stamp_ns[0])
+        end = int(states.stamp_ns[stop])
+        outages.append({
+            't_start': start / 1e9, 't_end': end / 1e9, 'duration': (end - start) / 1e9,
+            'wall_s': float(silence[first:stop].max()) / 1e9, 'ticks': int(stop - first),
+            'command_timeout': timeout, 'ongoing': bool(stop == stale.size)})
+    return outages
 
 
 def impact_intervals(analysis: Analysis) -> List[Tuple[float, float]]:

@@ -18,21 +18,30 @@ Reading. The file is read front to back, one record at a time, like mcap's non-s
 ``StreamReader``, but with the truncation handled: a recorder killed with SIGKILL leaves no
 summary and a partial last record, so the reader stops at the first record that runs past the
 end of the file, keeps everything before it and sets ``truncated`` with a warning. A chunk that
-fails to decompress or whose CRC is wrong is skipped with a warning.
+fails to decompress, whose size is not the one its record states or whose CRC is wrong is
+skipped with a warning. The chunks are then decompressed (zstd straight into place: their sizes
+are known) into one buffer that holds every payload, padded so that each can be read as whole
+8-byte words. A chunk's message index records say where its messages are; they are checked
+for all chunks at once (each offset a message record inside its chunk, none overlapping the
+next, the bytes between them, schemas and channels, walked) and a chunk whose index does not
+hold is walked record by record instead. ``scan_log`` stops here: every message's channel, log
+time and payload, undecoded (what ``impact-sim replay`` publishes).
 
-Decoding. Messages are not turned into Python objects. The records inside each chunk are walked
-for their offsets only; the payloads of a topic are then grouped by length. Within a group, one
-message is parsed by a small CDR walker, which gives the layout (the byte offsets of the stamp
-and of the float64 arrays) and checks the topic contract (joint names, array lengths). Every
-message of the group whose other bytes (CDR header, frame_id, names, sequence lengths, padding)
-equal that message's has, byte for byte, the same layout, so its values are read for the whole
-group at once with ``numpy`` at fixed offsets. Messages that differ are parsed the same way as
-a group of their own, and after a few layouts one at a time; messages that break the contract or
-are not valid CDR are skipped with a warning.
+Decoding. Messages are not turned into Python objects. The payloads of a topic are grouped by
+length. Within a group, one message is parsed by a small CDR walker, which gives the layout (the
+byte offsets of the stamp and of the float64 arrays) and checks the topic contract (joint names,
+array lengths). Every message of the group whose other bytes (CDR header, frame_id, names,
+sequence lengths, padding) equal that message's has, byte for byte, the same layout: the group
+is compared with it as 8-byte words under a mask of those bytes, in blocks of rows that stay in
+the cache, and the stamps and values of the matching rows are read from strided views of the
+block at fixed offsets. Messages that differ are parsed the same way as a group of their own,
+and after a few layouts one at a time; messages that break the contract or are not valid CDR
+are skipped with a warning.
 """
 
 from dataclasses import dataclass, field
 import io
+import mmap
 import os
 import struct
 from typing import Callable, Dict, List, NamedTuple, Optional, Sequence, Tuple
@@ -41,7 +50,6 @@ import zlib
 from mcap.data_stream import ReadDataStream
 from mcap.records import Channel, Header, Metadata, Schema
 import numpy as np
-from numpy.lib.stride_tricks import sliding_window_view
 import yaml
 
 STATE_TOPIC = '/plant/state'
@@ -74,6 +82,13 @@ _RECORD_HEAD = struct.Struct('<BQ')
 _MESSAGE_HEAD = 22
 # Distinct layouts of one payload length decoded as groups before the rest go one by one.
 _MAX_GROUP_LAYOUTS = 16
+# Payloads are compared in blocks of this many rows (a few MB: the block stays in the cache).
+_BLOCK_ROWS = 1 << 15
+# Zero bytes after the last payload of ``LogRecords.buffer``: every payload can be read as
+# whole 8-byte words.
+PAYLOAD_PADDING = 8
+# The most output per byte of a zstd frame: a 4-byte RLE block regenerates up to 128 KiB.
+_ZSTD_MAX_RATIO = (128 * 1024) // 4
 # ParameterValue.type -> field holding the value (rcl_interfaces/msg/ParameterType).
 _PARAMETER_FIELDS = {1: 'bool_value', 2: 'integer_value', 3: 'double_value', 4: 'string_value',
                      5: 'byte_array_value', 6: 'bool_array_value', 7: 'integer_array_value',
@@ -250,6 +265,10 @@ class _Layout:
     doubles: Tuple[Tuple[int, int], ...]  # (offset, count) of float64 runs, in column order
     size: int
 
+    def column_offsets(self) -> List[int]:
+        """Return the byte offset of each float64 value, in column order."""
+        return [offset + 8 * index for offset, count in self.doubles for index in range(count)]
+
     def value_mask(self) -> np.ndarray:
         mask = np.zeros(self.size, dtype=bool)
         mask[4:12] = True  # header.stamp
@@ -342,109 +361,274 @@ def _wrench_layout(payload: bytes) -> _Layout:
 
 @dataclass
 class _Decoded:
-    """Values of the decodable messages of one topic, in the order of the input rows."""
+    """Values of the messages of one topic, in the order of the input rows."""
 
-    rows: np.ndarray  # indices into the input
-    stamp_ns: np.ndarray
-    values: np.ndarray  # (rows, columns) float64
+    decoded: np.ndarray  # bool per input row: decoded (else skipped)
+    stamp_ns: np.ndarray  # int64 per input row (0 where not decoded)
+    values: np.ndarray  # (columns, rows) float64 (undefined where not decoded)
     stats: DecodeStats
     rejected: Dict[str, int]
 
 
-def _extract(matrix: np.ndarray, layout: _Layout) -> Tuple[np.ndarray, np.ndarray]:
-    """Stamps [ns] and the float64 columns of rows of equal layout (uint8 matrix)."""
-    integer = np.dtype(layout.order + 'i4')
-    unsigned = np.dtype(layout.order + 'u4')
-    real = np.dtype(layout.order + 'f8')
-    sec = np.ascontiguousarray(matrix[:, 4:8]).view(integer)[:, 0].astype(np.int64)
-    nanosec = np.ascontiguousarray(matrix[:, 8:12]).view(unsigned)[:, 0].astype(np.int64)
-    columns = [np.ascontiguousarray(matrix[:, offset:offset + 8 * count]).view(real)
-               for offset, count in layout.doubles]
-    values = np.hstack(columns).astype(np.float64) if columns else np.empty((len(matrix), 0))
-    return sec * 1_000_000_000 + nanosec, values
+def _fixed_words(length: int, width: int, layout: Optional[_Layout]) -> np.ndarray:
+    """
+    Return the bytes a row must share with the reference, as a mask of ``width // 8`` words.
+
+    That is every byte of the payload but the stamp and the float64 values (every byte if
+    there is no layout); the bytes after the payload, up to ``width``, are not compared.
+    """
+    fixed = np.zeros(width, dtype=np.uint8)
+    fixed[:length] = 0xFF
+    if layout is not None:
+        fixed[:layout.size][layout.value_mask()] = 0
+    return fixed.view(np.uint64)
 
 
-def _decode_payloads(buffer: np.ndarray, offsets: np.ndarray, lengths: np.ndarray,
+def _rows(raw: np.ndarray, starts: np.ndarray, width: int) -> np.ndarray:
+    """Return the ``width`` bytes at each of ``starts`` as a (starts, width) uint8 matrix."""
+    # A gather of one-item records is faster than one of a 2-D window view.
+    records = np.ndarray((raw.size - width + 1,), dtype=f'V{width}', buffer=raw,
+                         strides=(1,))
+    return records[starts].view(np.uint8).reshape(starts.size, width)
+
+
+def _match_rows(raw: np.ndarray, starts: np.ndarray, length: int, reference: np.ndarray,
+                layout: Optional[_Layout], stamp_ns: np.ndarray, values: np.ndarray,
+                rows: np.ndarray) -> np.ndarray:
+    """
+    Compare the payloads at ``starts`` with ``reference``; decode those that match.
+
+    Rows are read as whole 8-byte words (``width`` = ``length`` rounded up to 8; ``raw`` has
+    the padding for that after its last payload), in blocks that stay in the cache, and
+    compared word by word through a mask of the fixed bytes. The stamp and the values of the
+    matching rows are written to ``stamp_ns[rows]`` and ``values[:, rows]`` from strided views
+    of the block (no copy of the columns). Returns the mask of the rows that differ.
+    """
+    width = -(-length // 8) * 8
+    reference_words = np.zeros(width, dtype=np.uint8)
+    reference_words[:length] = reference
+    reference_words = reference_words.view(np.uint64)
+    mask = _fixed_words(length, width, layout)
+    differ = np.zeros(starts.size, dtype=bool)
+    if layout is not None:
+        integer = np.dtype(layout.order + 'i4')
+        unsigned = np.dtype(layout.order + 'u4')
+        real = np.dtype(layout.order + 'f8')
+        columns = layout.column_offsets()
+    for begin in range(0, starts.size, _BLOCK_ROWS):
+        end = min(begin + _BLOCK_ROWS, starts.size)
+        block = _rows(raw, starts[begin:end], width)
+        # Whole rows: a column selection would cost more than the words it leaves out.
+        changed = np.bitwise_xor(block.view(np.uint64), reference_words)
+        np.bitwise_and(changed, mask, out=changed)
+        odd = changed.any(axis=1)
+        differ[begin:end] = odd
+        if layout is None:
+            continue
+        target = rows[begin:end]
+        if target[-1] - target[0] == end - begin - 1:
+            target = slice(int(target[0]), int(target[-1]) + 1)  # consecutive rows
+        if odd.any():
+            keep = ~odd
+            block = block[keep]
+            target = rows[begin:end][keep]
+        stamp_ns[target] = (_column(block, 4, integer).astype(np.int64) * 1_000_000_000
+                            + _column(block, 8, unsigned).astype(np.int64))
+        for index, offset in enumerate(columns):
+            values[index, target] = _column(block, offset, real)
+    return differ
+
+
+def _column(block: np.ndarray, offset: int, dtype: np.dtype) -> np.ndarray:
+    """Return the ``dtype`` value at byte ``offset`` of each row of ``block``, as a view."""
+    return np.ndarray((block.shape[0],), dtype=dtype, buffer=block, offset=offset,
+                      strides=(block.shape[1],))
+
+
+def _decode_payloads(raw: np.ndarray, offsets: np.ndarray, lengths: np.ndarray,
                      layout_of: Callable[[bytes], _Layout], columns: int) -> _Decoded:
-    """Decode payloads ``buffer[offsets[i]:offsets[i] + lengths[i]]`` (see the module doc)."""
-    rows_out: List[np.ndarray] = []
-    stamps_out: List[np.ndarray] = []
-    values_out: List[np.ndarray] = []
+    """Decode payloads ``raw[offsets[i]:offsets[i] + lengths[i]]`` (see the module doc)."""
+    count = offsets.size
+    stamp_ns = np.zeros(count, dtype=np.int64)
+    values = np.empty((columns, count))
+    decoded = np.zeros(count, dtype=bool)
     rejected: Dict[str, int] = {}
     vectorised = single = skipped = layouts = 0
 
-    def reject(reason: str, count: int) -> None:
+    def reject(reason: str, number: int) -> None:
         nonlocal skipped
-        rejected[reason] = rejected.get(reason, 0) + count
-        skipped += count
+        rejected[reason] = rejected.get(reason, 0) + number
+        skipped += number
 
-    for length in np.unique(lengths):
-        group = np.flatnonzero(lengths == length)
-        length = int(length)
+    if count and lengths.min() == lengths.max():
+        groups = [(int(lengths[0]), np.arange(count))]
+    else:
+        groups = [(int(length), np.flatnonzero(lengths == length))
+                  for length in np.unique(lengths)]
+    for length, group in groups:
         if length < 12:
             reject('payload shorter than a header', group.size)
             continue
-        windows = sliding_window_view(buffer, length)
-        matrix = windows[offsets[group]]
-        pending = np.arange(group.size)
+        pending = group
         attempts = 0
         while pending.size:
-            reference = matrix[pending[0]]
+            first = int(offsets[pending[0]])
+            reference = raw[first:first + length]
             attempts += 1
             try:
                 layout = layout_of(reference.tobytes())
+                if len(layout.column_offsets()) != columns:
+                    raise AssertionError('layout column count')
             except (_Malformed, _Rejected) as error:
                 layout = None
                 reason = str(error)
-            if attempts > _MAX_GROUP_LAYOUTS:
-                chosen = pending[:1]
-            else:
-                # Rows whose fixed bytes equal the reference's (all bytes if it is no layout).
-                rows = matrix if pending.size == group.size else matrix[pending]
-                fixed = np.full(length, 0xFF, dtype=np.uint8)
-                if layout is not None:
-                    fixed[layout.value_mask()] = 0
-                differ = np.bitwise_and(np.bitwise_xor(rows, reference), fixed).any(axis=1)
-                chosen = pending[~differ]
+            # Past a few layouts, one message at a time (its own rows only).
+            rows = pending[:1] if attempts > _MAX_GROUP_LAYOUTS else pending
+            differ = _match_rows(raw, offsets[rows], length, reference, layout, stamp_ns,
+                                 values, rows)
+            chosen = rows[~differ] if differ.any() else rows
             if layout is None:
                 reject(reason, chosen.size)
             else:
-                stamps, values = _extract(matrix[chosen], layout)
-                if values.shape[1] != columns:
-                    raise AssertionError('layout column count')
-                rows_out.append(group[chosen])
-                stamps_out.append(stamps)
-                values_out.append(values)
+                decoded[chosen] = True
                 layouts += 1
                 if chosen.size > 1:
                     vectorised += chosen.size
                 else:
                     single += chosen.size
-            pending = np.setdiff1d(pending, chosen, assume_unique=True)
-    if rows_out:
-        rows = np.concatenate(rows_out)
-        order = np.argsort(rows, kind='stable')
-        decoded = _Decoded(rows=rows[order], stamp_ns=np.concatenate(stamps_out)[order],
-                           values=np.vstack(values_out)[order], stats=DecodeStats(), rejected={})
-    else:
-        decoded = _Decoded(rows=np.empty(0, dtype=np.int64), stamp_ns=np.empty(0, np.int64),
-                           values=np.empty((0, columns)), stats=DecodeStats(), rejected={})
-    decoded.stats = DecodeStats(vectorised=vectorised, single=single, skipped=skipped,
-                                layouts=layouts)
-    decoded.rejected = rejected
-    return decoded
+            if rows.size == pending.size:
+                pending = rows[differ]
+            else:
+                pending = pending[1:]
+    return _Decoded(decoded=decoded, stamp_ns=stamp_ns, values=values,
+                    stats=DecodeStats(vectorised=vectorised, single=single, skipped=skipped,
+                                      layouts=layouts),
+                    rejected=rejected)
 
 
 # -- MCAP records ------------------------------------------------------------------------------
 
-@dataclass
-class _Messages:
-    """Offsets of message records in the joined chunk buffer."""
+@dataclass(frozen=True)
+class LogChannel:
+    """
+    One channel of a log, with its schema.
 
-    channel: List[np.ndarray] = field(default_factory=list)
-    log_time: List[np.ndarray] = field(default_factory=list)
-    offset: List[np.ndarray] = field(default_factory=list)
-    length: List[np.ndarray] = field(default_factory=list)
+    Attributes
+    ----------
+    channel_id : int
+        The channel's id, which the messages refer to.
+    topic, message_encoding : str
+        As recorded (``message_encoding`` 'cdr' for ROS 2).
+    schema_id : int
+        0 if the channel has no schema.
+    schema_name, schema_encoding : str
+        The schema's type name (``sensor_msgs/msg/JointState``) and encoding (``ros2msg``);
+        '' if the channel has no schema or its schema record is not in the log.
+    schema_data : bytes
+        The schema's text (the message definition).
+    metadata : dict of str to str
+        The channel's metadata (rosbag2: ``offered_qos_profiles``).
+
+    """
+
+    channel_id: int
+    topic: str
+    message_encoding: str
+    schema_id: int
+    schema_name: str
+    schema_encoding: str
+    schema_data: bytes
+    metadata: Dict[str, str]
+
+
+class LogMetadataRecord(NamedTuple):
+    """One metadata record: its name and its string map."""
+
+    name: str
+    metadata: Dict[str, str]
+
+
+@dataclass(frozen=True)
+class LogRecords:
+    """
+    The messages of an MCAP log, not decoded: what ``scan_log`` returns.
+
+    The arrays hold one entry per message record, in file order.
+
+    Attributes
+    ----------
+    path : str
+        The file.
+    profile, library : str
+        From the MCAP header ('' if there was none).
+    channels : dict of int to LogChannel
+        By channel id.
+    metadata : list of LogMetadataRecord
+        The metadata records, in file order.
+    channel_id, log_time_ns : numpy.ndarray of int64
+        Per message: its channel and its MCAP log time [ns].
+    offset, length : numpy.ndarray of int64
+        Per message: where its payload lies in ``buffer``.
+    buffer : numpy.ndarray of uint8
+        Every payload; message ``i``'s is ``buffer[offset[i]:offset[i] + length[i]]``
+        (``payload(i)``). ``PAYLOAD_PADDING`` zero bytes follow the last one.
+    truncated : bool
+        The file ended before its data section did (see the module docstring).
+    warnings : list of str
+        Truncation, skipped chunks and records, one line each.
+    chunks : int
+        Chunks read.
+
+    """
+
+    path: str
+    profile: str
+    library: str
+    channels: Dict[int, LogChannel]
+    metadata: List[LogMetadataRecord]
+    channel_id: np.ndarray
+    log_time_ns: np.ndarray
+    offset: np.ndarray
+    length: np.ndarray
+    buffer: np.ndarray
+    truncated: bool
+    warnings: List[str]
+    chunks: int
+
+    def __len__(self) -> int:
+        return int(self.offset.size)
+
+    def payload(self, index: int) -> bytes:
+        """Return the payload of message ``index`` as ``bytes``."""
+        start = int(self.offset[index])
+        return self.buffer[start:start + int(self.length[index])].tobytes()
+
+    def topic_channels(self, topic: str) -> List[int]:
+        """Return the ids of the channels of ``topic``, sorted."""
+        return sorted(cid for cid, channel in self.channels.items() if channel.topic == topic)
+
+    def counts(self) -> Dict[str, int]:
+        """Return the number of messages per topic (``<unknown channel N>`` without one)."""
+        result: Dict[str, int] = {}
+        ids, tallies = np.unique(self.channel_id, return_counts=True)
+        for cid, tally in zip(ids.tolist(), tallies.tolist()):
+            record = self.channels.get(cid)
+            topic = record.topic if record is not None else f'<unknown channel {cid}>'
+            result[topic] = result.get(topic, 0) + tally
+        return result
+
+
+@dataclass
+class _Chunk:
+    """A chunk record of the data section, decompressed later, and its message indexes."""
+
+    position: int
+    compression: str
+    uncompressed_size: int
+    crc: int
+    data: memoryview
+    indexes: List[Optional[np.ndarray]] = field(default_factory=list)
+    records: Optional[bytes] = None  # decompressed already (lz4)
 
 
 class _Scanner:
@@ -456,18 +640,19 @@ class _Scanner:
         self.channels: Dict[int, Channel] = {}
         self.metadata: List[Metadata] = []
         self.header: Optional[Header] = None
-        self.pieces: List[bytes] = []
-        self.base = 0
-        self.messages = _Messages()
         self.warnings: List[str] = []
         self.truncated = False
         self.complete = False
         self.chunks = 0
-        self.pending: Optional[Tuple[bytes, int]] = None
-        self.index_offsets: List[Optional[np.ndarray]] = []
+        # The data section's chunks and loose message records (body views), in file order.
+        self.items: List[object] = []
+        self.buffer = np.zeros(PAYLOAD_PADDING, dtype=np.uint8)
+        self.starts: List[np.ndarray] = []  # message record bodies in ``buffer``
+        self.ends: List[np.ndarray] = []
+        self._decompressor = None
 
     # Small records: parsed by mcap's own record classes.
-    def _small(self, opcode: int, body: bytes) -> None:
+    def _small(self, opcode: int, body) -> None:
         stream = ReadDataStream(io.BytesIO(body))
         try:
             if opcode == _OP_SCHEMA:
@@ -485,27 +670,95 @@ class _Scanner:
             self.warnings.append(f'skipped a malformed {_OPCODE_NAMES[opcode]} record '
                                  f'({type(error).__name__})')
 
-    def _add_piece(self, data: bytes, starts: List[int], ends: List[int]) -> None:
-        """Register message records (body ``start``..``end``) of the buffer ``data``."""
-        if len(starts):
-            body = np.asarray(starts, dtype=np.int64)
-            end = np.asarray(ends, dtype=np.int64)
-            raw = np.frombuffer(data, dtype=np.uint8)
-            head = sliding_window_view(raw, 14)[body]
-            self.messages.channel.append(
-                np.ascontiguousarray(head[:, 0:2]).view('<u2')[:, 0].astype(np.int64))
-            self.messages.log_time.append(
-                np.ascontiguousarray(head[:, 6:14]).view('<u8')[:, 0].astype(np.int64))
-            self.messages.offset.append(body + _MESSAGE_HEAD + self.base)
-            self.messages.length.append(end - body - _MESSAGE_HEAD)
-        self.pieces.append(data)
-        self.base += len(data)
+    def scan(self) -> None:
+        try:
+            stream = open(self.path, 'rb')
+        except OSError as error:
+            raise LogError(f'{self.path}: cannot read: {error.strerror or error}') from None
+        with stream:
+            mapped = None
+            try:
+                # Mapped, not read: the records are only looked at or decompressed once.
+                if os.fstat(stream.fileno()).st_size:
+                    mapped = mmap.mmap(stream.fileno(), 0, access=mmap.ACCESS_READ)
+            except (OSError, ValueError):
+                mapped = None  # not a regular file: read it
+            try:
+                data = mapped if mapped is not None else stream.read()
+            except OSError as error:
+                raise LogError(f'{self.path}: cannot read: {error.strerror or error}') from None
+        view = memoryview(data)
+        try:
+            self._scan(view)
+        finally:
+            self._assemble()
+            try:
+                view.release()
+                if mapped is not None:
+                    mapped.close()
+            except BufferError:  # a view still held after an error: the collector closes it
+                pass
 
-    def _chunk(self, body: bytes, offset: int) -> None:
+    def _scan(self, data: memoryview) -> None:
+        size = len(data)
+        if size == 0:
+            raise LogError(f'{self.path}: empty file')
+        if data[:len(MAGIC)] != MAGIC:
+            raise LogError(f'{self.path}: not an MCAP file (no MCAP magic at the start)')
+        position = len(MAGIC)
+        unpack = _RECORD_HEAD.unpack_from
+        chunk: Optional[_Chunk] = None  # the chunk that message index records follow
+        while True:
+            if position == size:
+                self.truncated = True
+                self.warnings.append(
+                    f'the file ends at byte {position} without a data end or footer record '
+                    '(the recording did not finish)')
+                return
+            if size - position < 9:
+                self._cut(position, 'record header', 9, size - position)
+                return
+            opcode, length = unpack(data, position)
+            if length > size - position - 9:
+                self._cut(position, _OPCODE_NAMES.get(opcode, f'opcode {opcode:#x}'),
+                          length, size - position - 9)
+                return
+            body = data[position + 9:position + 9 + length]
+            if opcode == _OP_MESSAGE_INDEX:
+                if chunk is not None:
+                    chunk.indexes.append(_message_index(body))
+            else:
+                chunk = None
+                if opcode in (_OP_DATA_END, _OP_FOOTER):
+                    self.complete = True
+                    return
+                if opcode == _OP_CHUNK:
+                    chunk = self._chunk(body, position)
+                elif opcode == _OP_MESSAGE:
+                    if length >= _MESSAGE_HEAD:
+                        self.items.append(body)
+                elif opcode in (_OP_SCHEMA, _OP_CHANNEL, _OP_METADATA, _OP_HEADER):
+                    self._small(opcode, body)
+            position += 9 + length
+
+    def _cut(self, position: int, what: str, expected: int, available: int) -> None:
+        if position == len(MAGIC) and what != 'record header':
+            raise LogError(f'{self.path}: not a valid MCAP file (the first record after the '
+                           f'magic claims {expected} bytes, {available} are left)')
+        self.truncated = True
+        self.warnings.append(
+            f'the file is truncated: the {what} record at byte {position} needs {expected} '
+            f'bytes, {max(available, 0)} are left; read up to the last complete record '
+            f'({self._complete_chunks()} chunk(s))')
+
+    def _complete_chunks(self) -> int:
+        return sum(1 for item in self.items if isinstance(item, _Chunk))
+
+    def _chunk(self, body: memoryview, offset: int) -> Optional[_Chunk]:
         try:
             uncompressed_size, crc = struct.unpack_from('<QI', body, 16)
             (name_length,) = struct.unpack_from('<I', body, 28)
-            compression = body[32:32 + name_length].decode('utf-8')
+            compression = bytes(body[32:32 + name_length]).decode('utf-8')
             (data_length,) = struct.unpack_from('<Q', body, 32 + name_length)
             start = 40 + name_length
             data = body[start:start + data_length]
@@ -513,92 +766,198 @@ class _Scanner:
                 raise ValueError('records run past the chunk')
         except (struct.error, UnicodeDecodeError, ValueError) as error:
             self.warnings.append(f'skipped a malformed chunk at byte {offset}: {error}')
-            return
+            return None
+        chunk = _Chunk(position=offset, compression=compression,
+                       uncompressed_size=uncompressed_size, crc=crc, data=data)
+        if not self._size_holds(chunk):
+            return None
+        self.items.append(chunk)
+        return chunk
+
+    def _size_holds(self, chunk: _Chunk) -> bool:
+        """
+        Check the chunk's uncompressed size before the buffer is allocated for it.
+
+        The size of the records without compression, the zstd frame's content size (or, if
+        the frame has none, the most a zstd frame of that length can give: a 4-byte RLE block
+        gives at most 128 KiB), the size of the lz4 records (decompressed here). A chunk that
+        fails is skipped with a warning, so a corrupt size costs that chunk only.
+        """
+        compression, offset, size = chunk.compression, chunk.position, chunk.uncompressed_size
         try:
             if compression == '':
-                records = data
+                holds = len(chunk.data) == size
             elif compression == 'zstd':
                 import zstandard
-                records = zstandard.ZstdDecompressor().decompress(
-                    data, max_output_size=uncompressed_size)
+                content = zstandard.frame_content_size(chunk.data)
+                holds = (content == size if content >= 0
+                         else size <= _ZSTD_MAX_RATIO * len(chunk.data))
             elif compression == 'lz4':
                 import lz4.frame
-                records = lz4.frame.decompress(data)
+                chunk.records = lz4.frame.decompress(chunk.data)
+                holds = len(chunk.records) == size
             else:
                 self.warnings.append(f'skipped a chunk at byte {offset}: unsupported '
                                      f'compression {compression!r}')
-                return
+                return False
         except ImportError as error:
             self.warnings.append(f'skipped a {compression} chunk at byte {offset}: {error}')
-            return
+            return False
         except Exception as error:  # zstandard.ZstdError, RuntimeError from lz4
             self.warnings.append(f'skipped a chunk at byte {offset}: cannot decompress '
                                  f'({type(error).__name__})')
-            return
-        if len(records) != uncompressed_size or (crc and zlib.crc32(records) != crc):
+            return False
+        if not holds:
             self.warnings.append(f'skipped a corrupt chunk at byte {offset} '
                                  '(size or CRC mismatch)')
-            return
-        self.chunks += 1
-        # The message index records that follow the chunk say where its messages are.
-        self.pending = (records, offset)
-        self.index_offsets = []
+        return holds
 
-    def _message_index(self, body: bytes) -> None:
-        if self.pending is None or len(body) < 6:
-            return
-        (length,) = struct.unpack_from('<I', body, 2)
-        if length % 16 or 6 + length > len(body):
-            self.index_offsets.append(None)
-            return
-        pairs = np.frombuffer(body, dtype='<u8', count=length // 8, offset=6).reshape(-1, 2)
-        self.index_offsets.append(pairs[:, 1].astype(np.int64))
+    # -- after the walk: every payload into one buffer ----------------------------------------
 
-    def _flush(self) -> None:
-        """Register the messages of the last chunk: from its indexes if they hold, else walk."""
-        if self.pending is None:
-            return
-        records, offset = self.pending
-        self.pending = None
-        indexes, self.index_offsets = self.index_offsets, []
-        if indexes and all(index is not None for index in indexes):
-            if self._indexed(records, np.unique(np.concatenate(indexes))):
-                return
+    def _assemble(self) -> None:
+        """Decompress the chunks into one buffer and register their message records."""
+        total = PAYLOAD_PADDING
+        for item in self.items:
+            total += item.uncompressed_size if isinstance(item, _Chunk) else len(item)
+        buffer = np.empty(total, dtype=np.uint8)
+        view = memoryview(buffer)
+        indexed: List[Tuple[int, _Chunk]] = []
+        base = 0
+        for item in self.items:
+            if isinstance(item, _Chunk):
+                size = item.uncompressed_size
+                if not self._records(item, view[base:base + size]):
+                    continue
+                if item.indexes and all(index is not None for index in item.indexes):
+                    indexed.append((base, item))
+                else:
+                    self._walk_chunk(view, base, item)
+            else:
+                size = len(item)
+                view[base:base + size] = item
+                self.starts.append(np.full(1, base, dtype=np.int64))
+                self.ends.append(np.full(1, base + size, dtype=np.int64))
+            base += size
+        self.items = []
+        buffer[base:base + PAYLOAD_PADDING] = 0
+        self.buffer = buffer[:base + PAYLOAD_PADDING]
+        if indexed:
+            self._use_indexes(view, indexed)
+
+    def _walk_chunk(self, view: memoryview, base: int, chunk: _Chunk) -> None:
         starts: List[int] = []
         ends: List[int] = []
-        if not self._walk(records, 0, len(records), starts, ends):
-            self.warnings.append(f'chunk at byte {offset}: a record runs past the chunk; '
-                                 'the rest of the chunk was skipped')
-        self._add_piece(records, starts, ends)
+        if not self._walk(view, base, base + chunk.uncompressed_size, starts, ends):
+            self.warnings.append(f'chunk at byte {chunk.position}: a record runs past the '
+                                 'chunk; the rest of the chunk was skipped')
+        self.starts.append(np.asarray(starts, dtype=np.int64))
+        self.ends.append(np.asarray(ends, dtype=np.int64))
 
-    def _indexed(self, records: bytes, offsets: np.ndarray) -> bool:
-        """Use the index offsets if every byte of the chunk is accounted for (gaps walked)."""
-        size = len(records)
-        if offsets.size == 0 or offsets[0] < 0 or offsets[-1] + 9 > size:
+    def _use_indexes(self, view: memoryview, indexed: List[Tuple[int, _Chunk]]) -> None:
+        """
+        Register the messages of the chunks from their message indexes, all chunks at once.
+
+        A chunk's indexes are used if every byte of the chunk is accounted for: each indexed
+        offset is a message record inside the chunk, none overlaps the next, and what lies
+        between them (schemas, channels) is walked. Else the chunk is walked whole.
+        """
+        bases = np.array([base for base, _ in indexed], dtype=np.int64)
+        sizes = np.array([chunk.uncompressed_size for _, chunk in indexed], dtype=np.int64)
+        parts = [np.concatenate(chunk.indexes) for _, chunk in indexed]
+        owner = np.repeat(np.arange(len(indexed)), [part.size for part in parts])
+        local = np.concatenate(parts)
+        bad = np.zeros(len(indexed), dtype=bool)
+        bad[np.bincount(owner, minlength=len(indexed)) == 0] = True
+        bad[owner[(local < 0) | (local + 9 > sizes[owner])]] = True
+        keep = ~bad[owner]
+        offsets = local[keep] + bases[owner[keep]]
+        order = np.argsort(offsets, kind='stable')  # a merge of the sorted per-channel runs
+        offsets = offsets[order]
+        owner = owner[keep][order]
+        if offsets.size > 1:
+            first = np.concatenate([[True], offsets[1:] != offsets[:-1]])
+            if not np.all(first):
+                offsets, owner = offsets[first], owner[first]
+        if offsets.size == 0:
+            for chunk in range(len(indexed)):
+                self._walk_chunk(view, int(bases[chunk]), indexed[chunk][1])
+            return
+        heads = _rows(self.buffer, offsets, 9)
+        length = np.ndarray((offsets.size,), dtype='<u8', buffer=heads, offset=1,
+                            strides=(9,)).astype(np.int64)
+        ends = offsets + 9 + length
+        chunk_end = bases[owner] + sizes[owner]
+        broken = ((heads[:, 0] != _OP_MESSAGE) | (length < _MESSAGE_HEAD)
+                  | (length > sizes[owner]) | (ends > chunk_end))
+        bad[owner[broken]] = True
+        same = owner[1:] == owner[:-1]
+        bad[owner[:-1][same & (ends[:-1] > offsets[1:])]] = True
+        # Bytes no index covers: before each message (from the chunk's start or the end of
+        # the message before it) and after the last message of each chunk.
+        opening = np.concatenate([[True], ~same])
+        closing = np.concatenate([~same, [True]])
+        before = np.where(opening, bases[owner], np.concatenate([[0], ends[:-1]]))
+        gap_start = np.concatenate([before, ends[closing]])
+        gap_end = np.concatenate([offsets, chunk_end[closing]])
+        gap_owner = np.concatenate([owner, owner[closing]])
+        gaps = np.flatnonzero((gap_end > gap_start) & ~bad[gap_owner])
+        extra: Dict[int, Tuple[List[int], List[int]]] = {}  # unindexed messages per chunk
+        for gap in gaps.tolist():
+            chunk = int(gap_owner[gap])
+            if bad[chunk]:
+                continue
+            found = extra.setdefault(chunk, ([], []))
+            if not self._walk(view, int(gap_start[gap]), int(gap_end[gap]), *found):
+                bad[chunk] = True
+        keep = ~bad[owner]
+        self.starts.append(offsets[keep] + 9)
+        self.ends.append(ends[keep])
+        for chunk, (found_starts, found_ends) in extra.items():
+            if not bad[chunk] and found_starts:
+                self.starts.append(np.asarray(found_starts, dtype=np.int64))
+                self.ends.append(np.asarray(found_ends, dtype=np.int64))
+        for chunk in np.flatnonzero(bad).tolist():
+            self._walk_chunk(view, int(bases[chunk]), indexed[chunk][1])
+
+    def _records(self, chunk: _Chunk, target: memoryview) -> bool:
+        """Decompress the chunk's records into ``target``; check size and CRC (else False)."""
+        compression, offset = chunk.compression, chunk.position
+        size = len(target)
+        try:
+            if compression == '':
+                complete = len(chunk.data) == size
+                if complete:
+                    target[:] = chunk.data
+            elif compression == 'zstd':
+                if self._decompressor is None:
+                    import zstandard  # imported when the size was checked
+                    self._decompressor = zstandard.ZstdDecompressor()
+                # Straight into the buffer: the size is known from the chunk record.
+                with self._decompressor.stream_reader(chunk.data) as reader:
+                    filled = 0
+                    while filled < size:
+                        count = reader.readinto(target[filled:])
+                        if not count:
+                            break
+                        filled += count
+                    complete = filled == size and not reader.read(1)
+            else:  # lz4, decompressed when its size was checked
+                complete = len(chunk.records) == size
+                if complete:
+                    target[:] = chunk.records
+                chunk.records = None
+        except Exception as error:  # zstandard.ZstdError, RuntimeError from lz4
+            self.warnings.append(f'skipped a chunk at byte {offset}: cannot decompress '
+                                 f'({type(error).__name__})')
             return False
-        head = sliding_window_view(np.frombuffer(records, dtype=np.uint8), 9)[offsets]
-        length = np.ascontiguousarray(head[:, 1:9]).view('<u8')[:, 0]
-        if np.any(head[:, 0] != _OP_MESSAGE) or np.any(length < _MESSAGE_HEAD) or np.any(
-                length > size):
+        if not complete or (chunk.crc and zlib.crc32(target) != chunk.crc):
+            self.warnings.append(f'skipped a corrupt chunk at byte {offset} '
+                                 '(size or CRC mismatch)')
             return False
-        ends = offsets + 9 + length.astype(np.int64)
-        if ends[-1] > size or np.any(ends[:-1] > offsets[1:]):
-            return False
-        starts_extra: List[int] = []
-        ends_extra: List[int] = []
-        gap_start = np.concatenate([[0], ends])
-        gap_end = np.concatenate([offsets, [size]])
-        for begin in np.flatnonzero(gap_end > gap_start):
-            if not self._walk(records, int(gap_start[begin]), int(gap_end[begin]),
-                              starts_extra, ends_extra):
-                return False
-        starts = np.concatenate([offsets + 9, np.asarray(starts_extra, dtype=np.int64)])
-        ends = np.concatenate([ends, np.asarray(ends_extra, dtype=np.int64)])
-        order = np.argsort(starts, kind='stable')
-        self._add_piece(records, starts[order], ends[order])
+        self.chunks += 1
         return True
 
-    def _walk(self, records: bytes, position: int, stop: int, starts: List[int],
+    def _walk(self, records, position: int, stop: int, starts: List[int],
               ends: List[int]) -> bool:
         """Walk the records in ``records[position:stop]``; False if one runs past ``stop``."""
         unpack = _RECORD_HEAD.unpack_from
@@ -617,71 +976,86 @@ class _Scanner:
             position = end
         return position == stop
 
-    def scan(self) -> None:
-        try:
-            stream = open(self.path, 'rb')
-        except OSError as error:
-            raise LogError(f'{self.path}: cannot read: {error.strerror or error}') from None
-        with stream:
-            try:
-                self._scan(stream)
-            finally:
-                self._flush()
+    def records(self) -> LogRecords:
+        """Return what the walk found (after ``scan``)."""
+        if self.starts:
+            starts = np.concatenate(self.starts)
+            ends = np.concatenate(self.ends)
+            if starts.size > 1 and not np.all(starts[1:] > starts[:-1]):
+                order = np.argsort(starts, kind='stable')  # back to file order
+                starts, ends = starts[order], ends[order]
+        else:
+            starts = ends = np.empty(0, dtype=np.int64)
+        channel_id = log_time = np.empty(0, dtype=np.int64)
+        if starts.size:
+            # Message record body: channel_id u16, sequence u32, log_time u64, publish_time
+            # u64, data.
+            head = _rows(self.buffer, starts, 14)
+            channel_id = np.ndarray((starts.size,), dtype='<u2', buffer=head, offset=0,
+                                    strides=(14,)).astype(np.int64)
+            log_time = np.ndarray((starts.size,), dtype='<u8', buffer=head, offset=6,
+                                  strides=(14,)).astype(np.int64)
+        channels = {}
+        for cid, channel in self.channels.items():
+            schema = self.schemas.get(channel.schema_id)
+            channels[cid] = LogChannel(
+                channel_id=cid, topic=channel.topic, message_encoding=channel.message_encoding,
+                schema_id=channel.schema_id,
+                schema_name=schema.name if schema is not None else '',
+                schema_encoding=schema.encoding if schema is not None else '',
+                schema_data=bytes(schema.data) if schema is not None else b'',
+                metadata=dict(channel.metadata))
+        header = self.header
+        return LogRecords(
+            path=self.path, profile=header.profile if header else '',
+            library=header.library if header else '', channels=channels,
+            metadata=[LogMetadataRecord(record.name, dict(record.metadata))
+                      for record in self.metadata],
+            channel_id=channel_id, log_time_ns=log_time, offset=starts + _MESSAGE_HEAD,
+            length=ends - starts - _MESSAGE_HEAD, buffer=self.buffer,
+            truncated=self.truncated, warnings=list(self.warnings), chunks=self.chunks)
 
-    def _scan(self, stream) -> None:
-        size = os.fstat(stream.fileno()).st_size
-        if size == 0:
-            raise LogError(f'{self.path}: empty file')
-        if stream.read(len(MAGIC)) != MAGIC:
-            raise LogError(f'{self.path}: not an MCAP file (no MCAP magic at the start)')
-        position = len(MAGIC)
-        while True:
-            head = stream.read(9)
-            if len(head) == 0:
-                self.truncated = True
-                self.warnings.append(
-                    f'the file ends at byte {position} without a data end or footer record '
-                    '(the recording did not finish)')
-                return
-            if len(head) < 9:
-                self._cut(position, 'record header', 9, len(head))
-                return
-            opcode, length = _RECORD_HEAD.unpack(head)
-            if length > size - position - 9:
-                self._cut(position, _OPCODE_NAMES.get(opcode, f'opcode {opcode:#x}'),
-                          length, size - position - 9)
-                return
-            if opcode == _OP_MESSAGE_INDEX:
-                self._message_index(stream.read(length))
-                position += 9 + length
-                continue
-            self._flush()
-            if opcode in (_OP_DATA_END, _OP_FOOTER):
-                self.complete = True
-                return
-            if opcode in (_OP_CHUNK, _OP_MESSAGE, _OP_SCHEMA, _OP_CHANNEL, _OP_METADATA,
-                          _OP_HEADER):
-                body = stream.read(length)
-                if opcode == _OP_CHUNK:
-                    self._chunk(body, position)
-                elif opcode == _OP_MESSAGE:
-                    if length >= _MESSAGE_HEAD:
-                        self._add_piece(body, [0], [len(body)])
-                else:
-                    self._small(opcode, body)
-            else:
-                stream.seek(length, os.SEEK_CUR)
-            position += 9 + length
 
-    def _cut(self, position: int, what: str, expected: int, available: int) -> None:
-        if position == len(MAGIC) and what != 'record header':
-            raise LogError(f'{self.path}: not a valid MCAP file (the first record after the '
-                           f'magic claims {expected} bytes, {available} are left)')
-        self.truncated = True
-        self.warnings.append(
-            f'the file is truncated: the {what} record at byte {position} needs {expected} '
-            f'bytes, {max(available, 0)} are left; read up to the last complete record '
-            f'({self.chunks} chunk(s))')
+def _message_index(body: memoryview) -> Optional[np.ndarray]:
+    """Return the record offsets of a message index record (None if it is malformed)."""
+    if len(body) < 6:
+        return None
+    (length,) = struct.unpack_from('<I', body, 2)
+    if length % 16 or 6 + length > len(body):
+        return None
+    pairs = np.frombuffer(body, dtype='<u8', count=length // 8, offset=6).reshape(-1, 2)
+    return pairs[:, 1].astype(np.int64)
+
+
+def scan_log(path: str) -> LogRecords:
+    """
+    Walk the records of the MCAP log at ``path``; decode no message.
+
+    What ``read_log`` starts with, for tools that handle the payloads themselves (``impact-sim
+    replay`` publishes them raw). The walk is the one of the module docstring: tolerant of a
+    truncated file, skipping chunks that fail to decompress or whose CRC is wrong, with a
+    warning each.
+
+    Parameters
+    ----------
+    path : str
+        An MCAP file.
+
+    Returns
+    -------
+    LogRecords
+        Channels, metadata and every message record's channel, log time and payload.
+
+    Raises
+    ------
+    LogError
+        If the file cannot be read, is empty or is not MCAP; one line naming the file.
+
+    """
+    path = os.fspath(path)
+    scanner = _Scanner(path)
+    scanner.scan()
+    return scanner.records()
 
 
 # -- assembling the log ------------------------------------------------------------------------
@@ -699,39 +1073,40 @@ def _parse_value(text: str) -> object:
 
 def _sorted_unique(stamp_ns: np.ndarray, log_time_ns: np.ndarray, values: np.ndarray,
                    topic: str, warnings: List[str]):
-    """Sort by stamp (stable) and keep the first message of each stamp."""
-    if stamp_ns.size and np.any(np.diff(stamp_ns) < 0):
-        count = int(np.count_nonzero(np.diff(stamp_ns) < 0))
-        warnings.append(f'{topic}: {count} message(s) out of stamp order; sorted by stamp')
-    order = np.argsort(stamp_ns, kind='stable')
-    stamp_ns, log_time_ns, values = stamp_ns[order], log_time_ns[order], values[order]
+    """Sort by stamp (stable) and keep the first message of each stamp (values by column)."""
+    step = np.diff(stamp_ns)
+    if step.size == 0 or step.min() > 0:
+        return stamp_ns, log_time_ns, values  # the usual case: in order, no repeats
+    backwards = int(np.count_nonzero(step < 0))
+    if backwards:
+        warnings.append(f'{topic}: {backwards} message(s) out of stamp order; sorted by stamp')
+        order = np.argsort(stamp_ns, kind='stable')
+        stamp_ns, log_time_ns, values = stamp_ns[order], log_time_ns[order], values[:, order]
     keep = np.ones(stamp_ns.size, dtype=bool)
     keep[1:] = stamp_ns[1:] != stamp_ns[:-1]
     if not np.all(keep):
         first = np.maximum.accumulate(np.where(keep, np.arange(keep.size), 0))
-        differing = ~keep & np.any(values != values[first], axis=1)
+        differing = ~keep & np.any(values != values[:, first], axis=0)
         note = (f'; {int(np.count_nonzero(differing))} of them with other values than the '
                 'first' if np.any(differing) else ' (re-sent, identical)')
         warnings.append(f'{topic}: dropped {int(np.count_nonzero(~keep))} message(s) with a '
                         f'repeated stamp{note}')
-    return stamp_ns[keep], log_time_ns[keep], values[keep]
+        stamp_ns, log_time_ns, values = stamp_ns[keep], log_time_ns[keep], values[:, keep]
+    return stamp_ns, log_time_ns, values
 
 
-def _topic_channels(scanner: _Scanner, topic: str) -> List[int]:
-    return sorted(cid for cid, channel in scanner.channels.items() if channel.topic == topic)
+def _select(records: LogRecords, channel_ids: Sequence[int]) -> np.ndarray:
+    """Return the indices of the messages on ``channel_ids``, in file order."""
+    if not channel_ids:
+        return np.empty(0, dtype=np.int64)
+    channel = records.channel_id
+    top = max(max(channel_ids), int(channel.max(initial=0))) + 1
+    wanted = np.zeros(top, dtype=bool)
+    wanted[list(channel_ids)] = True
+    return np.flatnonzero(wanted[channel])
 
 
-def _schema_name(scanner: _Scanner, channel: Channel) -> str:
-    schema = scanner.schemas.get(channel.schema_id)
-    return schema.name if schema is not None else ''
-
-
-def _select(channel_ids: Sequence[int], channel: np.ndarray) -> np.ndarray:
-    return np.isin(channel, np.asarray(list(channel_ids), dtype=np.int64))
-
-
-def _parameter_events(scanner: _Scanner, buffer: bytes, offsets: np.ndarray,
-                      lengths: np.ndarray, log_times: np.ndarray, channel_ids: np.ndarray,
+def _parameter_events(records: LogRecords, selected: np.ndarray,
                       warnings: List[str]) -> List[ParameterChange]:
     """Decode the (few) parameter events with mcap_ros2's dynamic decoder."""
     from mcap_ros2.decoder import DecoderFactory
@@ -742,15 +1117,17 @@ def _parameter_events(scanner: _Scanner, buffer: bytes, offsets: np.ndarray,
     decoders = {}
     changes: List[ParameterChange] = []
     failures = 0
-    for index in np.argsort(log_times, kind='stable'):
-        cid = int(channel_ids[index])
+    log_times = records.log_time_ns[selected]
+    for index in selected[np.argsort(log_times, kind='stable')].tolist():
+        cid = int(records.channel_id[index])
         if cid not in decoders:
-            channel = scanner.channels[cid]
-            schema = scanner.schemas.get(channel.schema_id)
+            channel = records.channels[cid]
             decoder = None
             try:
-                if schema is not None and schema.name == PARAMETER_EVENT_TYPE:
-                    decoder = factory.decoder_for(channel.message_encoding, schema)
+                if channel.schema_name == PARAMETER_EVENT_TYPE:
+                    decoder = factory.decoder_for(channel.message_encoding, Schema(
+                        id=channel.schema_id, name=channel.schema_name,
+                        encoding=channel.schema_encoding, data=channel.schema_data))
                 if decoder is None and channel.message_encoding == 'cdr':
                     text = full_definition(PARAMETER_EVENT_TYPE).encode()
                     decoder = factory.decoder_for(
@@ -763,9 +1140,8 @@ def _parameter_events(scanner: _Scanner, buffer: bytes, offsets: np.ndarray,
         decoder = decoders[cid]
         if decoder is None:
             continue
-        start = int(offsets[index])
         try:
-            event = decoder(buffer[start:start + int(lengths[index])])
+            event = decoder(records.payload(index))
             node = str(event.node)
             parameters = list(event.new_parameters) + list(event.changed_parameters)
         except Exception:
@@ -780,7 +1156,7 @@ def _parameter_events(scanner: _Scanner, buffer: bytes, offsets: np.ndarray,
             value = getattr(parameter.value, name)
             if isinstance(value, (list, tuple)):
                 value = list(value)
-            log_time = int(log_times[index])
+            log_time = int(records.log_time_ns[index])
             changes.append(ParameterChange(t_log=log_time / 1e9, node=node,
                                            name=str(parameter.name), value=value,
                                            log_time_ns=log_time))
@@ -789,7 +1165,8 @@ def _parameter_events(scanner: _Scanner, buffer: bytes, offsets: np.ndarray,
     return changes
 
 
-def _rosbag2_metadata(records: List[Metadata], warnings: List[str]) -> Dict[str, object]:
+def _rosbag2_metadata(records: List[LogMetadataRecord],
+                      warnings: List[str]) -> Dict[str, object]:
     result: Dict[str, object] = {}
     for record in records:
         if record.name != ROSBAG2_METADATA:
@@ -809,13 +1186,13 @@ def _reject_warnings(topic: str, decoded: _Decoded, warnings: List[str]) -> None
         warnings.append(f'{topic}: skipped {count} message(s): {reason}')
 
 
-def _cdr_channels(scanner: _Scanner, topic: str, type_name: str, warnings: List[str],
+def _cdr_channels(records: LogRecords, topic: str, type_name: str, warnings: List[str],
                   required: bool) -> List[int]:
-    ids = _topic_channels(scanner, topic)
+    ids = records.topic_channels(topic)
     usable = []
     for cid in ids:
-        channel = scanner.channels[cid]
-        name = _schema_name(scanner, channel)
+        channel = records.channels[cid]
+        name = channel.schema_name
         if channel.message_encoding != 'cdr':
             problem = f'message encoding {channel.message_encoding!r}, expected cdr'
         elif name and name != type_name:
@@ -824,9 +1201,23 @@ def _cdr_channels(scanner: _Scanner, topic: str, type_name: str, warnings: List[
             usable.append(cid)
             continue
         if required and len(ids) == 1:
-            raise LogError(f'{scanner.path}: {topic} has {problem}')
+            raise LogError(f'{records.path}: {topic} has {problem}')
         warnings.append(f'{topic}: channel {cid} ignored: {problem}')
     return usable
+
+
+def _decode_topic(records: LogRecords, raw: np.ndarray, selected: np.ndarray,
+                  layout_of: Callable[[bytes], _Layout], topic: str, warnings: List[str]):
+    """Decode the messages ``selected``; return (decoded, stamps, log times, values)."""
+    decoded = _decode_payloads(raw, records.offset[selected], records.length[selected],
+                               layout_of, 6)
+    _reject_warnings(topic, decoded, warnings)
+    stamp_ns, values = decoded.stamp_ns, decoded.values
+    log_time = records.log_time_ns[selected]
+    if not np.all(decoded.decoded):
+        stamp_ns, log_time = stamp_ns[decoded.decoded], log_time[decoded.decoded]
+        values = values[:, decoded.decoded]
+    return decoded, stamp_ns, log_time, values
 
 
 def read_log(path: str) -> RecordedLog:
@@ -851,83 +1242,68 @@ def read_log(path: str) -> RecordedLog:
         The message is one line naming the file.
 
     """
-    path = os.fspath(path)
-    scanner = _Scanner(path)
-    scanner.scan()
-    warnings = list(scanner.warnings)
-    messages = scanner.messages
-    if messages.channel:
-        channel = np.concatenate(messages.channel)
-        log_time = np.concatenate(messages.log_time)
-        offset = np.concatenate(messages.offset)
-        length = np.concatenate(messages.length)
-    else:
-        channel = log_time = offset = length = np.empty(0, dtype=np.int64)
-    buffer = b''.join(scanner.pieces)
-    scanner.pieces = []
-    raw = np.frombuffer(buffer, dtype=np.uint8)
+    records = scan_log(path)
+    path = records.path
+    warnings = list(records.warnings)
+    raw = records.buffer
+    counts = records.counts()
+    topics = {channel.topic: channel.schema_name for channel in records.channels.values()}
 
-    counts: Dict[str, int] = {}
-    ids, tallies = np.unique(channel, return_counts=True)
-    for cid, tally in zip(ids.tolist(), tallies.tolist()):
-        record = scanner.channels.get(cid)
-        topic = record.topic if record is not None else f'<unknown channel {cid}>'
-        counts[topic] = counts.get(topic, 0) + tally
-    topics = {record.topic: _schema_name(scanner, record)
-              for record in scanner.channels.values()}
-
-    truncated_note = ' (the file is truncated)' if scanner.truncated else ''
+    truncated_note = ' (the file is truncated)' if records.truncated else ''
     if STATE_TOPIC not in topics:
         listed = ', '.join(sorted(topics)) or 'none'
         raise LogError(f'{path}: no {STATE_TOPIC} topic{truncated_note}; topics: {listed}')
-    state_ids = _cdr_channels(scanner, STATE_TOPIC, STATE_TYPE, warnings, required=True)
-    selected = _select(state_ids, channel)
-    if not np.any(selected):
+    state_ids = _cdr_channels(records, STATE_TOPIC, STATE_TYPE, warnings, required=True)
+    selected = _select(records, state_ids)
+    if selected.size == 0:
         raise LogError(f'{path}: no {STATE_TOPIC} messages{truncated_note}')
-    decoded = _decode_payloads(raw, offset[selected], length[selected], _joint_state_layout, 6)
-    _reject_warnings(STATE_TOPIC, decoded, warnings)
-    if decoded.rows.size == 0:
+    decoded, stamp_ns, state_log, values = _decode_topic(
+        records, raw, selected, _joint_state_layout, STATE_TOPIC, warnings)
+    if stamp_ns.size == 0:
         reasons = '; '.join(decoded.rejected) or 'none decodable'
         raise LogError(f'{path}: no usable {STATE_TOPIC} messages: {reasons}')
-    values = decoded.values
-    finite = np.all(np.isfinite(values), axis=1)
+    finite = np.isfinite(values).all(axis=0)
     if not np.all(finite):
         warnings.append(f'{STATE_TOPIC}: skipped {int(np.count_nonzero(~finite))} message(s) '
                         'with non-finite values')
-    stamp_ns, state_log, values = _sorted_unique(
-        decoded.stamp_ns[finite], log_time[selected][decoded.rows][finite], values[finite],
-        STATE_TOPIC, warnings)
+        stamp_ns, state_log, values = stamp_ns[finite], state_log[finite], values[:, finite]
+    stamp_ns, state_log, values = _sorted_unique(stamp_ns, state_log, values, STATE_TOPIC,
+                                                 warnings)
     if stamp_ns.size == 0:
         raise LogError(f'{path}: no usable {STATE_TOPIC} messages: all have non-finite values')
-    # Columns: position x1 x2, velocity v1 v2, effort -fw fw.
-    mismatch = values[:, 4] != -values[:, 5]
+    # Rows: position x1 x2, velocity v1 v2, effort -fw fw.
+    mismatch = values[4] != -values[5]
     if np.any(mismatch):
         warnings.append(f'{STATE_TOPIC}: {int(np.count_nonzero(mismatch))} message(s) with '
                         'effort[0] != -effort[1]; fw = effort[1] is used')
     states = StateSamples(
-        stamp_ns=stamp_ns, t=stamp_ns / 1e9, log_time_ns=state_log,
-        x1=values[:, 0].copy(), v1=values[:, 2].copy(), x2=values[:, 1].copy(),
-        v2=values[:, 3].copy(), fw=values[:, 5].copy())
+        stamp_ns=stamp_ns, t=stamp_ns / 1e9, log_time_ns=state_log, x1=values[0],
+        v1=values[2], x2=values[1], v2=values[3], fw=values[5])
     decode = {STATE_TOPIC: decoded.stats}
 
-    command_ids = _cdr_channels(scanner, COMMAND_TOPIC, COMMAND_TYPE, warnings, required=False)
-    selected = _select(command_ids, channel)
-    if np.any(selected):
-        decoded = _decode_payloads(raw, offset[selected], length[selected], _wrench_layout, 6)
-        _reject_warnings(COMMAND_TOPIC, decoded, warnings)
+    command_ids = _cdr_channels(records, COMMAND_TOPIC, COMMAND_TYPE, warnings,
+                                required=False)
+    selected = _select(records, command_ids)
+    if selected.size:
+        decoded, stamp, command_log, values = _decode_topic(
+            records, raw, selected, _wrench_layout, COMMAND_TOPIC, warnings)
         decode[COMMAND_TOPIC] = decoded.stats
-        values = decoded.values
-        usable = np.isfinite(values[:, 0])
-        others = np.any(values[:, 1:] != 0.0, axis=1) & usable
+        usable = np.isfinite(values[0])
+        if not np.all(usable):
+            warnings.append(f'{COMMAND_TOPIC}: skipped {int(np.count_nonzero(~usable))} '
+                            'command(s) with a non-finite force')
+        others = np.any(values[1:] != 0.0, axis=0) & usable
         if np.any(others):
             warnings.append(f'{COMMAND_TOPIC}: {int(np.count_nonzero(others))} command(s) with '
                             'wrench components other than force.x (the plant rejects them); '
                             'skipped')
         usable &= ~others
-        stamp, command_log, values = _sorted_unique(
-            decoded.stamp_ns[usable], log_time[selected][decoded.rows][usable],
-            values[usable][:, :1], COMMAND_TOPIC, warnings)
-        commands = CommandSamples(stamp_ns=stamp, t=stamp / 1e9, f=values[:, 0].copy(),
+        force = values[:1]
+        if not np.all(usable):
+            stamp, command_log, force = stamp[usable], command_log[usable], force[:, usable]
+        stamp, command_log, force = _sorted_unique(stamp, command_log, force, COMMAND_TOPIC,
+                                                   warnings)
+        commands = CommandSamples(stamp_ns=stamp, t=stamp / 1e9, f=force[0].copy(),
                                   log_time_ns=command_log)
     else:
         empty = np.empty(0, dtype=np.int64)
@@ -935,20 +1311,16 @@ def read_log(path: str) -> RecordedLog:
                                   log_time_ns=empty)
 
     initial: Dict[str, object] = {}
-    for record in scanner.metadata:
+    for record in records.metadata:
         if record.name == PARAMETERS_METADATA:
             initial.update({key: _parse_value(value) for key, value in record.metadata.items()})
-    event_ids = _topic_channels(scanner, PARAMETER_EVENTS_TOPIC)
-    selected = _select(event_ids, channel)
+    selected = _select(records, records.topic_channels(PARAMETER_EVENTS_TOPIC))
     changes: List[ParameterChange] = []
-    if np.any(selected):
-        changes = _parameter_events(scanner, buffer, offset[selected], length[selected],
-                                    log_time[selected], channel[selected], warnings)
+    if selected.size:
+        changes = _parameter_events(records, selected, warnings)
 
-    header = scanner.header
     return RecordedLog(
-        path=path, profile=header.profile if header else '',
-        library=header.library if header else '', states=states, commands=commands,
-        parameters=RecordedParameters(initial=initial, changes=changes), counts=counts,
-        truncated=scanner.truncated, warnings=warnings,
-        rosbag2=_rosbag2_metadata(scanner.metadata, warnings), topics=topics, decode=decode)
+        path=path, profile=records.profile, library=records.library, states=states,
+        commands=commands, parameters=RecordedParameters(initial=initial, changes=changes),
+        counts=counts, truncated=records.truncated, warnings=warnings,
+        rosbag2=_rosbag2_metadata(records.metadata, warnings), topics=topics, decode=decode)
