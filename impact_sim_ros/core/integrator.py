@@ -9,6 +9,11 @@ switched there, so no step ever straddles the kink of u^(3/2):
 - entering contact: a root of the exact solution's Taylor polynomial, to the last ulp;
 - leaving contact: a safeguarded Newton iteration on the length of one real DOP853 step, to
   ``EVENT_TIME_TOLERANCE``.
+
+Every call does bounded work: it raises ``IntegrationError`` when it would need more than
+``Integrator.max_steps`` steps (a plant far too stiff for the interval, checked up front for the
+free flight) or when the state leaves the floating-point range, instead of looping for ever or
+returning NaN.
 """
 
 from dataclasses import dataclass
@@ -17,7 +22,8 @@ from typing import List, Optional, Sequence, Tuple
 
 from impact_sim_ros.core.contact_stepper import (
     dense, dense_w, derivative, derivative_w, step, step_w, StepConstants)
-from impact_sim_ros.core.free_flight import first_contact, FreeFlight, linear_key
+from impact_sim_ros.core.free_flight import (
+    first_contact, FreeFlight, INTERVAL_PHASE, linear_key)
 from impact_sim_ros.core.params import ControllerGains, PlantParams
 import numpy as np
 
@@ -26,10 +32,65 @@ State = Tuple[float, float, float, float]
 EVENT_TIME_TOLERANCE = 1e-13  # s; the issue asks for 1e-9 s
 _SAFETY, _MIN_FACTOR, _MAX_FACTOR = 0.9, 0.2, 10.0
 _ERROR_EXPONENT = -1.0 / 8.0  # DOP853's error estimator is of order 7
-_MAX_STEPS_PER_CALL = 10_000_000
+# Steps (free-flight intervals, accepted and rejected contact steps) one ``advance`` may take
+# by default: minutes of work, far above any run of the valid model seen, yet finite.
+MAX_STEPS_PER_CALL = 10_000_000
 _MAX_SWITCHES_IN_PLACE = 16
+# Halvings of a free-flight interval whose Taylor expansion disagrees with the exact solution;
+# 2^-200 of an interval is below any time that can still be added to t.
+_MAX_HALVINGS = 200
 # The w stepper crosses the part of a contact with u below this fraction of its peak.
 LAYER_FRACTION = 0.1
+
+
+class IntegrationError(ValueError):
+    """
+    The integration cannot go on: too many steps for one call, or a non-finite state.
+
+    A ``ValueError``: the values given (parameters, state) are beyond what the integrator can
+    handle, so a caller that reports bad values (``impact-sim simulate``) reports this too.
+    Raised before anything is returned, so a caller keeping the state it passed in (as
+    ``Plant.step`` does) still holds the last good state.
+    """
+
+
+def body_rate(inv_m: float, k: float, c: float) -> float:
+    """
+    Return the fastest rate of one free body, max(sqrt(|k|/m), |c|/m) [1/s] (inf on overflow).
+
+    It is what bounds a free-flight interval (``FreeFlight.max_interval``): the modulus of an
+    underdamped pair of eigenvalues is sqrt(k/m), an overdamped body's fast rate is below c/m
+    (and with k < 0, an unstable loop, within a factor 2 of the bound).
+    """
+    if inv_m == math.inf:
+        return math.inf
+    return max(math.sqrt(abs(k) * inv_m), abs(c) * inv_m)
+
+
+def _free_rate(c: StepConstants) -> float:
+    return max(body_rate(c.inv_m1, c.K1, c.C1), body_rate(c.inv_m2, c.k2, c.c2))
+
+
+def free_flight_problem(plant: PlantParams, interval: float, max_steps: int) -> Optional[str]:
+    """
+    Say why the free flight of ``plant`` cannot cross ``interval`` seconds in ``max_steps``.
+
+    A free-flight step spans at most ``INTERVAL_PHASE`` / rate of the faster body, so a body
+    whose rate is huge (a tiny mass, a huge spring or damper) needs that many exact steps per
+    interval. Returns None when the steps fit, else a message naming the body's parameters
+    and the rate they must stay below.
+    """
+    limit = INTERVAL_PHASE * max_steps / interval
+    for body, m, k, c in (('manipulator', 'm1', 'k1', 'c1'), ('wall', 'm2', 'k2', 'c2')):
+        values = {name: getattr(plant, name) for name in (m, k, c)}
+        rate = body_rate(1.0 / values[m], values[k], values[c])
+        if rate > limit:
+            given = ', '.join(f'{name} = {value!r}' for name, value in values.items())
+            return (f'{given}: the {body} moves at a rate max(sqrt({k}/{m}), {c}/{m}) = '
+                    f'{rate:.3g} 1/s, must be <= {limit:.3g} 1/s (one exact free-flight step '
+                    f'spans at most {INTERVAL_PHASE} / rate; at most {max_steps} steps per '
+                    f'{interval:g} s)')
+    return None
 
 
 @dataclass(frozen=True)
@@ -172,16 +233,24 @@ class Integrator:
     rtol, atol : float
         DOP853's local error tolerances inside contact (relative, and absolute in m and m/s).
         Free flight is exact whatever they are.
+    max_steps : int
+        Steps one ``advance`` may take (attribute of the same name, may be changed later);
+        more raise ``IntegrationError``.
 
     """
 
-    def __init__(self, rtol: float = 1e-10, atol: float = 1e-13):
+    def __init__(self, rtol: float = 1e-10, atol: float = 1e-13,
+                 max_steps: int = MAX_STEPS_PER_CALL):
         if not (math.isfinite(rtol) and rtol > 0.0):
             raise ValueError(f'rtol = {rtol!r} must be finite and > 0')
         if not (math.isfinite(atol) and atol > 0.0):
             raise ValueError(f'atol = {atol!r} must be finite and > 0')
+        if isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 1:
+            raise ValueError(f'max_steps = {max_steps!r} must be an integer >= 1')
         self.rtol = rtol
         self.atol = atol
+        self.max_steps = max_steps
+        self._steps_left = max_steps
         self.stats = IntegratorStats()
         self._flight: Optional[FreeFlight] = None
         self._h: Optional[float] = None
@@ -227,24 +296,47 @@ class Integrator:
         (state, contact)
             At ``t1``.
 
+        Raises
+        ------
+        IntegrationError
+            When the interval needs more than ``max_steps`` steps, or the state is or becomes
+            non-finite (values beyond the floating-point range).
+
         """
         x = tuple(float(value) for value in x)
         t = float(t0)
+        self._check_finite(x, t, 'at the start')
+        self._steps_left = self.max_steps
         stalled = 0
-        for _ in range(_MAX_STEPS_PER_CALL):
+        while True:
             if t >= t1:
                 return x, contact
-            before = t
+            before, start = t, x
             if contact:
                 x, t, contact = self._contact(x, t, t1, c, sink, events, trace)
             else:
                 x, t, contact = self._free(x, t, t1, c, sink, events, trace)
+            self._check_finite(x, t, f'after t = {float(before)!r} s (from {start})')
             # Mode switches that do not move time on would loop for ever: fail loudly instead.
             stalled = stalled + 1 if t == before else 0
             if stalled > _MAX_SWITCHES_IN_PLACE:
-                raise RuntimeError(f'the contact condition switches without progress at '
-                                   f't = {t!r} s, state {x}')
-        raise RuntimeError(f'integration from t = {t0} stalled at t = {t}')
+                raise IntegrationError(f'the contact condition switches without progress at '
+                                       f't = {float(t)!r} s, state {x}')
+
+    @staticmethod
+    def _check_finite(x, t, where: str) -> None:
+        if not (math.isfinite(t) and all(math.isfinite(value) for value in x)):
+            raise IntegrationError(f'the state is not finite {where}: t = {float(t)!r} s, '
+                                   f'state {x}; the values left the floating-point range')
+
+    def _spend(self, t: float) -> None:
+        """Count one step; raise ``IntegrationError`` when the call's budget is used up."""
+        self._steps_left -= 1
+        if self._steps_left < 0:
+            raise IntegrationError(
+                f'more than {self.max_steps} steps in one interval, stopped at '
+                f't = {float(t)!r} s: the contact is too stiff for the floating-point '
+                'resolution of the state')
 
     def _event(self, events, t, entering, cause, x):
         self.stats.events += 1
@@ -252,21 +344,39 @@ class Integrator:
             events.append(ContactEvent(t=t, entering=entering, cause=cause, state=x))
 
     def _free(self, x, t, t1, c, sink, events, trace):
+        # Up front: a plant this stiff would spend the whole budget before failing.
+        rate = _free_rate(c)
+        needed = (t1 - t) * rate / INTERVAL_PHASE
+        if needed > self._steps_left:
+            raise IntegrationError(
+                f'the free flight from t = {float(t)!r} s to {float(t1)!r} s needs about '
+                f'{needed:.3g} steps, more than the {self.max_steps} of one call: the plant is '
+                f'too stiff (fastest '
+                f'rate {rate:.3g} 1/s)')
         flight = self.flight(c)
         F0 = c.F0
         p = c.p
         while t < t1:
+            self._spend(t)
             tau = min(flight.max_interval, t1 - t)
             to_end = tau == t1 - t
             new = flight.propagate(x, F0, tau)
             if _may_touch(x, new):
                 expansion = flight.taylor(x, F0)
+                halvings = 0
                 while not expansion.is_accurate(new, tau):
+                    halvings += 1
+                    if halvings > _MAX_HALVINGS:
+                        raise IntegrationError(
+                            f'the free flight from t = {float(t)!r} s, state {x}, has no accurate '
+                            'Taylor expansion on any interval: the values are beyond the '
+                            'floating-point range')
                     tau *= 0.5
                     to_end = False
                     new = flight.propagate(x, F0, tau)
                 offset = first_contact(expansion, p, tau)
                 if offset is not None:
+                    offset = float(offset)  # a NumPy scalar would slow every later step
                     contact_state = expansion.state(offset)
                     t_event = t + offset
                     if sink is not None:
@@ -291,7 +401,10 @@ class Integrator:
         # Hertz contact duration for the approach speed: the time scale of the whole contact.
         inv_mass = c.inv_m1 + c.inv_m2
         speed = max(abs(x[1] - x[3]), 1e-9)
-        duration = (1.0 / (inv_mass * inv_mass * c.H * c.H * speed)) ** 0.2
+        scale = inv_mass * inv_mass * c.H * c.H * speed
+        if scale == 0.0:
+            return math.inf  # H below 1e-150: a contact too soft to have a time scale
+        duration = (1.0 / scale) ** 0.2
         return duration / 50.0
 
     def _contact(self, x, t, t1, c, sink, events, trace):
@@ -300,8 +413,13 @@ class Integrator:
         h = self._h
         layer_allowed = True
         while t < t1:
+            self._spend(t)
             u, du = x[0] - x[2], x[1] - x[3]
             depth = _layer_depth(x, d, c)
+            if not math.isfinite(depth):
+                raise IntegrationError(
+                    f'the contact at t = {float(t)!r} s, state {x}, has no finite depth: the '
+                    'values are beyond the floating-point range')
             if layer_allowed and u < depth:
                 x, t, contact, h_layer = self._layer(x, t, t1, c, depth, sink, events, trace)
                 if not contact or t >= t1:
@@ -316,6 +434,11 @@ class Integrator:
             remaining = t1 - t
             clipped = h >= remaining
             h_step = remaining if clipped else h
+            if not t + h_step > t:
+                raise IntegrationError(
+                    f'the contact step fell to h = {h_step!r} s at t = {float(t)!r} s, state {x}, '
+                    'without an acceptable step: the contact is beyond the floating-point '
+                    'resolution')
             new, d_new, error, stages = step(*x, *d, h_step, c, rtol, atol)
             u_new = new[0] - new[2]
             if depth > 0.0 and new[1] - new[3] < 0.0 and u_new < 0.5 * depth:
@@ -343,8 +466,10 @@ class Integrator:
                 self._event(events, t_event, False, _exit_cause(new, p), new)
                 self._h = None
                 return new, t_event, False
-            if error > 1.0:
-                h = h_step * max(_MIN_FACTOR, _SAFETY * error ** _ERROR_EXPONENT)
+            if not error <= 1.0:
+                # A NaN error (a trial step that overflowed) is refined like a large one.
+                h = h_step * (max(_MIN_FACTOR, _SAFETY * error ** _ERROR_EXPONENT)
+                              if math.isfinite(error) else _MIN_FACTOR)
                 self.stats.rejected_steps += 1
                 continue
             if sink is not None:
@@ -386,6 +511,7 @@ class Integrator:
         minimum = 1e-9 * abs(w_end - w)
         first_step = True
         while w != w_end:
+            self._spend(t + y[4])
             if abs(hw) >= abs(w_end - w):
                 hw = w_end - w
             new, d_new, error, stages = step_w(*y, *dy, w, hw, c, rtol, atol)
