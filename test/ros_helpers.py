@@ -73,6 +73,13 @@ def executable(name: str, prefix: Optional[str] = None) -> str:
     return path
 
 
+def cpu_seconds(pid: int) -> float:
+    """Return the CPU time (user + system, all threads) process ``pid`` used so far [s]."""
+    with open(f'/proc/{pid}/stat') as stream:
+        fields = stream.read().rsplit(')', 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf('SC_CLK_TCK')
+
+
 def config_file(case: int) -> str:
     return os.path.join(REPO, 'config', f'case{case}.yaml')
 
@@ -293,6 +300,29 @@ class Harness:
                                     f'get_parameters {name} on {client.remote_node_name}')
         assert len(response.values) == 1
         return parameter_value_to_python(response.values[0])
+
+    def get_parameters(self, client, names: Sequence[str], timeout: float = 10.0):
+        """Read parameters in one get_parameters call; return {name: (type, value)}."""
+        from rclpy.parameter import Parameter, parameter_value_to_python
+        response = self.wait_future(client.get_parameters(list(names)), timeout,
+                                    f'get_parameters on {client.remote_node_name}')
+        assert len(response.values) == len(names)
+        return {name: (Parameter.Type(value.type), parameter_value_to_python(value))
+                for name, value in zip(names, response.values)}
+
+    def set_parameters(self, client, parameters, atomic: bool = False,
+                       timeout: float = 10.0) -> list:
+        """
+        Send ``parameters`` (rclpy Parameters) in one set_parameters call; return the results.
+
+        ``atomic`` uses set_parameters_atomically instead: one result for all of them.
+        """
+        method = client.set_parameters_atomically if atomic else client.set_parameters
+        response = self.wait_future(method(list(parameters)), timeout,
+                                    f'set_parameters on {client.remote_node_name}')
+        results = [response.result] if atomic else list(response.results)
+        assert len(results) == (1 if atomic else len(parameters))
+        return results
 
 
 # -- the state and command streams ---------------------------------------------------------

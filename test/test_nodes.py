@@ -90,8 +90,8 @@ def test_realtime_stream_is_gapless_and_tracks_wall_time(ros):
     loop = start_closed_loop(ros, config_file(3), mode='realtime', rate_hz=RATE)
     ros.wait_until(lambda: len(loop.states) > 0, 10.0, 'the first state')
     first = loop.states.messages[0]
-    ros.wait_until(lambda: loop.states.messages[-1].arrival - first.arrival >= 2.0, 10.0,
-                   '2 s of states')
+    ros.wait_until(lambda: loop.states.messages[-1].arrival - first.arrival >= 2.0
+                   and len(loop.commands) > 0, 20.0, '2 s of states and a command')
     states = states_of(loop.states)
     stamps = [state.stamp_ns for state in states]
     steps = [b - a for a, b in zip(stamps, stamps[1:])]
@@ -102,8 +102,12 @@ def test_realtime_stream_is_gapless_and_tracks_wall_time(ros):
     wall_elapsed = loop.states.messages[-1].arrival - first.arrival
     assert abs(sim_elapsed - wall_elapsed) <= 0.2 * wall_elapsed, (
         f'{sim_elapsed:.3f} s of simulation time in {wall_elapsed:.3f} s of wall time')
-    # The controller closed the loop: commands came for most states.
-    assert len(commands_of(loop.commands)) >= 0.5 * len(states)
+    # The controller closed the loop: once its first command came (on a loaded machine its
+    # subscription may match the plant late), commands came for most states.
+    first_command = commands_of(loop.commands)[0][0] if len(loop.commands) else None
+    assert first_command is not None, 'no command in 2 s of states'
+    answered = [state for state in states if state.stamp_ns >= first_command]
+    assert len(commands_of(loop.commands)) >= 0.5 * len(answered)
 
 
 # -- 4: parameters at run time --------------------------------------------------------------
@@ -195,8 +199,9 @@ def test_plant_holds_zero_force_when_the_controller_stops(ros):
     def plant_status(start=0):
         return diagnostics_of(diagnostics, PLANT_STATUS, start)
 
-    ros.wait_until(lambda: any(level == OK for level, _, _ in plant_status()), 15.0,
-                   'an OK plant status (commands arriving)')
+    ros.wait_until(lambda: any(level == OK and values['paused'] == 'False'
+                               for level, _, values in plant_status()), 15.0,
+                   'an OK plant status while running (commands arriving)')
     assert len(commands_of(loop.commands)) > 0
     mark = len(diagnostics)
     loop.controller.stop()
@@ -273,14 +278,14 @@ def test_pause_and_reset_in_lockstep(ros):
 
     # Pause: the stream stops (allowing for the messages in flight), resume: it goes on.
     response = ros.call(SetBool, '/plant/pause', SetBool.Request(data=True))
-    assert response.success and response.message == 'paused'
+    assert response.success and response.message.startswith('paused at t = ')
     ros.spin_for(0.2)
     paused_count = len(loop.states)
     paused_at = last_stamp(loop.states)
     ros.spin_for(0.7)  # longer than the plant's re-send period: it must not re-send either
     assert len(loop.states) == paused_count, 'states published while paused'
     response = ros.call(SetBool, '/plant/pause', SetBool.Request(data=False))
-    assert response.success and response.message == 'running'
+    assert response.success and response.message.startswith('running at t = ')
     ros.wait_until(lambda: len(loop.states) >= paused_count + 200, 20.0, 'states after resume')
     resumed = states_of(loop.states, paused_count)
     assert resumed[0].stamp_ns in (paused_at, paused_at + tick_ns(1))

@@ -30,6 +30,9 @@ import yaml
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 TOPICS = ('/plant/state', '/controller/command', '/clock', '/diagnostics', '/parameter_events')
+# States (at 1 kHz) a SIGKILL may lose beyond one chunk: a poll period and the write of the
+# chunk before.
+SIGKILL_SLACK_STATES = 100
 # The wall-clock budget of a run of `impact-sim run` [s].
 RUN_TIMEOUT = 90.0
 
@@ -318,32 +321,41 @@ def _stamps_clock(clock):
 
 
 @pytest.mark.ros
-def test_sigkill_loses_at_most_the_last_chunks(ros, tmp_path):
-    chunk_duration = 0.5
+def test_sigkill_loses_at_most_the_last_chunk(ros, tmp_path):
+    from std_srvs.srv import SetBool
+
+    chunk_duration = 2.0
+    rate = 1000.0
     recorder, plant, controller, states, commands, clock, output = _start_recorded_loop(
         ros, tmp_path, 'realtime', '-p', f'chunk_duration:={chunk_duration!r}')
-    ros.wait_until(lambda: len(states) >= 2300, 30.0, '2.3 s of states')
-    ros.spin_for(0.2)  # the probe keeps up with the plant until the kill
+    ros.wait_until(lambda: len(states) >= 3500, 30.0, '3.5 s of states')
+    # Paused, the plant has published exactly the states up to its tick: the figure to hold
+    # the recording against, however far behind the probe is.
+    response = ros.call(SetBool, '/plant/pause', SetBool.Request(data=True))
+    published = int(response.message.rsplit('tick ', 1)[1].rstrip(')')) + 1
     recorder.expected_running = False
     recorder.process.kill()
-    # The probe may have missed some (see _assert_holds_what_the_probe_got): its latest stamp
-    # tells how many the gapless stream had.
-    published = _stamps(states)[-1] // 1_000_000 + 1
     recorder.process.wait(10.0)
     log = read_log(str(output))
+    assert log.truncated
     recorded = log.states.stamp_ns.tolist()
-    ros.wait_until(lambda: len(states) >= len(recorded), 10.0, 'the probe to catch up')
     # What the file keeps is the run from its start, without a gap.
     assert recorded == _gapless(recorded[-1])
     _assert_holds_what_the_probe_got(recorded, _stamps(states), '/plant/state')
     lost = published - len(recorded)
-    rate = 1000.0
     print(f'SIGKILL after {published} states: {len(recorded)} recorded, {lost} lost '
           f'(chunk_duration {chunk_duration} s at {rate:g} Hz)')
-    # The batch being collected (up to chunk_duration) and the one being written; the probe
-    # may lag the recorder by a few states.
-    assert -50 <= lost <= 2 * chunk_duration * rate + 100, lost
+    # At most one chunk: the batch being collected, which goes to the writer once its oldest
+    # message is chunk_duration old, plus what came while the one before was being written.
+    assert 0 <= lost <= chunk_duration * rate + SIGKILL_SLACK_STATES, lost
     assert log.parameters.initial['plant.mode'] == 'realtime'
+    # The analysis of what is left: the complete chunks, with a warning, never exit code 2.
+    result = subprocess.run(
+        [sys.executable, '-m', 'impact_sim_ros.cli.main', 'analyze', str(output)],
+        capture_output=True, text=True, env=ros_helpers.node_environment(), timeout=60)
+    assert result.returncode in (0, 1), result.stderr
+    assert 'warning: the file ends at byte' in result.stderr, result.stderr
+    assert f'{len(recorded)} states' in result.stdout, result.stdout
 
 
 @pytest.mark.ros

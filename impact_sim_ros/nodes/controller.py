@@ -3,9 +3,10 @@ The controller node: one command per plant state, by the paper's law (3).
 
 f = -Kp (x1 - xd) - Kv x1' - Kf fw x1', computed only from the state message it answers (fw
 comes with the state) and stamped with that state's stamp. Gains are tunable at run time
-(``ros2 param set /controller Kp 20``); a change applies to the next state received. Gains that
-break the paper's stability conditions for the plant's k1, c1 are rejected with the condition
-named, unless ``allow_unstable`` is true.
+(``ros2 param set /controller Kp 20.0``: a double, an integer is refused); a change applies to
+the next state received. Gains that break the paper's stability conditions for the plant's k1,
+c1 are rejected with the condition named, unless ``allow_unstable`` is true. A state that
+breaks the topic contract is ignored (``ignored_states``) with at most one warning a second.
 """
 
 import math
@@ -17,7 +18,8 @@ from geometry_msgs.msg import WrenchStamped
 from impact_sim_ros.core.control import control_force, gain_problems
 from impact_sim_ros.core.params import ControllerGains
 from impact_sim_ros.nodes.interface import (
-    command_message, COMMAND_TOPIC, DIAGNOSTICS_TOPIC, LOOP_QOS, parse_state, STATE_TOPIC)
+    command_message, COMMAND_TOPIC, DIAGNOSTICS_TOPIC, LOOP_QOS, parse_state, STATE_TOPIC,
+    ThrottledWarning)
 from impact_sim_ros.nodes.lifecycle import diagnostics, spin_node
 from impact_sim_ros.nodes.parameters import declare, ParameterSpec, validate_change
 from rclpy.clock import Clock, ClockType
@@ -78,6 +80,7 @@ class ControllerNode(Node):
         if reason:
             raise ValueError(reason)
         self.gains = ControllerGains(**{spec.name: values[spec.name] for spec in GAINS})
+        self.warn_ignored = ThrottledWarning(self.get_logger(), 'ignored state')
         self.add_on_set_parameters_callback(self._validate_parameters)
         self.add_post_set_parameters_callback(self._apply_parameters)
         self.command_publisher = self.create_publisher(WrenchStamped, COMMAND_TOPIC, LOOP_QOS)
@@ -95,7 +98,8 @@ class ControllerNode(Node):
 
     def _validate_parameters(self, parameters):
         return validate_change(parameters, SPECS, lambda values: _check(values) or None,
-                               lambda name: self.get_parameter(name).value)
+                               lambda name: self.get_parameter(name).value,
+                               self.describe_parameter)
 
     def _apply_parameters(self, parameters):
         if any(parameter.name in SPECS for parameter in parameters):
@@ -107,7 +111,7 @@ class ControllerNode(Node):
             sample = parse_state(message)
         except ValueError as error:
             self.ignored_states += 1
-            self.get_logger().warn(f'ignored state: {error}', throttle_duration_sec=1.0)
+            self.warn_ignored(error)
             return
         force = control_force(sample.x1, sample.v1, sample.fw, self.gains)
         self.command_publisher.publish(command_message(sample.stamp_ns, force))

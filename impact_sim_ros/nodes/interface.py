@@ -9,9 +9,13 @@ The topic contract between the plant, the controller and the recorder.
   ``header.stamp`` = the stamp of the state it was computed from.
 
 Every name can be remapped (``--ros-args -r /plant/state:=...``).
+
+A message that breaks the contract is dropped by its receiver, counted, and reported by a
+``ThrottledWarning``: at most one log line a second however many come.
 """
 
 import math
+import time
 from typing import NamedTuple, Optional
 
 from builtin_interfaces.msg import Time
@@ -118,3 +122,31 @@ def parse_command(message: WrenchStamped, max_force: Optional[float] = None) -> 
     if any(value != 0.0 for value in others):
         raise ValueError('wrench components other than force.x must be 0')
     return force
+
+
+class ThrottledWarning:
+    """
+    Log a warning about dropped messages at most once per ``period`` seconds.
+
+    rclpy's ``warn(..., throttle_duration_sec=...)`` costs about 0.7 ms per call even when it
+    prints nothing (it inspects the caller's frame every time): a flood of a few thousand bad
+    messages a second would then take the whole loop. This checks the time first, and the line
+    it prints counts the ones it kept quiet about.
+    """
+
+    def __init__(self, logger, what: str, period: float = 1.0):
+        self.logger = logger
+        self.what = what
+        self.period = period
+        self.quiet = 0
+        self._next_at = -math.inf
+
+    def __call__(self, reason) -> None:
+        now = time.monotonic()
+        if now < self._next_at:
+            self.quiet += 1
+            return
+        more = f' ({self.quiet} more since the last warning)' if self.quiet else ''
+        self.logger.warn(f'{self.what}: {reason}{more}')
+        self.quiet = 0
+        self._next_at = now + self.period

@@ -1,5 +1,5 @@
 """
-What every node of the package does the same way: its entry point and its diagnostics.
+What every node of the package does the same way: its entry point, diagnostics, polled topics.
 
 ``spin_node`` is the Jazzy idiom around ``rclpy.spin``: a ``ValueError`` raised while the node
 is built (a parameter that breaks its rule) ends the process with one line and exit code 1;
@@ -12,6 +12,7 @@ from typing import Callable, Dict
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 import rclpy
+from rclpy.callback_groups import CallbackGroup
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 
@@ -45,3 +46,22 @@ def diagnostics(node: Node, level: bytes, message: str,
     array.header.stamp = node.get_clock().now().to_msg()
     array.status = [status]
     return array
+
+
+class PolledGroup(CallbackGroup):
+    """
+    A callback group the executor never waits on: its subscriptions are polled instead.
+
+    rclpy's executor takes one message per wait of its whole wait set, far more work than
+    the message itself; a subscription in this group is read by its owner in a row with the
+    executor's own call, ``Subscription.handle.take_message``.
+    """
+
+    def can_execute(self, entity) -> bool:
+        return False
+
+    def beginning_execution(self, entity) -> bool:
+        return False
+
+    def ending_execution(self, entity) -> None:
+        pass

@@ -4,8 +4,16 @@ Declaring and validating a node's ROS parameters from one table.
 Each node lists its parameters as ``ParameterSpec`` rows: the name, the default, the unit, the
 paper's symbol and the rule. ``declare`` turns them into ``ParameterDescriptor`` s with
 ``FloatingPointRange`` s where a range applies, and ``validate_change`` is the body of an
-on-set callback: it rejects non-finite numbers and values outside a rule with a reason that
-names the parameter, and leaves names the node does not own to other callbacks.
+on-set callback: it rejects a wrong type, non-finite numbers and values outside a rule with a
+reason that names the parameter and the rule, and leaves names the node does not own to other
+callbacks.
+
+Types. The descriptors allow dynamic typing so that a value of the wrong type reaches
+``validate_change``, whose reason names the parameter (rclpy's own type check says only
+"Wrong parameter type, expected 'Type.DOUBLE' got 'Type.INTEGER'", which in an atomic update
+of several parameters does not tell which one). The type is still fixed: ``declare`` and
+``validate_change`` accept only the type of the default, so ``ros2 param set /controller Kp 20``
+(an integer) is refused with "Kp must be of type float, got integer"; write 20.0.
 """
 
 import math
@@ -50,7 +58,9 @@ def descriptor(spec: ParameterSpec) -> ParameterDescriptor:
         text += f'; must be {spec.rule}'
     if spec.choices:
         text += f'; one of {", ".join(spec.choices)}'
-    result = ParameterDescriptor(description=text, read_only=spec.read_only)
+    # dynamic_typing: the type is checked by declare and validate_change (module docstring).
+    result = ParameterDescriptor(description=text, read_only=spec.read_only,
+                                 dynamic_typing=True)
     if spec.rule in _RULES and isinstance(spec.default, float):
         lower = _RULES[spec.rule][1]
         if lower is not None:
@@ -79,16 +89,19 @@ def declare(node: Node, specs: Iterable[ParameterSpec]) -> Dict[str, object]:
         try:
             parameter = node.declare_parameter(spec.name, spec.default, descriptor(spec))
         except InvalidParameterTypeException as error:
-            expected = type(spec.default).__name__
-            hint = ' (write 1.0, not 1)' if isinstance(spec.default, float) else ''
-            raise ValueError(f'parameter {spec.name}: must be of type {expected}{hint}; '
-                             f'{error}'.splitlines()[0]) from None
+            raise ValueError(f'parameter {spec.name}: {error}'.splitlines()[0]) from None
         except InvalidParameterValueException as error:
             # rclpy's range check: restate it as the rule, with the value it quotes.
             quoted = re.search(r'value \(([^)]*)\)', str(error))
             if quoted and spec.rule in ('> 0', '>= 0'):
                 raise ValueError(f'{spec.name} = {quoted.group(1)} must be {spec.rule}') from None
             raise ValueError(f'parameter {spec.name}: {error}'.splitlines()[0]) from None
+        expected = _parameter_type(spec.default)
+        if parameter.type_ != expected:
+            hint = ' (write 1.0, not 1)' if expected == Parameter.Type.DOUBLE else ''
+            raise ValueError(f'parameter {spec.name}: must be of type '
+                             f'{type(spec.default).__name__}{hint}, got '
+                             f'{_type_name(parameter.type_)} {parameter.value!r}')
         values[spec.name] = parameter.value
         reason = check_value(spec, parameter.value)
         if reason:
@@ -112,26 +125,39 @@ def check_value(spec: ParameterSpec, value) -> Optional[str]:
 
 def validate_change(parameters: List[Parameter], specs: Dict[str, ParameterSpec],
                     check_whole: Optional[Callable[[Dict[str, object]], Optional[str]]] = None,
-                    current: Optional[Callable[[str], object]] = None) -> SetParametersResult:
+                    current: Optional[Callable[[str], object]] = None,
+                    describe: Optional[Callable[[str], ParameterDescriptor]] = None
+                    ) -> SetParametersResult:
     """
     Validate a change: the body of an on-set-parameters callback for ``specs``.
 
-    Each owned parameter is checked against its rule; then ``check_whole`` gets the owned
-    values after the change (``current`` supplies the unchanged ones) and may reject the
-    combination, e.g. a plant that fails its own validation.
+    Each owned parameter is checked against its type and rule; then ``check_whole`` gets the
+    owned values after the change (``current`` supplies the unchanged ones) and may reject the
+    combination, e.g. a plant that fails its own validation. ``describe`` (the node's
+    ``describe_parameter``) lets the stored descriptors keep the declared type: with dynamic
+    typing rclpy writes the new value's type into them before the callbacks run, also for a
+    change that is then rejected.
     """
     owned = [parameter for parameter in parameters if parameter.name in specs]
+    result = _validate(owned, specs, check_whole, current)
+    if describe is not None:
+        for parameter in owned:
+            describe(parameter.name).type = _parameter_type(specs[parameter.name].default).value
+    return result
+
+
+def _validate(owned, specs, check_whole, current) -> SetParametersResult:
     for parameter in owned:
         spec = specs[parameter.name]
         if parameter.type_ == Parameter.Type.NOT_SET:
             return SetParametersResult(successful=False,
                                        reason=f'{parameter.name} cannot be undeclared')
         expected = _parameter_type(spec.default)
-        if expected is not None and parameter.type_ != expected:
+        if parameter.type_ != expected:
             return SetParametersResult(
                 successful=False,
                 reason=f'{parameter.name} must be of type {type(spec.default).__name__}, '
-                       f'got {parameter.type_.name.lower()}')
+                       f'got {_type_name(parameter.type_)}')
         reason = check_value(spec, parameter.value)
         if reason:
             return SetParametersResult(successful=False, reason=reason)
@@ -144,13 +170,10 @@ def validate_change(parameters: List[Parameter], specs: Dict[str, ParameterSpec]
     return SetParametersResult(successful=True)
 
 
-def _parameter_type(default) -> Optional[Parameter.Type]:
-    if isinstance(default, bool):
-        return Parameter.Type.BOOL
-    if isinstance(default, float):
-        return Parameter.Type.DOUBLE
-    if isinstance(default, int):
-        return Parameter.Type.INTEGER
-    if isinstance(default, str):
-        return Parameter.Type.STRING
-    return None
+def _parameter_type(default) -> Parameter.Type:
+    # The type rclpy infers from the default, as a statically typed declaration would fix it.
+    return Parameter.Type.from_parameter_value(default)
+
+
+def _type_name(type_: Parameter.Type) -> str:
+    return type_.name.lower().replace('_', ' ')

@@ -3,17 +3,33 @@ The plant node: integrates the manipulator-wall dynamics and publishes its state
 
 Modes (``mode``, read-only):
 
-- ``realtime``: a steady-clock timer at ``rate_hz``. Each tick advances the plant by
+- ``realtime``: ticks at ``rate_hz`` on the steady clock. Each tick advances the plant by
   1 / rate_hz with the latest valid command held and publishes the state. Simulation time stays
-  locked to wall time: when the timer fires late, the missed ticks are integrated and
-  published too, so the state stream has no gaps. A command older than ``command_timeout`` (or
-  none yet) gives f = 0, counted as stale.
+  locked to wall time: when a tick comes late, the missed ticks are integrated and published
+  too, so the state stream has no gaps. A command older than ``command_timeout`` (or none yet)
+  gives f = 0, counted as stale.
+
+  The ticks run in a thread of their own (``_Ticker``, sleeping to absolute deadlines), not as
+  an rclpy timer, and each tick takes the commands that came since the last one straight from
+  the subscription (``lifecycle.PolledGroup``): an rclpy executor wake costs about 150 us of
+  Python per entity ready, twice a tick with a timer and a subscription, which on a 2-core
+  machine shared with the controller made the timer late (p99 period 2-3 ms at 1 kHz). The
+  executor thread serves the services, the parameters and the diagnostics; ``lock`` keeps
+  them and the ticks apart.
 - ``lockstep``: deterministic. Publish state k and /clock, wait for the command stamped k, then
   advance. It runs as fast as the loop allows, and waits (without spinning) for a controller.
 
 Services: ``~/reset`` (std_srvs/Trigger) returns to the initial state, simulation time going
 on (in lockstep the initial state takes the next tick's stamp); ``~/pause`` (std_srvs/SetBool)
 stops and resumes the loop.
+
+Bad input. Commands that are not finite, exceed ``max_force`` or carry other wrench components
+are rejected and counted (``rejected_commands``). Physical parameters must keep every tick's
+free flight within ``MAX_FREE_STEPS_PER_TICK`` exact steps (a tiny mass or a huge spring is
+refused with the rate it gives). A tick whose integration fails all the same (the state leaves
+the floating-point range, or the contact needs more than ``MAX_STEPS_PER_TICK`` steps) changes
+nothing: the loop stops at the last good state, the diagnostics say why (level ERROR) and a
+reset or a change of the plant's parameters lets it go on.
 """
 
 import bisect
@@ -21,18 +37,20 @@ import collections
 import itertools
 import math
 import sys
+import threading
 import time
 from typing import Dict, Optional
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import WrenchStamped
+from impact_sim_ros.core.integrator import free_flight_problem
 from impact_sim_ros.core.params import InitialState, PlantParams
 from impact_sim_ros.core.plant import Plant
 from impact_sim_ros.core.scenario import INITIAL_STATE_NAMES
 from impact_sim_ros.nodes.interface import (
     CLOCK_QOS, CLOCK_TOPIC, COMMAND_TOPIC, DIAGNOSTICS_TOPIC, LOOP_QOS, ns_from_stamp,
-    parse_command, stamp_from_ns, state_message, STATE_TOPIC)
-from impact_sim_ros.nodes.lifecycle import diagnostics, spin_node
+    parse_command, stamp_from_ns, state_message, STATE_TOPIC, ThrottledWarning)
+from impact_sim_ros.nodes.lifecycle import diagnostics, PolledGroup, spin_node
 from impact_sim_ros.nodes.parameters import declare, ParameterSpec, validate_change
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
@@ -81,6 +99,13 @@ SPECS = {spec.name: spec for spec in PHYSICS + INITIAL + LOOP}
 # joined late (its subscription matched after the state was sent) then still gets it.
 RESEND_PERIOD = 0.5
 DIAGNOSTICS_PERIOD = 1.0
+# Exact free-flight steps one tick may need (some 30 ms of work): the plant's fastest rate
+# max(sqrt(k/m), c/m) must stay below INTERVAL_PHASE * MAX_FREE_STEPS_PER_TICK * rate_hz,
+# 5e6 1/s at 1 kHz. A tiny mass or a huge spring beyond that would take minutes to ages a tick.
+MAX_FREE_STEPS_PER_TICK = 10_000
+# All steps (free flight and contact) of one tick: a tick that needs more fails instead of
+# blocking the node's only thread for long (about a second at most).
+MAX_STEPS_PER_TICK = 50_000
 # The run's timer-period histogram (RunPeriods): 1 % wide bins from 1 us to about 22 s.
 PERIOD_BIN_MIN_S = 1e-6
 PERIOD_BIN_RATIO = 1.01
@@ -94,6 +119,16 @@ def _plant_from(values: Dict[str, object]) -> PlantParams:
 
 def _initial_from(values: Dict[str, object]) -> InitialState:
     return InitialState(**{field: values[name] for name, field in INITIAL_STATE_NAMES.items()})
+
+
+def _plant_problem(values: Dict[str, object]) -> Optional[str]:
+    """Why the plant's values are unusable (a rule, or a tick too stiff to integrate), or None."""
+    try:
+        plant = _plant_from(values)
+        _initial_from(values)
+    except ValueError as error:
+        return str(error)
+    return free_flight_problem(plant, 1.0 / values['rate_hz'], MAX_FREE_STEPS_PER_TICK)
 
 
 class RunPeriods:
@@ -188,21 +223,62 @@ class LoopStatistics:
         return self.last_tick_at - self.first_tick_at
 
 
+class _Ticker(threading.Thread):
+    """Call ``tick`` every ``period`` s of the steady clock, on absolute deadlines."""
+
+    def __init__(self, period: float, tick):
+        super().__init__(name='plant-ticks', daemon=True)
+        self.period = period
+        self.tick = tick
+        self.stopping = threading.Event()
+        self.reported_at = -math.inf
+
+    def run(self) -> None:
+        deadline = time.monotonic()
+        while not self.stopping.is_set():
+            deadline += self.period
+            delay = deadline - time.monotonic()
+            if delay > 0.0:
+                time.sleep(delay)
+            elif delay < -self.period:
+                # More than a period behind: the tick integrates the missed ticks at once
+                # (locked to wall time), so start the deadlines afresh instead of a burst.
+                deadline = time.monotonic()
+            try:
+                self.tick()
+            except Exception as error:  # noqa: B902 - the ticks must outlive one bad tick
+                now = time.monotonic()
+                if now - self.reported_at >= 1.0:  # at most one line a second
+                    self.reported_at = now
+                    print(f'plant: error in a tick: {type(error).__name__}: {error}',
+                          file=sys.stderr, flush=True)
+
+    def stop(self) -> None:
+        self.stopping.set()
+        if self.is_alive() and threading.current_thread() is not self:
+            self.join(timeout=1.0)
+
+
 class PlantNode(Node):
     """Thin ROS wrapper around ``impact_sim_ros.core.plant.Plant``."""
 
     def __init__(self, **kwargs):
         super().__init__('plant', **kwargs)
         values = declare(self, PHYSICS + INITIAL + LOOP)
+        problem = _plant_problem(values)
+        if problem:
+            raise ValueError(problem)
         self.mode = values['mode']
         self.rate_hz = values['rate_hz']
         self.plant = Plant(_plant_from(values), _initial_from(values), self.rate_hz)
+        self.plant.integrator.max_steps = MAX_STEPS_PER_TICK
         self.command_timeout = values['command_timeout']
         self.max_force = values['max_force']
         self.duration = values['duration']
         self.min_subscribers = values['min_subscribers']
         self.paused = values['start_paused']
         self.stats = LoopStatistics()
+        self.warn_rejected = ThrottledWarning(self.get_logger(), 'rejected command')
         self.add_on_set_parameters_callback(self._validate_parameters)
         self.add_post_set_parameters_callback(self._apply_parameters)
 
@@ -210,7 +286,11 @@ class PlantNode(Node):
         self.clock_publisher = self.create_publisher(ClockMessage, CLOCK_TOPIC, CLOCK_QOS)
         self.diagnostics_publisher = self.create_publisher(
             DiagnosticArray, DIAGNOSTICS_TOPIC, 10)
-        self.create_subscription(WrenchStamped, COMMAND_TOPIC, self._on_command, LOOP_QOS)
+        self.lock = threading.RLock()
+        # Realtime: polled by the ticks (module docstring); lockstep: each command drives a step.
+        self.command_subscription = self.create_subscription(
+            WrenchStamped, COMMAND_TOPIC, self._on_command, LOOP_QOS,
+            callback_group=PolledGroup() if self.mode == 'realtime' else None)
         self.create_service(Trigger, '~/reset', self._on_reset)
         self.create_service(SetBool, '~/pause', self._on_pause)
 
@@ -221,14 +301,21 @@ class PlantNode(Node):
         self.command_stamp_ns: Optional[int] = None
         self.pending_stamp_ns: Optional[int] = None
         self.pending_since = time.monotonic()
+        # Lockstep: the stamp of the state whose command is overdue, while waiting for it.
+        self.waiting_for_ns: Optional[int] = None
         self.started = False
         self.finished = False
+        # Realtime: holding f = 0 for want of a fresh command, since that simulation time.
+        self.holding_zero = True
+        self.zero_since: Optional[float] = None
+        # Why the last tick could not be integrated (the loop waits for a reset), or None.
+        self.failure: Optional[str] = None
         self.status = 'starting'
         self.wall_start: Optional[float] = None
         self.tick_at_start = 0
+        self.ticker: Optional[_Ticker] = None
         if self.mode == 'realtime':
-            self.tick_timer = self.create_timer(1.0 / self.rate_hz, self._on_realtime_tick,
-                                                clock=self.steady)
+            self.ticker = _Ticker(1.0 / self.rate_hz, self._locked_realtime_tick)
         else:
             self.tick_timer = self.create_timer(0.02, self._on_lockstep_watchdog,
                                                 clock=self.steady)
@@ -236,22 +323,27 @@ class PlantNode(Node):
         self.get_logger().info(
             f'plant ready: mode {self.mode}, {self.rate_hz:g} Hz, '
             f'{"paused" if self.paused else "running"}')
+        if self.ticker is not None:
+            self.ticker.start()
+
+    def destroy_node(self):
+        """Stop the ticks before the node's entities go."""
+        if self.ticker is not None:
+            self.ticker.stop()
+        return super().destroy_node()
 
     # -- parameters ---------------------------------------------------------------------
 
     def _validate_parameters(self, parameters):
-        def check_whole(values):
-            try:
-                _plant_from(values)
-                _initial_from(values)
-            except ValueError as error:
-                return str(error)
-            return None
-
-        return validate_change(parameters, SPECS, check_whole,
-                               lambda name: self.get_parameter(name).value)
+        return validate_change(parameters, SPECS, _plant_problem,
+                               lambda name: self.get_parameter(name).value,
+                               self.describe_parameter)
 
     def _apply_parameters(self, parameters):
+        with self.lock:
+            self._apply_parameters_locked(parameters)
+
+    def _apply_parameters_locked(self, parameters):
         names = {parameter.name for parameter in parameters}
         values = {name: self.get_parameter(name).value for name in SPECS}
         if names & {spec.name for spec in PHYSICS}:
@@ -261,11 +353,35 @@ class PlantNode(Node):
         self.command_timeout = values['command_timeout']
         self.max_force = values['max_force']
         self.duration = values['duration']
+        resume = False
+        if self.failure is not None and names & {spec.name for spec in PHYSICS}:
+            self.get_logger().info('plant parameters changed: trying the failed tick again')
+            self.failure = None
+            resume = True
+        if self.finished and not self._done():
+            # A longer (or no) duration: the run goes on from where it stopped.
+            self.finished = False
+            resume = True
+        if resume:
+            self._resume()
+
+    def _resume(self) -> None:
+        """Go on after a stop (pause, finish, failure): re-anchor wall time, re-send the state."""
+        self.status = 'running' if not self.paused else 'paused'
+        # Re-anchor wall time so that the stop is not integrated as missed ticks.
+        self.wall_start = None
+        if self.mode == 'lockstep' and self.started and not self.paused and not self.finished:
+            self._publish_state()
 
     # -- services -------------------------------------------------------------------------
 
     def _on_reset(self, request, response):
+        with self.lock:
+            return self._reset(response)
+
+    def _reset(self, response):
         self.plant.reset()
+        failed, self.failure = self.failure, None
         if self.mode == 'lockstep' and self.started:
             # The pending state was sent and its command may be on the way: stamped with the
             # old state's stamp, it would be applied to the initial state. Give the initial
@@ -273,15 +389,24 @@ class PlantNode(Node):
             self.plant.tick += 1
         response.success = True
         response.message = f'reset to the initial state at t = {self.plant.time:.6f} s'
+        if failed is not None:
+            self.wall_start = None
+            self.status = 'running'
         if self.mode == 'lockstep' and self.started and not self.paused:
             self._publish_state()
         return response
 
     def _on_pause(self, request, response):
+        with self.lock:
+            return self._pause(request, response)
+
+    def _pause(self, request, response):
         was_paused = self.paused
         self.paused = bool(request.data)
         response.success = True
-        response.message = 'paused' if self.paused else 'running'
+        # The state last published is the one stamped with the plant's time.
+        response.message = (f'{"paused" if self.paused else "running"} at t = '
+                            f'{self.plant.time:.9f} s (tick {self.plant.tick})')
         if was_paused and not self.paused:
             # Re-anchor wall time so that the pause is not integrated as missed ticks.
             self.wall_start = None
@@ -291,34 +416,49 @@ class PlantNode(Node):
 
     # -- commands -------------------------------------------------------------------------
 
-    def _on_command(self, message: WrenchStamped):
+    def _on_command(self, message: WrenchStamped, received_at: Optional[float] = None):
+        """Take one command; ``received_at``: when it arrived (monotonic), default now."""
         try:
             force = parse_command(message, self.max_force)
         except ValueError as error:
             self.stats.rejected_commands += 1
-            self.get_logger().warn(f'rejected command: {error}', throttle_duration_sec=1.0)
+            self.warn_rejected(error)
             return
         stamp_ns = ns_from_stamp(message.header.stamp)
         if self.mode == 'realtime':
             self.force = force
-            self.command_received_at = time.monotonic()
+            self.command_received_at = time.monotonic() if received_at is None else received_at
             self.command_stamp_ns = stamp_ns
             return
-        if stamp_ns != self.pending_stamp_ns or self.paused or self.finished:
+        if (stamp_ns != self.pending_stamp_ns or self.paused or self.finished
+                or self.failure is not None):
             # An answer to a state already advanced past (a re-sent state answered twice).
             self.stats.ignored_commands += 1
             return
         self.command_stamp_ns = stamp_ns
         self.command_received_at = time.monotonic()
-        self._advance(force)
-        self._publish_state()
+        if self._advance(force):
+            self._publish_state()
 
     # -- the loops ------------------------------------------------------------------------
 
-    def _advance(self, force: float) -> None:
-        self.plant.step(force)
+    def _advance(self, force: float) -> bool:
+        """Step the plant one tick; on a failure stop the loop at the last good state."""
+        try:
+            self.plant.step(force)
+        except Exception as error:  # noqa: B902 - Plant.step keeps its state when it raises
+            # Whatever the integrator or NumPy raise for values they cannot handle, the node
+            # must stay up: report it and wait for a reset or new parameters.
+            self.failure = f'{type(error).__name__}: {error}'
+            self.status = f'stopped at t = {self.plant.time:.6f} s: {self.failure}'
+            self.get_logger().error(
+                f'the tick from t = {self.plant.time:.6f} s with f = {force!r} N cannot be '
+                f'integrated, the loop is stopped (call ~/reset or change the plant '
+                f'parameters): {self.failure}')
+            return False
         self.stats.ticks += 1
         self.stats.window_ticks += 1
+        return True
 
     def _done(self) -> bool:
         return self.duration > 0.0 and self.plant.time >= self.duration - 0.5 / self.rate_hz
@@ -337,27 +477,58 @@ class PlantNode(Node):
             self.get_logger().info(f'duration reached at t = {self.plant.time:.6f} s')
 
     def _on_lockstep_watchdog(self):
-        if self.finished or self.paused:
+        if self.finished or self.paused or self.failure is not None:
             return
         matched = self.state_publisher.get_subscription_count()
         controllers = self.count_publishers(COMMAND_TOPIC)
         if not self.started:
             if matched >= self.min_subscribers and controllers >= 1:
                 self.started = True
-                self.status = 'running'
+                self._set_status('running')
                 self._publish_state()
+            elif controllers == 0:
+                self._set_status(f'waiting for a controller (no publisher on {COMMAND_TOPIC}; '
+                                 f'{matched} of {self.min_subscribers} subscribers on '
+                                 f'{STATE_TOPIC})')
             else:
-                self.status = (f'waiting for subscribers: {matched} of {self.min_subscribers} '
-                               f'on {STATE_TOPIC}, {controllers} command publisher(s)')
+                self._set_status(f'waiting for subscribers: {matched} of '
+                                 f'{self.min_subscribers} on {STATE_TOPIC}')
             return
         if time.monotonic() - self.pending_since > RESEND_PERIOD:
-            self.status = (f'waiting for the command stamped '
-                           f'{self.pending_stamp_ns / 1e9:.6f} s ({controllers} command '
-                           'publisher(s))')
-            if controllers >= 1:
+            stamp = f'{self.pending_stamp_ns / 1e9:.6f} s'
+            if controllers == 0:
+                self._set_status(f'waiting for a controller to answer the state stamped {stamp} '
+                                 f'(no publisher on {COMMAND_TOPIC})')
+            else:
+                self._set_status(f'waiting for the command stamped {stamp} from the '
+                                 f'controller ({controllers} publisher(s) on {COMMAND_TOPIC})')
                 self._publish_state()
-        else:
-            self.status = 'running'
+            self.waiting_for_ns = self.pending_stamp_ns
+        elif self.pending_stamp_ns != self.waiting_for_ns:
+            # Running again once a command advanced the loop, not merely after a re-send.
+            self.waiting_for_ns = None
+            self._set_status('running')
+
+    def _take_commands(self) -> None:
+        """Realtime: take the commands that came since the last tick, in order of arrival."""
+        subscription = self.command_subscription
+        handle = subscription.handle
+        with handle:
+            while True:
+                taken = handle.take_message(subscription.msg_type, False)
+                if taken is None:
+                    return
+                message, info = taken
+                # DDS's reception time (system clock): a tick that comes late must not take a
+                # command that waited for it for fresh.
+                received_ns = info.get('received_timestamp') or time.time_ns()
+                age = max(0.0, (time.time_ns() - received_ns) * 1e-9)
+                self._on_command(message, time.monotonic() - age)
+
+    def _locked_realtime_tick(self) -> None:
+        with self.lock:
+            self._take_commands()
+            self._on_realtime_tick()
 
     def _on_realtime_tick(self):
         now = time.monotonic()
@@ -365,6 +536,8 @@ class PlantNode(Node):
         if stats.last_callback is not None:
             stats.periods.append(now - stats.last_callback)
         stats.last_callback = now
+        if self.failure is not None:
+            return
         if self.paused or self.finished:
             self.status = 'paused' if self.paused else 'finished'
             return
@@ -377,18 +550,49 @@ class PlantNode(Node):
         due = self.tick_at_start + int((now - self.wall_start) * self.rate_hz)
         if due - self.plant.tick > 1:
             stats.late_ticks += due - self.plant.tick - 1
+        # The controller's silence is counted from the last state it was given, so that a late
+        # tick (the plant's own stall, during which no state went out) does not drop the held
+        # command: the missed ticks are integrated with it, as in real time.
+        stale = (self.command_received_at is None
+                 or self.pending_since - self.command_received_at > self.command_timeout)
+        if stale != self.holding_zero:
+            self._on_command_stream_change(stale, now)
         while self.plant.tick < due and not self.finished:
             force = self.force
-            if (self.command_received_at is None
-                    or now - self.command_received_at > self.command_timeout):
+            if stale:
                 force = 0.0
                 stats.stale_commands += 1
-            self._advance(force)
+            if not self._advance(force):
+                break
             self._publish_state()
+
+    def _on_command_stream_change(self, stale: bool, now: float) -> None:
+        """Log when the realtime plant starts and stops holding f = 0 for want of commands."""
+        self.holding_zero = stale
+        if stale and self.command_received_at is not None:
+            self.get_logger().warn(
+                f'no command for {self.pending_since - self.command_received_at:.3f} s after '
+                f'a state (command_timeout {self.command_timeout:g} s): holding f = 0 from '
+                f't = {self.plant.time:.6f} s')
+        elif not stale and self.zero_since is not None:
+            self.get_logger().info(
+                f'commands again at t = {self.plant.time:.6f} s after '
+                f'{self.plant.time - self.zero_since:.3f} s with f = 0')
+        self.zero_since = self.plant.time if stale else None
+
+    def _set_status(self, status: str) -> None:
+        """Set the status the diagnostics report; log a waiting one when it first appears."""
+        if status != self.status and status.startswith('waiting'):
+            self.get_logger().info(status)
+        self.status = status
 
     # -- diagnostics ----------------------------------------------------------------------
 
     def _publish_diagnostics(self):
+        with self.lock:
+            self._publish_diagnostics_locked()
+
+    def _publish_diagnostics_locked(self):
         stats = self.stats
         now = time.monotonic()
         elapsed = max(now - stats.window_start, 1e-9)
@@ -404,7 +608,9 @@ class PlantNode(Node):
         age = (now - self.command_received_at) if self.command_received_at else math.inf
         level = DiagnosticStatus.OK
         message = self.status
-        if self.mode == 'realtime' and age > self.command_timeout and not self.paused:
+        if self.failure is not None:
+            level = DiagnosticStatus.ERROR
+        elif self.mode == 'realtime' and self.holding_zero and not self.paused:
             level = DiagnosticStatus.WARN
             message = f'{self.status}; no command for {age:.3f} s: holding f = 0'
         elif self.status.startswith('waiting'):
@@ -418,7 +624,7 @@ class PlantNode(Node):
             'rejected_commands': stats.rejected_commands,
             'ignored_commands': stats.ignored_commands,
             'sim_time_s': self.plant.time, 'paused': self.paused, 'finished': self.finished,
-            'contact': self.plant.contact,
+            'contact': self.plant.contact, 'failure': self.failure or '',
             # Cumulative over the run (from the first advanced tick): ticks - 1 steps took
             # run_wall_time_s; the timer periods of the whole run.
             'run_wall_time_s': stats.run_wall_time,

@@ -24,9 +24,9 @@ first second of commands that way on a loaded machine). Topics whose type is not
 one of the loop's) are subscribed once the graph shows their type.
 
 Nothing lost, little work per message. The subscriptions are in a callback group that the
-executor never puts in its wait set (``_Polled``): rclpy's executor takes one message per wait
-of its whole wait set, far more work than the message itself, so instead a timer polls them
-every ``POLL_PERIOD`` s and takes every queued message in a row with the executor's own call
+executor never puts in its wait set (``lifecycle.PolledGroup``): rclpy's executor takes one
+message per wait of its whole wait set, far more work than the message itself, so a timer polls
+them every ``POLL_PERIOD`` s and takes every queued message in a row with the executor's own call
 (``Subscription.handle.take_message``). Each message only goes into the open batch as (topic,
 DDS reception time, bytes). A batch is handed to a writer thread (which turns it into an MCAP
 chunk, compresses it, writes it and flushes the file) when its oldest message is
@@ -60,10 +60,9 @@ from impact_sim_ros.core.mcap_writer import (
     BAG_METADATA_FILE, COMPRESSIONS, McapRecording, qos_profile)
 from impact_sim_ros.nodes.interface import (
     CLOCK_TOPIC, COMMAND_TOPIC, DIAGNOSTICS_TOPIC, STATE_TOPIC)
-from impact_sim_ros.nodes.lifecycle import diagnostics
+from impact_sim_ros.nodes.lifecycle import diagnostics, PolledGroup
 from impact_sim_ros.nodes.parameters import declare, ParameterSpec, validate_change
 import rclpy
-from rclpy.callback_groups import CallbackGroup
 from rclpy.clock import Clock, ClockType
 from rclpy.exceptions import InvalidHandle
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
@@ -174,19 +173,6 @@ def parameter_text(value) -> str:
     if isinstance(value, (list, tuple)):
         return json.dumps(list(value))  # floats in their shortest exact form, as repr
     return str(value)
-
-
-class _Polled(CallbackGroup):
-    """The group of the subscriptions: never in the executor's wait set, polled instead."""
-
-    def can_execute(self, entity) -> bool:
-        return False
-
-    def beginning_execution(self, entity) -> bool:
-        return False
-
-    def ending_execution(self, entity) -> None:
-        pass
 
 
 class _ChunkWriter(threading.Thread):
@@ -317,7 +303,7 @@ class RecorderNode(Node):
         self.counts: List[int] = []
         self.last_received: List[int] = []
         self.polled: list = []
-        self.polled_group = _Polled()
+        self.polled_group = PolledGroup()
         self.depth = values['queue_depth']
         self._batch: list = []
         self._batch_start = 0
@@ -439,7 +425,7 @@ class RecorderNode(Node):
         return total
 
     def _validate_parameters(self, parameters):
-        return validate_change(parameters, SPEC_BY_NAME)
+        return validate_change(parameters, SPEC_BY_NAME, describe=self.describe_parameter)
 
     def _apply_parameters(self, parameters):
         for parameter in parameters:
