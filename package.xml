@@ -26,6 +26,10 @@
   <exec_depend>python3-scipy</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
   <exec_depend>python3-matplotlib</exec_depend>
+  <exec_depend>python3-tqdm</exec_depend>
+  <!-- impact-sim sweep also needs dask and distributed (setup.py, requirements/dev.txt): rosdep
+       has no key for them (rosdistro's rosdep/python.yaml lists no python3-dask or
+       python3-distributed), so they come from pip: `pip install dask distributed`. -->
 
   <test_depend>ament_copyright</test_depend>
   <test_depend>ament_flake8</test_depend>

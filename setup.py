@@ -47,6 +47,10 @@ setup(
         'mcap-ros2-support',
         'matplotlib',
         'pyyaml',
+        # impact-sim sweep: the grid on a Dask cluster, and its progress bar.
+        'dask',
+        'distributed',
+        'tqdm',
     ],
     zip_safe=True,
     maintainer='impact_sim_ros maintainers',

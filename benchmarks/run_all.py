@@ -66,10 +66,20 @@ TARGETS: Tuple[Target, ...] = (
     Target('ros.lockstep_vs_pingpong', '>=', 0.8, 'lockstep >= 0.8 x ping-pong'),
     Target('ros.realtime_1khz.period_p99_ms', '<=', 1.5, 'realtime 1 kHz p99 period <= 1.5 ms'),
     Target('ros.realtime_1khz.lost_ticks', '<=', 0, 'realtime 1 kHz: no lost tick'),
+    # The recorder (bench_recorder): nothing lost of a 60 s realtime loop at 1 and 5 kHz.
+    Target('recorder.*.states_lost', '<=', 0, 'recorder: no state lost'),
+    Target('recorder.*.commands_lost', '<=', 0, 'recorder: no command lost'),
+    Target('recorder.*.gaps', '<=', 0, 'recorder: no gap in the states'),
     # The log analysis (bench_log): read_log + analyze of 1M states at least 10x the states
     # per second of decoding them with mcap_ros2's read_ros2_messages (also if extrapolated).
     Target('log.analysis_vs_read_ros2_messages*', '>=', 10.0,
            'analysis >= 10 x read_ros2_messages'),
+    # The sweep (bench_sweep): a 20 x 20 grid of 20 s case-3 points on Dask, 2 workers at
+    # least 1.8x the points per second of 1, and the Dask path under 5 % slower per point than
+    # a plain loop; the tables must be the same bytes whatever ran them.
+    Target('sweep.scaling_2_vs_1_workers', '>=', 1.8, 'sweep 2 workers >= 1.8 x 1 worker'),
+    Target('sweep.dask_overhead_vs_loop', '<=', 0.05, 'sweep Dask overhead <= 5 % per point'),
+    Target('sweep.tables_identical', '>=', 1, 'sweep tables identical'),
 )
 
 
@@ -210,8 +220,14 @@ def main(argv: Optional[List[str]] = None) -> int:
         raise SystemExit(f'no {PREFIX}*.py module in {HERE}')
     load_before = os.getloadavg()[0]
     figures, elapsed, failed = run_modules(names)
+    # Merged into what is there: `--only` and `soak.py` replace their own figures only.
+    stored = {}
+    if os.path.exists(args.output):
+        with open(args.output, encoding='utf-8') as stream:
+            stored = json.load(stream)
+    stored.update(figures)
     with open(args.output, 'w', encoding='utf-8') as stream:
-        json.dump(figures, stream, sort_keys=True, indent=2, allow_nan=False)
+        json.dump(stored, stream, sort_keys=True, indent=2, allow_nan=False)
         stream.write('\n')
     text, missed = report(figures)
     print()

@@ -14,11 +14,11 @@ from typing import List, Optional
 
 from impact_sim_ros.cli import analyze
 from impact_sim_ros.cli import ArgumentParser, CommandError, one_line, USAGE_ERROR, UsageError
-from impact_sim_ros.cli import replay, run, simulate
+from impact_sim_ros.cli import replay, run, simulate, sweep
 
 PROG = 'impact-sim'
 # One module per verb (see impact_sim_ros.cli); `impact-sim --help` lists them in this order.
-COMMANDS = (simulate, run, analyze, replay)
+COMMANDS = (simulate, run, analyze, replay, sweep)
 
 DESCRIPTION = """\
 Simulation and control of a robot manipulator striking a deformable wall (Shoji, Inaba,
@@ -36,6 +36,7 @@ examples:
   impact-sim run --params-file config/case5.yaml --mode realtime
   impact-sim analyze recording.mcap --json runs/analysis.json --plot runs/analysis.png
   impact-sim replay recording.mcap --topics /plant/state --fast --pace-topic /controller/command
+  impact-sim sweep --case 3 --grid Kv=0:6:13 --grid p=0:1:11 --duration 20 --out runs/kv-p
 
 Run 'impact-sim COMMAND --help' for the options of a command."""
 
