@@ -1,7 +1,8 @@
 """
 ``impact-sim replay``: a recorded /plant/state stream drives a fresh controller; the errors.
 
-The regression test of the controller: a lockstep case-3 log (``mcap_fixtures``) is replayed,
+The regression test of the controller: a lockstep case-3 log (``mcap_fixtures``), and the logs
+of ``test/data`` recorded by the package (cases 2, 3, 5), are replayed,
 /plant/state only, into a controller process started from the installed executable; the
 commands it answers with, recorded here, must be those of the log, stamp by stamp and bit for
 bit. The tests marked ``ros`` run in the session's isolated DDS domain (conftest.py).
@@ -196,7 +197,7 @@ def _wait_for_exit(ros, process, timeout=REPLAY_TIMEOUT):
     return process.process.returncode
 
 
-def _start_controller(ros):
+def _start_controller(ros, case=3):
     """Start a fresh controller; return it and the probe's recorder of its commands."""
     from geometry_msgs.msg import WrenchStamped
     from impact_sim_ros.nodes.interface import LOOP_QOS
@@ -208,7 +209,7 @@ def _start_controller(ros):
                      reliability=LOOP_QOS.reliability, durability=LOOP_QOS.durability)
     commands = ros.record(WrenchStamped, COMMAND_TOPIC, qos)
     controller = ros.start('controller', [
-        '--ros-args', '--params-file', ros_helpers.config_file(3)])
+        '--ros-args', '--params-file', ros_helpers.config_file(case)])
     ros.wait_until(lambda: commands.publisher_count() >= 1, 20.0,
                    'the probe matched to the controller on /controller/command')
     ros.wait_for_graph(STATE_TOPIC, subscribers=1)
@@ -267,6 +268,28 @@ def test_replayed_states_give_the_logged_commands(mode, arguments, ros, case3_lo
     else:
         assert f'paced by:       {COMMAND_TOPIC} (geometry_msgs/msg/WrenchStamped), ' \
                f'{STATES} messages received' in text, text
+
+
+@pytest.mark.ros
+@pytest.mark.parametrize('case', [2, 3, 5])
+def test_recorded_log_replayed_into_a_fresh_controller(case, ros):
+    # The logs of test/data, recorded by the package's own nodes (test_recorded_logs.py).
+    path = os.path.join(ROOT, 'test', 'data', f'case{case}-lockstep.mcap')
+    log = read_log(path)
+    controller, commands = _start_controller(ros, case)
+    process = _start_replay(ros, path, '--topics', STATE_TOPIC, '--wait-timeout', '30',
+                            '--fast', '--pace-topic', COMMAND_TOPIC)
+    assert _wait_for_exit(ros, process) == 0, process.describe()
+    ros.wait_until(lambda: len(commands) >= len(log.states), 20.0,
+                   f'{len(log.states)} commands')
+    received = ros_helpers.commands_of(commands)
+    # One per replayed state; the recording may lack the answer to the last state.
+    assert [stamp for stamp, _, _ in received] == log.states.stamp_ns.tolist()
+    recorded = log.commands
+    replayed = [struct.pack('<d', force) for _, force, _ in received[:len(recorded)]]
+    assert replayed == [struct.pack('<d', force) for force in recorded.f.tolist()], (
+        f'case {case}: the fresh controller answers differently from the recorded one')
+    assert controller.alive(), controller.describe()
 
 
 @pytest.mark.ros
