@@ -37,7 +37,6 @@ ros``; it takes about two and a half minutes.
 """
 
 import contextlib
-import ctypes
 import json
 import os
 import random
@@ -48,6 +47,8 @@ import sys
 import tempfile
 import time
 from typing import Callable, Dict, List, Optional, Sequence
+
+from impact_sim_ros.cli import die_with_parent
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(HERE)
@@ -83,7 +84,6 @@ STATE_QUEUE_DEPTH = 10000
 # std_msgs/Header, whose stamp (int32 sec, uint32 nanosec) comes first.
 CDR_LITTLE_ENDIAN = b'\x00\x01'
 STAMP = struct.Struct('<iI')
-_PR_SET_PDEATHSIG = 1
 
 
 class BenchError(RuntimeError):
@@ -124,20 +124,6 @@ def executable(name: str) -> str:
     return path
 
 
-def _die_with_parent():
-    """Return a ``preexec_fn`` giving the child SIGTERM when this process dies (Linux)."""
-    if not sys.platform.startswith('linux'):
-        return None
-    prctl = ctypes.CDLL(None, use_errno=True).prctl
-    parent = os.getpid()
-
-    def setup():
-        prctl(_PR_SET_PDEATHSIG, int(signal.SIGTERM), 0, 0, 0)
-        if os.getppid() != parent:
-            os._exit(1)
-    return setup
-
-
 class Children:
     """
     The processes of one part of the benchmark, each logging to a file of its own.
@@ -168,7 +154,7 @@ class Children:
         with open(self.log_path(name), 'wb') as log:
             process = subprocess.Popen(
                 list(argv), env=env, stdin=subprocess.DEVNULL, stdout=log,
-                stderr=subprocess.STDOUT, process_group=0, preexec_fn=_die_with_parent())
+                stderr=subprocess.STDOUT, process_group=0, preexec_fn=die_with_parent())
         self.processes.append(process)
         self.names.append(name)
         return process

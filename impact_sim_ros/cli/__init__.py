@@ -15,8 +15,11 @@ output-path checks. It imports no verb, so ``python -m impact_sim_ros.cli.main``
 """
 
 import argparse
+import ctypes
 import math
 import os
+import signal
+import sys
 
 from impact_sim_ros.core.scenario import CASES, load_scenario, preset
 
@@ -210,3 +213,26 @@ def check_domain_id() -> None:
     if value is None or not 0 <= value <= MAX_DOMAIN_ID:
         raise CommandError(f'ROS_DOMAIN_ID={text!r}: must be an integer from 0 to '
                            f'{MAX_DOMAIN_ID}')
+
+
+# -- child processes ---------------------------------------------------------------------
+
+_PR_SET_PDEATHSIG = 1
+
+
+def die_with_parent():
+    """Return a ``preexec_fn`` giving the child SIGTERM when this process dies (Linux), or None."""
+    if not sys.platform.startswith('linux'):
+        return None
+    try:
+        prctl = ctypes.CDLL(None, use_errno=True).prctl
+    except (OSError, AttributeError):
+        return None
+    parent = os.getpid()
+
+    def setup():
+        prctl(_PR_SET_PDEATHSIG, int(signal.SIGTERM), 0, 0, 0)
+        if os.getppid() != parent:
+            # The parent died between fork and prctl: nobody would stop this child.
+            os._exit(1)
+    return setup

@@ -52,7 +52,6 @@ plant held. A recording that is missing or cannot be analysed is an error (exit 
 
 import argparse
 import collections
-import ctypes
 import datetime
 import os
 import shutil
@@ -65,6 +64,7 @@ from typing import Dict, List, NamedTuple, Optional, Tuple
 
 from impact_sim_ros.cli import add_scenario_arguments, check_domain_id, CommandError, one_line
 from impact_sim_ros.cli import analyze as analyze_verb
+from impact_sim_ros.cli import die_with_parent
 from impact_sim_ros.cli import positive_float, prepare_output, scenario_from_args
 
 NAME = 'run'
@@ -321,27 +321,6 @@ def _processes(args, scenario, params_path: str) -> List[Process]:
 
 # -- processes ----------------------------------------------------------------------------
 
-_PR_SET_PDEATHSIG = 1
-
-
-def _death_signal_setup():
-    """Return a ``preexec_fn`` giving the child SIGTERM when this process dies (Linux), or None."""
-    if not sys.platform.startswith('linux'):
-        return None
-    try:
-        prctl = ctypes.CDLL(None, use_errno=True).prctl
-    except (OSError, AttributeError):
-        return None
-    parent = os.getpid()
-
-    def setup():
-        prctl(_PR_SET_PDEATHSIG, int(signal.SIGTERM), 0, 0, 0)
-        if os.getppid() != parent:
-            # The parent died between fork and prctl: nobody would stop this child.
-            os._exit(1)
-    return setup
-
-
 class Child:
     """A started process: its output goes to ``<folder>/<name>.log``, the last lines kept."""
 
@@ -356,7 +335,7 @@ class Child:
         try:
             self.popen = subprocess.Popen(
                 command, stdin=subprocess.DEVNULL, stdout=self.log, stderr=subprocess.PIPE,
-                env=environment, process_group=0, preexec_fn=_death_signal_setup())
+                env=environment, process_group=0, preexec_fn=die_with_parent())
         except OSError as error:
             self.log.close()
             raise RunError(f'cannot start {self.name} ({command[0]}): '
