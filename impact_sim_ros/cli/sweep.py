@@ -1,0 +1,354 @@
+"""
+``impact-sim sweep``: a parameter study over a grid, each point simulated offline, on Dask.
+
+The grid is the cartesian product of the ``--grid NAME=START:STOP:COUNT`` axes over the
+scenario's parameters (``impact_sim_ros.sweep.grid``). The points run in batches on a Dask
+cluster: by default a ``LocalCluster`` of one worker process per core that this command starts
+and stops, with ``--scheduler ADDRESS`` an existing cluster of any size (the same code). Rows
+stream into ``DIR/sweep.csv`` in point order as batches finish; at the end come one heatmap
+per metric and pair of axes and ``DIR/summary.json``. Ctrl-C (or SIGTERM) cancels the
+batches, stops the cluster, keeps the rows written and writes the summary (which counts exactly
+the rows the table has); exit code 130.
+"""
+
+import argparse
+from contextlib import closing, contextmanager
+import os
+import signal
+import sys
+import threading
+import time
+from typing import Iterator, List
+
+from impact_sim_ros.cli import add_scenario_arguments, CommandError, positive_float
+from impact_sim_ros.cli import prepare_output, scenario_from_args
+from impact_sim_ros.cli.run import _default_folder
+from impact_sim_ros.core.simulation import CONTROL_MODES
+from impact_sim_ros.sweep.cluster import ClusterError, connect, default_workers
+from impact_sim_ros.sweep.grid import Grid, PARAMETERS, parse_axis
+from impact_sim_ros.sweep.heatmap import HeatmapCollector, slice_indices, write_heatmaps
+from impact_sim_ros.sweep.metrics import HEATMAP_METRICS, METRICS
+from impact_sim_ros.sweep.points import DEFAULT_DURATION, DEFAULT_RATE, Settings, SweepSpec
+from impact_sim_ros.sweep.runner import BatchRunner, SweepError
+from impact_sim_ros.sweep.summary import best_lines, SummaryCollector, write_summary
+from impact_sim_ros.sweep.table import TableWriter
+
+NAME = 'sweep'
+TABLE_FILE = 'sweep.csv'
+SUMMARY_FILE = 'summary.json'
+NO_HEATMAPS = 'none'
+INTERRUPTED = 130
+FAILED = 1
+
+DESCRIPTION = f"""\
+Simulate the closed loop at every point of a grid over plant, controller or initial-state
+parameters and map where it settles fast, where it chatters and where V stops decreasing.
+Each --grid NAME=START:STOP:COUNT adds an axis of COUNT evenly spaced values from START to
+STOP (both included); two or more axes are needed. Parameters: {', '.join(
+    f'{name} [{parameter.unit}]' for name, parameter in PARAMETERS.items())}.
+
+The points run in batches on Dask: a local cluster of --workers processes (default one per
+core) started and stopped here, or the existing cluster of --scheduler. Written to DIR:
+{TABLE_FILE} (one row per point in point order: index, the axis values, status ok | invalid |
+failed, error, and the metrics below), one heatmap-METRIC-X-Y.png per metric and pair of axes
+(the other axes at their first value or --slice) and {SUMMARY_FILE}. A point whose parameters
+are invalid (e.g. m1 <= 0) is recorded with its error. Ctrl-C stops cleanly: the rows written
+stay, and the summary says so.
+
+metrics: {'; '.join(f'{entry.label}: {entry.description}' for entry in METRICS)}."""
+
+
+def _axis(text: str):
+    try:
+        return parse_axis(text)
+    except ValueError as error:
+        raise argparse.ArgumentTypeError(str(error)) from None
+
+
+_axis.__name__ = 'NAME=START:STOP:COUNT'
+
+
+def _slice(text: str):
+    name, equals, value = text.partition('=')
+    if not equals or not name.strip():
+        raise argparse.ArgumentTypeError(f'{text!r}: expected NAME=VALUE')
+    try:
+        number = float(value)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f'{text}: {value!r} is not a number') from None
+    return name.strip(), number
+
+
+_slice.__name__ = 'NAME=VALUE'
+
+
+def _metric_list(text: str) -> List[str]:
+    names = [name.strip() for name in text.split(',') if name.strip()]
+    if names == [NO_HEATMAPS]:
+        return []
+    unknown = [name for name in names if name not in HEATMAP_METRICS]
+    if unknown or not names:
+        raise argparse.ArgumentTypeError(
+            f'{text!r}: unknown metric(s) {", ".join(unknown) or "(none given)"}; valid: '
+            f'{", ".join(HEATMAP_METRICS)} or {NO_HEATMAPS}')
+    return names
+
+
+_metric_list.__name__ = 'NAME[,NAME...]'
+
+
+def _workers(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise argparse.ArgumentTypeError(f'must be an integer >= 1, got {text!r}')
+    return value
+
+
+_workers.__name__ = 'worker count'
+
+
+def add_parser(subparsers):
+    """Add the ``sweep`` sub-parser to ``subparsers`` and return it."""
+    parser = subparsers.add_parser(
+        NAME, help='parameter study over a grid, on Dask (heatmaps, table, summary)',
+        description=DESCRIPTION)
+    add_scenario_arguments(parser, ' (the base scenario; the grid replaces its values)')
+    parser.add_argument(
+        '--grid', type=_axis, action='append', required=True, metavar='NAME=START:STOP:COUNT',
+        help='an axis: COUNT values from START to STOP; give it once per axis (at least 2); '
+             'points are ordered row-major, the last axis fastest')
+    parser.add_argument(
+        '--duration', type=positive_float('s'), default=DEFAULT_DURATION, metavar='S',
+        help=f'simulated time per point [s] (default {DEFAULT_DURATION:g})')
+    parser.add_argument(
+        '--control', choices=CONTROL_MODES, default='continuous',
+        help='control law (3) evaluated continuously, or sampled and held at --rate '
+             '(default continuous)')
+    parser.add_argument(
+        '--rate', type=positive_float('Hz'), default=DEFAULT_RATE, metavar='HZ',
+        help=f'rate of the samples the metrics are computed from [Hz]; with --control sampled '
+             f'also the controller rate (default {DEFAULT_RATE:g})')
+    parser.add_argument(
+        '--metrics', type=_metric_list, metavar='NAME[,NAME...]',
+        help=f'metrics to draw heatmaps of, or {NO_HEATMAPS} (default all: '
+             f'{", ".join(HEATMAP_METRICS)}); the table always has every metric')
+    parser.add_argument(
+        '--slice', type=_slice, action='append', default=[], metavar='NAME=VALUE',
+        help='hold axis NAME at VALUE (one of its values) in the heatmaps of the pairs it is '
+             'not in (default: its first value)')
+    parser.add_argument(
+        '--out', metavar='DIR',
+        help='output folder, created with its parents; must not hold a sweep already '
+             '(default: a new folder runs/YYYYmmdd-HHMMSS-sweep-NAME, NAME the case or the '
+             'parameter file)')
+    where = parser.add_mutually_exclusive_group()
+    where.add_argument(
+        '--workers', type=_workers, metavar='N',
+        help=f'worker processes of the local Dask cluster (default one per core, here '
+             f'{default_workers()})')
+    where.add_argument(
+        '--scheduler', metavar='ADDRESS',
+        help='run on the existing Dask cluster of this scheduler, e.g. tcp://host:8786; its '
+             'workers must have impact_sim_ros installed; it is left running')
+    parser.add_argument(
+        '--batch-size', type=_workers, metavar='N',
+        help='points per task (default: sized to about 1 s of work from the measured speed)')
+    parser.add_argument(
+        '--no-progress', action='store_true',
+        help='no progress bar (it is shown on stderr when that is a terminal)')
+    return parser
+
+
+def _grid(args) -> Grid:
+    try:
+        return Grid(tuple(args.grid))
+    except ValueError as error:
+        raise CommandError(f'--grid: {error}') from None
+
+
+def _held(args, grid: Grid):
+    slices = {}
+    for name, value in args.slice:
+        if name in slices:
+            raise CommandError(f'--slice {name}: given more than once')
+        slices[name] = value
+    try:
+        return slice_indices(grid, slices)
+    except ValueError as error:
+        raise CommandError(f'--slice: {error}') from None
+
+
+def _folder(args, name: str) -> str:
+    folder = args.out if args.out is not None else _default_folder(f'sweep-{name}')
+    if not folder:
+        raise CommandError('--out: empty folder name')
+    for used in (TABLE_FILE, SUMMARY_FILE):
+        if os.path.isdir(folder) and os.path.lexists(os.path.join(folder, used)):
+            raise CommandError(f'--out {folder}: holds a sweep already ({used}); choose a new '
+                               'folder')
+    prepare_output(os.path.join(folder, TABLE_FILE), '--out')
+    return folder
+
+
+class _Interrupts:
+    """
+    Turn SIGINT and SIGTERM into KeyboardInterrupt, but never inside ``deferred()``.
+
+    Writing a batch to the table and to the summary and heatmap collectors is one step: an
+    interrupt between the two would leave a summary that does not count rows the table has.
+    A signal that arrives inside ``deferred()`` is raised when it ends.
+    """
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+    def __init__(self):
+        self.critical = False
+        self.pending = False
+
+    def _handle(self, signum, frame):
+        if self.critical:
+            self.pending = True
+        else:
+            raise KeyboardInterrupt
+
+    @contextmanager
+    def installed(self) -> Iterator['_Interrupts']:
+        if threading.current_thread() is not threading.main_thread():
+            yield self
+            return
+        previous = {number: signal.signal(number, self._handle) for number in self.SIGNALS}
+        try:
+            yield self
+        finally:
+            for number, handler in previous.items():
+                signal.signal(number, handler)
+
+    @contextmanager
+    def deferred(self) -> Iterator[None]:
+        self.critical = True
+        try:
+            yield
+        finally:
+            self.critical = False
+        if self.pending:
+            self.pending = False
+            raise KeyboardInterrupt
+
+
+def _progress_bar(args, total: int):
+    from tqdm import tqdm
+    # disable=None: shown only when stderr is a terminal.
+    return tqdm(total=total, unit='pt', desc='points', file=sys.stderr, smoothing=0.1,
+                dynamic_ncols=True, disable=True if args.no_progress else None)
+
+
+def _describe(spec: SweepSpec) -> str:
+    settings = spec.settings
+    axes = ' x '.join(f'{axis.name} {axis.count}' for axis in spec.grid.axes)
+    control = settings.control
+    if control == 'sampled':
+        control += f' at {settings.rate:g} Hz'
+    return (f'{spec.base.name}: {axes} = {spec.size} points, {control} control, '
+            f'{settings.duration:g} s each, metrics from samples at {settings.rate:g} Hz')
+
+
+def run(args) -> int:
+    """Carry out ``impact-sim sweep`` (see the module docstring) and return the exit code."""
+    grid = _grid(args)
+    held = _held(args, grid)
+    metrics = HEATMAP_METRICS if args.metrics is None else args.metrics
+    settings = Settings(duration=args.duration, control=args.control, rate=args.rate)
+    scenario = scenario_from_args(args)
+    spec = SweepSpec(base=scenario, grid=grid, settings=settings)
+    folder = _folder(args, scenario.name)
+    table_path = os.path.join(folder, TABLE_FILE)
+    summary = SummaryCollector(spec)
+    heatmaps = HeatmapCollector(grid, spec.columns, metrics, held)
+    status, error, description = 'complete', None, 'not started'
+    started = time.perf_counter()
+    began = None
+    writer = runner = None
+    bar = _progress_bar(args, spec.size)
+    try:
+        with _Interrupts().installed() as interrupts, connect(
+                workers=args.workers, scheduler=args.scheduler) as connection:
+            description = connection.description
+            writer = TableWriter(table_path, spec.columns)
+            began = time.perf_counter()
+            runner = BatchRunner(connection.client, spec, connection.threads,
+                                 batch_size=args.batch_size, on_finished=bar.update)
+            with closing(runner.batches()) as batches:
+                for batch in batches:
+                    with interrupts.deferred():
+                        writer.write(batch.rows)
+                        for row in batch.rows:
+                            summary.add(row)
+                            heatmaps.add(row)
+    except KeyboardInterrupt:
+        status = 'interrupted'
+    except ClusterError as failure:
+        if args.scheduler is not None:
+            raise CommandError(f'--scheduler {args.scheduler}: {failure}') from None
+        status, error = 'failed', str(failure)
+    except SweepError as failure:
+        status, error = 'failed', str(failure)
+    finally:
+        bar.close()
+        if writer is not None:
+            writer.close()
+    ended = time.perf_counter()
+    wall_time = ended - began if began is not None else 0.0
+    files = [table_path] if writer is not None else []
+    if status == 'complete':
+        files += write_heatmaps(heatmaps, folder)
+    summary_path = os.path.join(folder, SUMMARY_FILE)
+    extra = {
+        'total_seconds': ended - started,
+        'startup_seconds': (began - started) if began is not None else None,
+        'batches': runner.submitted if runner is not None else 0,
+        'retried_batches': runner.retries if runner is not None else 0,
+        'compute_seconds': runner.compute_seconds if runner is not None else 0.0,
+        'heatmap_slice': {name: grid.axis(name).values[index] for name, index in held.items()},
+    }
+    result = summary.to_json(status=status, wall_time=wall_time, cluster=description,
+                             files=files + [summary_path], error=error, extra=extra)
+    write_summary(summary_path, result)
+    files.append(summary_path)
+    prog = args.handler_prog
+    kept = (f'{summary.rows} of {spec.size} points written to {table_path}'
+            if writer is not None else 'no point computed')
+    if status == 'interrupted':
+        print(f'{prog}: interrupted: {kept}; summary in {summary_path}', file=sys.stderr)
+        return INTERRUPTED
+    if status == 'failed':
+        print(f'{prog}: error: {error}; {kept}', file=sys.stderr)
+        return FAILED
+    _report(spec, summary, result, description, wall_time, began - started, files)
+    return 0
+
+
+def _report(spec, summary, result, description, wall_time, startup, files) -> None:
+    counts = summary.counts
+    rate = summary.rows / wall_time if wall_time > 0.0 else float('inf')
+    verdicts = ', '.join(f'{name} {count}' for name, count in result['verdicts'].items())
+    lines = [
+        f'sweep:          {_describe(spec)}',
+        f'cluster:        {description} (started in {startup:.3g} s)',
+        f'points:         {summary.rows} done: {counts["ok"]} ok, {counts["invalid"]} '
+        f'invalid, {counts["failed"]} failed',
+        f'verdicts:       {verdicts or "none"}',
+        f'wall time:      {wall_time:.3g} s ({rate:.3g} points/s)',
+    ]
+    lines += [f'                {line}' for line in best_lines(result)]
+    heatmaps = [path for path in files if os.path.basename(path).startswith('heatmap-')]
+    for path in files:
+        if path not in heatmaps:
+            lines.append(f'wrote:          {path}')
+    if heatmaps:
+        folder = os.path.dirname(heatmaps[0])
+        lines.append(f'wrote:          {len(heatmaps)} heatmap(s) '
+                     f'{os.path.join(folder, "heatmap-*.png")}')
+    print('\n'.join(lines))

@@ -1,0 +1,247 @@
+"""
+The figures of one simulated trajectory that a parameter study maps.
+
+``trajectory_metrics(result)`` returns one value per ``METRICS`` entry, from the trajectory
+sampled at the output rate and the exact contact intervals of the ``SimulationResult``:
+
+verdict, max_increase, t_max_increase
+    Whether V decreases and the largest ``V[k+1] - V[k]``. In continuous control V' <= 0
+    holds along the solution, and ``lyapunov.check_decrease`` checks it sample by sample. In
+    sampled control V legitimately rises by the work of the held force, so the trajectory goes
+    through the log analysis (``log_analysis.analyze``) as the lockstep log the ROS loop would
+    record, which accepts exactly that work. ``'diverged'``: the state or V left the floating
+    point range (the integrator could not follow it); ``'undefined'``: k1 + Kp <= 0, so there is
+    no Lyapunov function (13).
+V0, V_end, V_ratio
+    V at the start and the end [J, twice the energy], and V(end)/V(0).
+settle_time
+    The time from which V stays below ``SETTLE_FRACTION`` V(0) to the end, as
+    ``impact-sim analyze`` reports it; empty if V is above it at the end.
+impacts, permanent_contact_since
+    Contacts begun after t = 0, and the start of the last contact if it lasts to the end
+    (permanent within the run), as ``impact-sim simulate`` reports them.
+peak_force
+    The largest contact force fw at the output samples [N].
+E_contact, E_damping, contact_share
+    The time integrals of the terms of -V' (14)/(20) (``lyapunov.dissipation``): the contact's,
+    ``contact_loss + impact_control`` (2 p H u^(3/2) u'^2 + 2 Kf fw x1'^2), and the dampers',
+    ``damping_manipulator + damping_wall`` (2 (c1 + Kv) x1'^2 + 2 c2 x2'^2), in J (of V), by the
+    trapezoid rule, the contact terms over the part of each tick in contact as the log analysis
+    integrates them. Their sum equals V(0) - V(end) in continuous control up to the quadrature
+    error, unless contact ends by the velocity condition (Appendix 2: V then drops by the Hertz
+    term, which is in neither). contact_share = E_contact / (E_contact + E_damping).
+violated_conditions
+    The paper's stability conditions (13), (15), (18) that the point's parameters violate.
+"""
+
+from dataclasses import dataclass
+import math
+from typing import Dict, Optional, Tuple
+
+from impact_sim_ros.core.log_analysis import _contact_fraction, analyze, SETTLE_FRACTION
+from impact_sim_ros.core.log_reader import (
+    CommandSamples, RecordedLog, RecordedParameters, StateSamples)
+from impact_sim_ros.core.lyapunov import check_decrease, dissipation
+from impact_sim_ros.core.params import stability_conditions
+import numpy as np
+
+VERDICTS = ('decrease', 'violated', 'diverged', 'undefined')
+
+
+@dataclass(frozen=True)
+class Metric:
+    """
+    One column of figures.
+
+    Attributes
+    ----------
+    name : str
+        Column name.
+    unit : str
+        SI unit, '' for a ratio, a count or a category.
+    description : str
+        One line for help texts and the JSON summary.
+    heatmap : bool
+        Whether a heatmap of it can be drawn.
+    better : str or None
+        ``'lower'`` or ``'higher'`` when one end is the better one (the summary's best point),
+        else None.
+    log : bool
+        Draw on a logarithmic colour scale (when all values are positive).
+    categories : tuple of str
+        For a categorical column, its values in colour order; empty for a number.
+
+    """
+
+    name: str
+    unit: str
+    description: str
+    heatmap: bool = True
+    better: Optional[str] = None
+    log: bool = False
+    categories: Tuple[str, ...] = ()
+
+    @property
+    def label(self) -> str:
+        """``'name [unit]'`` (or the name alone) for plots."""
+        return f'{self.name} [{self.unit}]' if self.unit else self.name
+
+
+METRICS: Tuple[Metric, ...] = (
+    Metric('verdict', '', 'Lyapunov verdict: ' + ', '.join(VERDICTS), categories=VERDICTS),
+    Metric('max_increase', 'J', 'largest increase of V between two samples (negative if V '
+           'decreases at every sample)'),
+    Metric('t_max_increase', 's', 'time of max_increase', heatmap=False),
+    Metric('V0', 'J', 'V(0)', heatmap=False),
+    Metric('V_end', 'J', 'V at the end', heatmap=False),
+    Metric('V_ratio', '', 'V(end)/V(0)', better='lower', log=True),
+    Metric('settle_time', 's', f'time from which V stays below {SETTLE_FRACTION:g} V(0) '
+           '(empty: not below at the end)', better='lower'),
+    Metric('impacts', '', 'number of impacts (contacts begun after t = 0)', better='lower'),
+    # No better end: for xd = 0 a contact lasting to the end is no goal (cases 3 and 4 settle
+    # bouncing), and one that merely runs over the end counts as permanent too.
+    Metric('permanent_contact_since', 's', 'start of the last contact if it lasts to the end '
+           '(empty: none)'),
+    Metric('peak_force', 'N', 'largest contact force at the output samples', better='lower'),
+    Metric('E_contact', 'J', "dissipated by the contact: integral of 2 p H u^(3/2) u'^2 + "
+           "2 Kf fw x1'^2 (of V)"),
+    Metric('E_damping', 'J', "dissipated by the dampers: integral of 2 (c1 + Kv) x1'^2 + "
+           "2 c2 x2'^2 (of V)"),
+    Metric('contact_share', '', 'E_contact / (E_contact + E_damping)'),
+    Metric('violated_conditions', '', 'stability conditions (13), (15), (18) violated '
+           '(empty: all hold)', heatmap=False),
+)
+METRIC_NAMES: Tuple[str, ...] = tuple(metric.name for metric in METRICS)
+HEATMAP_METRICS: Tuple[str, ...] = tuple(metric.name for metric in METRICS if metric.heatmap)
+
+
+def metric(name: str) -> Metric:
+    """Return the ``METRICS`` entry ``name``."""
+    for entry in METRICS:
+        if entry.name == name:
+            return entry
+    raise ValueError(f'unknown metric {name!r}; valid: {", ".join(METRIC_NAMES)}')
+
+
+def settle_time(t: np.ndarray, V: np.ndarray,
+                fraction: float = SETTLE_FRACTION) -> Optional[float]:
+    """
+    Return the first time from which V stays below ``fraction`` V(0) to the end.
+
+    None if V(0) is not positive or V is not below it at the last sample.
+    """
+    V0 = float(V[0])
+    if not (math.isfinite(V0) and V0 > 0.0):
+        return None
+    below = V < fraction * V0
+    if not below[-1]:
+        return None
+    above = np.flatnonzero(~below)
+    return float(t[above[-1] + 1]) if above.size else float(t[0])
+
+
+def dissipated_energies(result) -> Tuple[float, float]:
+    """Return ``(E_contact, E_damping)`` of ``result`` [J of V] (see the module docstring)."""
+    plant, gains = result.scenario.plant, result.scenario.gains
+    u = result.x1 - result.x2
+    du = result.v1 - result.v2
+    terms = dissipation(result.v1, result.v2, u, du, result.fw, result.contact, plant, gains)
+    n = result.t.size
+    damping = np.broadcast_to(terms.damping_manipulator + terms.damping_wall, (n,))
+    impact = np.broadcast_to(terms.contact_loss + terms.impact_control, (n,))
+    contact = result.contact
+    h = np.diff(result.t)
+    fraction = _contact_fraction(contact, u, 1.0 + plant.p * du)
+    in_contact = np.where(contact, impact, 0.0)
+    E_contact = float(np.sum(0.5 * h * fraction * (in_contact[:-1] + in_contact[1:])))
+    E_damping = float(np.sum(0.5 * h * (damping[:-1] + damping[1:])))
+    return E_contact, E_damping
+
+
+def recorded_log(result) -> RecordedLog:
+    """
+    Return a sampled-control ``result`` as the lockstep log the ROS loop would record.
+
+    One state per output sample and the command it answered (the force held from it), stamped
+    with the sample time; ``result`` must be output at the controller's ticks.
+    """
+    stamp = np.round(result.t * 1e9).astype(np.int64)
+    t = stamp / 1e9
+    states = StateSamples(stamp_ns=stamp, t=t, log_time_ns=stamp, x1=result.x1, v1=result.v1,
+                          x2=result.x2, v2=result.v2, fw=result.fw)
+    commands = CommandSamples(stamp_ns=stamp, t=t, f=result.f, log_time_ns=stamp)
+    parameters = RecordedParameters(
+        initial={'plant.mode': 'lockstep', 'plant.rate_hz': float(result.sample_rate)},
+        changes=[])
+    return RecordedLog(path='<simulation>', profile='', library='', states=states,
+                       commands=commands, parameters=parameters, counts={}, truncated=False,
+                       warnings=[])
+
+
+def _decrease(result) -> Tuple[str, Optional[float], Optional[float]]:
+    """Return (verdict, largest increase, its time) of a trajectory with a finite V."""
+    if result.control == 'sampled':
+        analysis = analyze(recorded_log(result), result.scenario)
+        increase = analysis.max_increase
+        return analysis.verdict, increase['dV'], increase['t']
+    check = check_decrease(result.t, result.V, contact=result.contact,
+                           u=result.x1 - result.x2)
+    return check.verdict, check.max_increase[1], check.max_increase[0]
+
+
+def _finite_or_none(value: float) -> Optional[float]:
+    return value if math.isfinite(value) else None
+
+
+def trajectory_metrics(result) -> Dict[str, object]:
+    """
+    Return the ``METRICS`` of a ``SimulationResult`` (None where a figure does not exist).
+
+    Parameters
+    ----------
+    result : SimulationResult
+        With sampled control it must be output at the controller's rate (``output_rate =
+        sample_rate``), which the held-force check needs.
+
+    Returns
+    -------
+    dict
+        ``METRIC_NAMES`` -> float, int, str or None.
+
+    """
+    t, V = result.t, result.V
+    states = np.column_stack([result.x1, result.v1, result.x2, result.v2])
+    undefined = bool(np.all(np.isnan(V)))
+    values: Dict[str, object] = dict.fromkeys(METRIC_NAMES)
+    if not np.all(np.isfinite(states)) or not (undefined or np.all(np.isfinite(V))):
+        values['verdict'] = 'diverged'
+        values['max_increase'] = math.inf
+        bad = np.flatnonzero(~(np.all(np.isfinite(states), axis=1) & (
+            np.isfinite(V) | undefined)))
+        values['t_max_increase'] = float(t[bad[0]])
+    elif undefined:
+        values['verdict'] = 'undefined'
+    else:
+        values['verdict'], values['max_increase'], values['t_max_increase'] = _decrease(result)
+    if not undefined:
+        V0, V_end = float(V[0]), float(V[-1])
+        values['V0'] = _finite_or_none(V0)
+        values['V_end'] = V_end if not math.isnan(V_end) else None
+        if V0 > 0.0 and not math.isnan(V_end):
+            values['V_ratio'] = V_end / V0
+        values['settle_time'] = settle_time(t, V)
+    values['impacts'] = sum(1 for interval in result.contact_intervals
+                            if interval.start > float(t[0]))
+    values['permanent_contact_since'] = result.permanent_contact_since
+    values['peak_force'] = _finite_or_none(float(np.max(result.fw)))
+    E_contact, E_damping = dissipated_energies(result)
+    values['E_contact'] = _finite_or_none(E_contact)
+    values['E_damping'] = _finite_or_none(E_damping)
+    total = E_contact + E_damping
+    if math.isfinite(total) and total > 0.0:
+        values['contact_share'] = E_contact / total
+    values['violated_conditions'] = '; '.join(
+        f'{condition.expression} {condition.equation}'
+        for condition in stability_conditions(result.scenario.plant, result.scenario.gains)
+        if not condition.holds)
+    return values

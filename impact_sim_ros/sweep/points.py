@@ -1,0 +1,127 @@
+"""
+One point or one batch of points of a sweep: the scenario, the simulation and the table row.
+
+Everything a worker needs travels in a ``SweepSpec`` (the base scenario, the grid and the
+simulation settings, a few hundred bytes pickled); a batch is the index range
+``[start, stop)``. A point whose parameters fail validation gets the row status ``'invalid'``
+and the validation error; one whose simulation or analysis raises gets ``'failed'`` and the
+exception. Either way the row is written, never dropped, and the sweep goes on.
+
+The row of a point depends on nothing but the spec and the index, whichever process computes
+it and in whatever batch: that makes the table of a grid the same for any number of workers.
+"""
+
+from dataclasses import dataclass
+import math
+import time
+from typing import Tuple
+
+from impact_sim_ros.core.scenario import Scenario
+from impact_sim_ros.core.simulation import CONTROL_MODES, simulate
+from impact_sim_ros.sweep.grid import apply, Grid
+from impact_sim_ros.sweep.metrics import METRIC_NAMES, trajectory_metrics
+import numpy as np
+
+STATUSES = ('ok', 'invalid', 'failed')
+DEFAULT_DURATION = 20.0
+DEFAULT_RATE = 1000.0
+
+
+@dataclass(frozen=True)
+class Settings:
+    """
+    How each point is simulated.
+
+    Attributes
+    ----------
+    duration : float
+        Simulated time [s], > 0.
+    control : {'continuous', 'sampled'}
+        Control law (3) in continuous time, or sampled and held at ``rate``.
+    rate : float
+        Rate of the samples the metrics are computed from [Hz], > 0; with sampled control
+        also the controller's rate (the samples are its ticks, as a lockstep log has them).
+
+    """
+
+    duration: float = DEFAULT_DURATION
+    control: str = 'continuous'
+    rate: float = DEFAULT_RATE
+
+    def __post_init__(self):
+        for name in ('duration', 'rate'):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not (
+                    math.isfinite(value) and value > 0.0):
+                raise ValueError(f'{name} = {value!r} must be a finite number > 0')
+            object.__setattr__(self, name, float(value))
+        if self.control not in CONTROL_MODES:
+            raise ValueError(f'control = {self.control!r} must be one of '
+                             f'{", ".join(CONTROL_MODES)}')
+
+
+@dataclass(frozen=True)
+class SweepSpec:
+    """The base scenario, the grid over it and the simulation settings of a sweep."""
+
+    base: Scenario
+    grid: Grid
+    settings: Settings
+
+    @property
+    def columns(self) -> Tuple[str, ...]:
+        """Column names of the table: index, the axes, status, error and the metrics."""
+        return ('index', *self.grid.names, 'status', 'error', *METRIC_NAMES)
+
+    @property
+    def size(self) -> int:
+        return self.grid.size
+
+
+@dataclass(frozen=True)
+class Batch:
+    """Rows ``start`` .. ``stop - 1`` and the seconds the worker spent computing them."""
+
+    start: int
+    stop: int
+    rows: Tuple[tuple, ...]
+    seconds: float
+
+
+def simulate_point(spec: SweepSpec, scenario: Scenario):
+    """Run the simulation of one point as the sweep does (see ``Settings``)."""
+    settings = spec.settings
+    return simulate(scenario, duration=settings.duration, control=settings.control,
+                    sample_rate=settings.rate, output_rate=settings.rate)
+
+
+def evaluate_point(spec: SweepSpec, index: int) -> tuple:
+    """
+    Return the table row of point ``index`` (values in ``spec.columns`` order).
+
+    Never raises for a bad point: its status and error say what went wrong.
+    """
+    values = spec.grid.values(index)
+    metrics = dict.fromkeys(METRIC_NAMES)
+    try:
+        scenario = apply(spec.base, dict(zip(spec.grid.names, values)))
+    except ValueError as error:
+        return (index, *values, 'invalid', str(error), *metrics.values())
+    try:
+        # A diverging point overflows on its way to inf: that is its verdict, not a warning.
+        with np.errstate(over='ignore', invalid='ignore', divide='ignore'):
+            result = simulate_point(spec, scenario)
+            metrics = trajectory_metrics(result)
+    except Exception as error:  # noqa: B902 - one failing point must not stop the sweep
+        return (index, *values, 'failed', f'{type(error).__name__}: {error}',
+                *dict.fromkeys(METRIC_NAMES).values())
+    return (index, *values, 'ok', '', *(metrics[name] for name in METRIC_NAMES))
+
+
+def evaluate_batch(spec: SweepSpec, start: int, stop: int) -> Batch:
+    """Evaluate points ``start`` .. ``stop - 1`` (a worker's task)."""
+    if not 0 <= start < stop <= spec.size:
+        raise ValueError(f'batch {start}..{stop} is outside the grid of {spec.size} points')
+    began = time.perf_counter()
+    rows = tuple(evaluate_point(spec, index) for index in range(start, stop))
+    return Batch(start=start, stop=stop, rows=rows, seconds=time.perf_counter() - began)

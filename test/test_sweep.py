@@ -1,0 +1,324 @@
+"""The sweep engine without Dask: grid, points, metrics, table, summary and heatmaps."""
+
+import dataclasses
+import json
+import math
+
+from hypothesis import given, settings, strategies
+from impact_sim_ros.core.lyapunov import check_decrease
+from impact_sim_ros.core.scenario import preset
+from impact_sim_ros.core.simulation import simulate
+from impact_sim_ros.sweep import points as points_module
+from impact_sim_ros.sweep.grid import apply, Axis, base_value, Grid, PARAMETERS, parse_axis
+from impact_sim_ros.sweep.heatmap import draw_heatmap, HeatmapCollector, slice_indices
+from impact_sim_ros.sweep.metrics import metric, METRIC_NAMES, settle_time
+from impact_sim_ros.sweep.metrics import trajectory_metrics
+from impact_sim_ros.sweep.points import evaluate_batch, evaluate_point, Settings, SweepSpec
+from impact_sim_ros.sweep.runner import BatchSizer, serial_batches
+from impact_sim_ros.sweep.summary import SummaryCollector, write_summary
+from impact_sim_ros.sweep.table import format_cell, read_table, TableWriter
+import numpy as np
+from PIL import Image
+import pytest
+
+
+def small_spec(*axes, duration=1.0, control='continuous', rate=1000.0, case=3):
+    return SweepSpec(base=preset(case), grid=Grid(tuple(parse_axis(text) for text in axes)),
+                     settings=Settings(duration=duration, control=control, rate=rate))
+
+
+# -- grid --------------------------------------------------------------------------------------
+
+def test_axis_values_are_linspace_and_the_spec_round_trips():
+    axis = parse_axis('Kv=0:6:4')
+    assert axis.values == (0.0, 2.0, 4.0, 6.0)
+    assert axis.unit == 'N s/m' and axis.label == 'Kv [N s/m]'
+    assert parse_axis(axis.spec()) == axis
+    single = parse_axis('p=0.25:9:1')
+    assert single.values == (0.25,)
+    odd = parse_axis('p=0.1:0.7:4')
+    assert odd.values == tuple(np.linspace(0.1, 0.7, 4).tolist())
+    assert odd.position(0.3) == 1  # linspace gives 0.30000000000000004
+
+
+@pytest.mark.parametrize('text, fragment', [
+    ('Kx=0:1:4', "unknown parameter 'Kx'; valid: m1, k1"),
+    ('Kv=0:1', 'three fields after ='),
+    ('Kv0:1:4', 'expected NAME=START:STOP:COUNT'),
+    ('=0:1:4', 'expected NAME=START:STOP:COUNT'),
+    ('Kv=a:1:4', "START 'a' is not a number"),
+    ('Kv=0:inf:4', "STOP 'inf' must be finite"),
+    ('Kv=0:1:nan', "COUNT 'nan' must be an integer >= 1"),
+    ('Kv=0:1:0', 'COUNT 0 must be an integer >= 1'),
+    ('Kv=0:1:2.5', "COUNT '2.5' must be an integer >= 1"),
+])
+def test_parse_axis_names_what_is_wrong(text, fragment):
+    with pytest.raises(ValueError) as caught:
+        parse_axis(text)
+    assert fragment in str(caught.value)
+
+
+def test_every_parameter_can_be_an_axis_and_has_a_unit():
+    base = preset(5)
+    for name, parameter in PARAMETERS.items():
+        assert parameter.unit
+        value = base_value(base, name)
+        changed = apply(base, {name: value + 1.0})
+        assert base_value(changed, name) == value + 1.0
+        others = [other for other in PARAMETERS if other != name]
+        assert all(base_value(changed, other) == base_value(base, other) for other in others)
+
+
+def test_apply_reports_the_field_and_its_rule():
+    with pytest.raises(ValueError, match=r'm1 = -1.0 must be > 0'):
+        apply(preset(3), {'m1': -1.0, 'Kv': 2.0})
+    with pytest.raises(ValueError, match=r'p = -0.5 must be >= 0'):
+        apply(preset(3), {'p': -0.5})
+
+
+def test_grid_rules():
+    kv, p = parse_axis('Kv=0:1:2'), parse_axis('p=0:1:3')
+    with pytest.raises(ValueError, match='at least 2 axes'):
+        Grid((kv,))
+    with pytest.raises(ValueError, match='Kv given as more than one axis'):
+        Grid((kv, parse_axis('Kv=2:3:2')))
+    with pytest.raises(ValueError, match='at most 10000000'):
+        Grid((Axis('Kv', 0.0, 1.0, 10_000), Axis('p', 0.0, 1.0, 1001)))
+    grid = Grid((kv, p))
+    with pytest.raises(ValueError, match="'H' is no axis of the grid"):
+        grid.axis('H')
+    with pytest.raises(IndexError):
+        grid.indices(6)
+
+
+def test_points_are_row_major_last_axis_fastest():
+    grid = Grid((parse_axis('Kv=0:1:2'), parse_axis('p=0:2:3')))
+    assert [grid.values(index) for index in range(grid.size)] == [
+        (0.0, 0.0), (0.0, 1.0), (0.0, 2.0), (1.0, 0.0), (1.0, 1.0), (1.0, 2.0)]
+
+
+@settings(max_examples=60, deadline=None)
+@given(strategies.lists(strategies.integers(1, 5), min_size=2, max_size=4), strategies.data())
+def test_index_and_indices_are_inverse(counts, data):
+    names = list(PARAMETERS)[:len(counts)]
+    grid = Grid(tuple(Axis(name, 0.0, 1.0, count) for name, count in zip(names, counts)))
+    index = data.draw(strategies.integers(0, grid.size - 1))
+    assert grid.index(grid.indices(index)) == index
+    assert grid.indices(index) == tuple(np.unravel_index(index, grid.shape))
+
+
+# -- points and metrics ------------------------------------------------------------------------
+
+def test_invalid_point_is_a_row_with_its_error():
+    spec = small_spec('Kv=1:3:2', 'p=-0.5:0.5:2', duration=0.5)
+    row = dict(zip(spec.columns, evaluate_point(spec, 0)))
+    assert row['status'] == 'invalid'
+    assert row['error'] == 'p = -0.5 must be >= 0'
+    assert all(row[name] is None for name in METRIC_NAMES)
+    good = dict(zip(spec.columns, evaluate_point(spec, 1)))
+    assert good['status'] == 'ok' and good['error'] == '' and good['verdict'] == 'decrease'
+
+
+def test_point_whose_simulation_raises_is_recorded_as_failed(monkeypatch):
+    spec = small_spec('Kv=1:3:2', 'p=0:1:2', duration=0.5)
+
+    def broken(spec, scenario):
+        raise FloatingPointError('the integrator gave up')
+    monkeypatch.setattr(points_module, 'simulate_point', broken)
+    batch = evaluate_batch(spec, 0, 4)
+    assert [row[spec.columns.index('status')] for row in batch.rows] == ['failed'] * 4
+    assert batch.rows[0][spec.columns.index('error')] == (
+        'FloatingPointError: the integrator gave up')
+    assert (batch.start, batch.stop) == (0, 4) and batch.seconds >= 0.0
+
+
+def test_point_row_matches_a_direct_simulation():
+    spec = small_spec('Kv=1:3:2', 'p=0.1:1:2', duration=2.0)
+    row = dict(zip(spec.columns, evaluate_point(spec, 2)))  # Kv = 3, p = 0.1: case 3 itself
+    result = simulate(preset(3), duration=2.0, output_rate=1000.0)
+    assert (row['Kv'], row['p']) == (3.0, 0.1)
+    assert row['V0'] == float(result.V[0]) and row['V_end'] == float(result.V[-1])
+    assert row['peak_force'] == float(np.max(result.fw))
+    assert row['impacts'] == sum(1 for interval in result.contact_intervals if interval.start > 0)
+
+
+@pytest.mark.parametrize('case', [2, 3, 4, 5])
+def test_dissipated_energies_close_the_balance(case):
+    # No contact of Table 1 ends by the velocity condition, so V(0) - V(end) is all in the two.
+    result = simulate(preset(case), duration=20.0, output_rate=1000.0)
+    values = trajectory_metrics(result)
+    drop = values['V0'] - values['V_end']
+    assert abs(drop - values['E_contact'] - values['E_damping']) < 1e-4 * values['V0']
+    assert values['contact_share'] == pytest.approx(
+        values['E_contact'] / (values['E_contact'] + values['E_damping']))
+    if case == 2:  # c1 = c2 = Kv = 0: the collisions dissipate everything
+        assert values['E_damping'] == 0.0 and values['contact_share'] == 1.0
+
+
+def test_elastic_contact_dissipates_nothing_in_contact():
+    scenario = apply(preset(3), {'p': 0.0})
+    values = trajectory_metrics(simulate(scenario, duration=5.0, output_rate=1000.0))
+    assert values['E_contact'] == 0.0 and values['E_damping'] > 0.0
+
+
+def test_sampled_control_verdict_accounts_for_the_held_force():
+    # Case 2 under a zero-order hold gains energy between impacts: a plain decrease check of
+    # V flags it, the held-force check of the log analysis explains it.
+    result = simulate(preset(2), duration=2.0, control='sampled', sample_rate=200.0,
+                      output_rate=200.0)
+    assert check_decrease(result.t, result.V).verdict == 'violated'
+    values = trajectory_metrics(result)
+    assert values['verdict'] == 'decrease'
+    assert values['max_increase'] > 0.0
+
+
+def test_sweep_in_sampled_control_samples_at_the_controller_rate():
+    spec = small_spec('Kv=3:3:1', 'p=0.1:0.1:1', duration=1.0, control='sampled', rate=250.0)
+    row = dict(zip(spec.columns, evaluate_point(spec, 0)))
+    result = simulate(preset(3), duration=1.0, control='sampled', sample_rate=250.0,
+                      output_rate=250.0)
+    assert row['V_end'] == float(result.V[-1]) and row['verdict'] == 'decrease'
+
+
+def test_verdicts_without_and_with_a_diverging_v():
+    base = preset(3)
+    undefined = trajectory_metrics(simulate(apply(base, {'Kp': -20.0}), 1.0))
+    assert undefined['verdict'] == 'undefined'
+    assert undefined['V0'] is None and undefined['max_increase'] is None
+    assert undefined['violated_conditions'] == 'k1 + Kp > 0 (13)'
+    unstable = trajectory_metrics(simulate(apply(base, {'Kv': -5.0}), 2.0))
+    assert unstable['verdict'] == 'violated' and unstable['max_increase'] > 0.0
+    assert unstable['V_ratio'] > 1.0
+    assert unstable['violated_conditions'] == 'c1 + Kv >= 0 (15)'
+
+
+def test_diverged_state_is_its_own_verdict():
+    result = simulate(preset(3), duration=1.0, output_rate=1000.0)
+    V = result.V.copy()
+    V[700:] = np.inf
+    values = trajectory_metrics(dataclasses.replace(result, V=V))
+    assert values['verdict'] == 'diverged'
+    assert values['max_increase'] == math.inf and values['t_max_increase'] == 0.7
+
+
+def test_settle_time():
+    t = np.arange(6.0)
+    assert settle_time(t, np.array([1.0, 0.5, 1e-4, 2e-3, 1e-4, 1e-5])) == 4.0
+    assert settle_time(t, np.array([1.0, 1e-4, 1e-4, 1e-4, 1e-4, 1e-4])) == 1.0
+    assert settle_time(t, np.array([1.0, 1e-4, 1e-4, 1e-4, 1e-4, 0.1])) is None
+    assert settle_time(t, np.zeros(6)) is None
+
+
+# -- table -------------------------------------------------------------------------------------
+
+def test_cells_round_trip_exactly():
+    assert format_cell(None) == '' and format_cell(math.nan) == ''
+    assert format_cell(math.inf) == 'inf' and format_cell(np.int64(3)) == '3'
+    assert format_cell(np.float64(0.1)) == '0.1'
+    for value in (0.1, 1e-300, 2.0 / 3.0, -5e-324, 123456789.123):
+        assert float(format_cell(value)) == value
+
+
+def test_table_is_written_in_order_and_read_back(tmp_path):
+    path = str(tmp_path / 'table.csv')
+    with TableWriter(path, ('index', 'a', 'error')) as writer:
+        writer.write([(0, 0.5, ''), (1, None, 'x, "quoted"')])
+        with pytest.raises(ValueError, match='point 3 out of order: expected point 2'):
+            writer.write([(3, 1.0, '')])
+        with pytest.raises(ValueError, match='row of 2 cells for 3 columns'):
+            writer.write([(2, 1.0)])
+    header, rows = read_table(path)
+    assert header == ['index', 'a', 'error']
+    assert rows == [{'index': '0', 'a': '0.5', 'error': ''},
+                    {'index': '1', 'a': '', 'error': 'x, "quoted"'}]
+
+
+# -- batches -----------------------------------------------------------------------------------
+
+def test_batch_sizer_targets_a_second_and_shares_the_end():
+    sizer = BatchSizer(threads=2)
+    assert sizer.size(100) == 1  # nothing measured yet
+    sizer.observe(points_module.Batch(0, 10, (), 0.5))  # 50 ms per point
+    assert sizer.size(1000) == 20
+    assert sizer.size(30) == 15  # an even share of what is left per thread
+    assert sizer.size(1) == 1
+    assert BatchSizer(threads=4, batch_size=7).size(5) == 5
+    with pytest.raises(ValueError, match='batch_size = 0 must be >= 1'):
+        BatchSizer(threads=1, batch_size=0)
+
+
+def test_batches_give_the_same_rows_whatever_their_size():
+    spec = small_spec('Kv=0:6:3', 'p=0:1:2', duration=0.5)
+    one = [row for batch in serial_batches(spec, 1) for row in batch.rows]
+    four = [row for batch in serial_batches(spec, 4) for row in batch.rows]
+    assert one == four and [row[0] for row in one] == list(range(6))
+
+
+# -- summary and heatmaps ----------------------------------------------------------------------
+
+def _row(spec, index, status='ok', **values):
+    cells = dict.fromkeys(spec.columns)
+    cells.update(index=index, status=status, error='', **values)
+    cells.update(zip(spec.grid.names, spec.grid.values(index)))
+    return tuple(cells[name] for name in spec.columns)
+
+
+def test_summary_best_points_are_stable_ones(tmp_path):
+    spec = small_spec('Kv=0:1:2', 'p=0:1:2')
+    summary = SummaryCollector(spec)
+    summary.add(_row(spec, 0, verdict='violated', V_ratio=1e-9, settle_time=0.1))
+    summary.add(_row(spec, 1, verdict='decrease', V_ratio=0.5, settle_time=3.0))
+    summary.add(_row(spec, 2, verdict='decrease', V_ratio=0.5, settle_time=math.inf))
+    summary.add(_row(spec, 3, status='invalid'))
+    result = summary.to_json(status='complete', wall_time=2.0, cluster='test', files=[])
+    assert result['counts'] == {'points': 4, 'done': 4, 'ok': 3, 'invalid': 1, 'failed': 0}
+    assert result['verdicts'] == {'decrease': 2, 'violated': 1}
+    assert result['best']['V_ratio'] == {'value': 0.5, 'index': 1,
+                                         'parameters': {'Kv': 0.0, 'p': 1.0}}
+    assert result['range']['V_ratio']['min']['index'] == 0
+    assert result['range']['settle_time']['max'] == {
+        'value': None, 'index': 2, 'parameters': {'Kv': 1.0, 'p': 0.0}}
+    assert result['points_per_second'] == 2.0
+    path = tmp_path / 'summary.json'
+    write_summary(str(path), result)
+    assert json.loads(path.read_text())['best']['settle_time']['index'] == 1
+
+
+def test_heatmap_slices_hold_the_other_axes():
+    spec = small_spec('Kv=0:1:2', 'p=0:1:3', 'Kf=0:2:3')
+    held = slice_indices(spec.grid, {'Kf': 1.0})
+    assert held == {'Kv': 0, 'p': 0, 'Kf': 1}
+    collector = HeatmapCollector(spec.grid, spec.columns, ['V_ratio', 'verdict'], held)
+    for index in range(spec.size):
+        status = 'invalid' if index == 4 else 'ok'
+        collector.add(_row(spec, index, status=status, V_ratio=float(index), verdict='decrease'))
+    shapes = [collector.values[number, 'V_ratio'].shape for number in range(3)]
+    assert shapes == [(3, 2), (3, 2), (3, 3)]  # (Kv, p), (Kv, Kf), (p, Kf)
+    kv_p = collector.values[0, 'V_ratio']
+    # Kf held at index 1: points 1, 4, 7 (Kv = 0) and 10, 13, 16 (Kv = 1).
+    np.testing.assert_array_equal(kv_p, [[1.0, 10.0], [4.0, 13.0], [7.0, 16.0]])
+    np.testing.assert_array_equal(collector.errors[0], [[False, False], [True, False],
+                                                        [False, False]])
+    np.testing.assert_array_equal(collector.values[0, 'verdict'], np.zeros((3, 2)))
+    assert collector.held_text(0) == 'Kf = 1 s/m'
+    with pytest.raises(ValueError, match=r'Kf = 0.5 is not on the axis; its values are 0, 1, 2'):
+        slice_indices(spec.grid, {'Kf': 0.5})
+
+
+@pytest.mark.parametrize('name', ['V_ratio', 'verdict', 'settle_time'])
+def test_heatmap_png_has_the_grid_shape(tmp_path, name):
+    x, y = parse_axis('Kv=0:6:4'), parse_axis('p=0:1:3')
+    values = np.arange(12.0).reshape(3, 4) % 4 + 1.0
+    values[0, 0] = np.nan
+    values[2, 3] = np.inf
+    errors = np.zeros((3, 4), dtype=bool)
+    errors[1, 2] = True
+    path = tmp_path / f'{name}.png'
+    draw_heatmap(str(path), metric(name), x, y, np.minimum(values, 3.0) if name == 'verdict'
+                 else values, errors, 'Kf = 0 s/m')
+    with Image.open(path) as image:
+        assert image.format == 'PNG' and image.size == (800, 650)
+        assert image.text['shape'] == '3x4'
+        assert image.text['x axis'] == 'Kv=0.0:6.0:4' and image.text['y axis'] == 'p=0.0:1.0:3'
+    with pytest.raises(ValueError, match=r'values of shape \(4, 3\) for a 3 x 4 grid'):
+        draw_heatmap(str(path), metric(name), x, y, values.T, errors.T)
