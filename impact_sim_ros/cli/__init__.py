@@ -16,6 +16,7 @@ output-path checks. It imports no verb, so ``python -m impact_sim_ros.cli.main``
 
 import argparse
 import ctypes
+import datetime
 import math
 import os
 import signal
@@ -213,6 +214,17 @@ def check_domain_id() -> None:
     if value is None or not 0 <= value <= MAX_DOMAIN_ID:
         raise CommandError(f'ROS_DOMAIN_ID={text!r}: must be an integer from 0 to '
                            f'{MAX_DOMAIN_ID}')
+
+
+def default_run_folder(name: str) -> str:
+    """Return a new folder runs/YYYYmmdd-HHMMSS-NAME (with -2, -3, ... if it exists)."""
+    stamp = datetime.datetime.now().strftime('%Y%m%d-%H%M%S')
+    base = os.path.join('runs', f'{stamp}-{name}')
+    folder, number = base, 1
+    while os.path.lexists(folder):
+        number += 1
+        folder = f'{base}-{number}'
+    return folder
 
 
 # -- child processes ---------------------------------------------------------------------

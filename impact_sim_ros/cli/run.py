@@ -52,7 +52,6 @@ plant held. A recording that is missing or cannot be analysed is an error (exit 
 
 import argparse
 import collections
-import datetime
 import os
 import shutil
 import signal
@@ -64,7 +63,7 @@ from typing import Dict, List, NamedTuple, Optional, Tuple
 
 from impact_sim_ros.cli import add_scenario_arguments, check_domain_id, CommandError, one_line
 from impact_sim_ros.cli import analyze as analyze_verb
-from impact_sim_ros.cli import die_with_parent
+from impact_sim_ros.cli import default_run_folder, die_with_parent
 from impact_sim_ros.cli import positive_float, prepare_output, scenario_from_args
 
 NAME = 'run'
@@ -218,19 +217,9 @@ def find_executable(executable: str, package: str = PACKAGE) -> str:
     return found[0]
 
 
-def _default_folder(name: str) -> str:
-    stamp = datetime.datetime.now().strftime('%Y%m%d-%H%M%S')
-    base = os.path.join('runs', f'{stamp}-{name}')
-    folder, number = base, 1
-    while os.path.lexists(folder):
-        number += 1
-        folder = f'{base}-{number}'
-    return folder
-
-
 def _run_folder(args, name: str) -> str:
     """Return the run folder, created (with its parents) and checked writable and unused."""
-    folder = args.out if args.out is not None else _default_folder(name)
+    folder = args.out if args.out is not None else default_run_folder(name)
     if not folder:
         raise CommandError('--out: empty folder name')
     for used in (PARAMS_FILE, STATES_FILE, RECORDING_FILE):

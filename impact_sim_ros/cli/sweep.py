@@ -20,9 +20,9 @@ import threading
 import time
 from typing import Iterator, List
 
-from impact_sim_ros.cli import add_scenario_arguments, CommandError, positive_float
+from impact_sim_ros.cli import add_scenario_arguments, CommandError, default_run_folder
+from impact_sim_ros.cli import positive_float
 from impact_sim_ros.cli import prepare_output, scenario_from_args
-from impact_sim_ros.cli.run import _default_folder
 from impact_sim_ros.core.simulation import CONTROL_MODES
 from impact_sim_ros.sweep.cluster import ClusterError, connect, default_workers
 from impact_sim_ros.sweep.grid import Grid, PARAMETERS, parse_axis
@@ -182,7 +182,7 @@ def _held(args, grid: Grid):
 
 
 def _folder(args, name: str) -> str:
-    folder = args.out if args.out is not None else _default_folder(f'sweep-{name}')
+    folder = args.out if args.out is not None else default_run_folder(f'sweep-{name}')
     if not folder:
         raise CommandError('--out: empty folder name')
     for used in (TABLE_FILE, SUMMARY_FILE):

@@ -127,7 +127,8 @@ import math
 from typing import Dict, List, Optional, Sequence, Tuple
 
 from impact_sim_ros.core.lyapunov import (
-    contact_force, contact_state, dissipation, equilibrium, lyapunov)
+    contact_force, contact_state, dissipation, equilibrium, lyapunov, SETTLE_FRACTION,
+    settle_time)
 from impact_sim_ros.core.params import (
     ControllerGains, PlantParams, stability_conditions)
 from impact_sim_ros.core.plant import Plant
@@ -135,7 +136,6 @@ from impact_sim_ros.core.restitution import restitution_coefficient
 import numpy as np
 
 EPS = float(np.finfo(float).eps)
-SETTLE_FRACTION = 1e-3
 # A step between stamps longer than this many median periods is a gap in the log.
 GAP_FACTOR = 1.5
 # Safety factors of the tolerance (see the module docstring).
@@ -624,7 +624,7 @@ class _Tick:
     gaps: int
 
 
-def _contact_fraction(contact: np.ndarray, u: np.ndarray, w: np.ndarray) -> np.ndarray:
+def contact_fraction(contact: np.ndarray, u: np.ndarray, w: np.ndarray) -> np.ndarray:
     """Fraction of each tick spent in contact (linear interpolation of the switching function)."""
     fraction = np.where(contact[:-1] & contact[1:], 1.0, 0.0)
     changed = contact[:-1] != contact[1:]
@@ -724,7 +724,7 @@ def _analyse_segment(segment: Segment, states, commands, realtime: bool, held: _
     terms = dissipation(v1, v2, u, du, fw, contact, plant, gains)
     smooth = np.broadcast_to(terms.damping_manipulator + terms.damping_wall, (n,))
     impact = np.broadcast_to(terms.contact_loss + terms.impact_control, (n,))
-    fraction = _contact_fraction(contact, u, 1.0 + plant.p * du)
+    fraction = contact_fraction(contact, u, 1.0 + plant.p * du)
     impact_sum = np.where(contact[:-1], impact[:-1], 0.0) + np.where(contact[1:], impact[1:], 0.0)
     dissipated = 0.5 * h * (smooth[:-1] + smooth[1:]) + 0.5 * h * fraction * impact_sum
     if realtime and len(commands):
@@ -1039,12 +1039,7 @@ def _analyze(log, scenario, rtol: Optional[float], atol: Optional[float]) -> Ana
     impacts = _impacts(t, u, du, contact, states.fw, V, p)
 
     V0, V_end = float(V[0]), float(V[-1])
-    settled_at = None
-    if np.isfinite(V0) and V0 > 0.0:
-        below = V < SETTLE_FRACTION * V0
-        if below[-1]:
-            above = np.flatnonzero(~below)
-            settled_at = float(t[above[-1] + 1]) if above.size else float(t[0])
+    settled_at = settle_time(t, V)
     permanent = impacts[-1].t_start if impacts and impacts[-1].ongoing else None
     convergence: Dict[str, object] = {
         'V_ratio': V_end / V0 if V0 > 0.0 else None, 'settled_at': settled_at,

@@ -488,3 +488,24 @@ def check_decrease(t, V, *, rtol: float = 1e-9, atol: Optional[float] = None,
 
 
 _equilibrium_of = equilibrium
+
+
+# V has settled once it stays below this fraction of V(0).
+SETTLE_FRACTION = 1e-3
+
+
+def settle_time(t: np.ndarray, V: np.ndarray,
+                fraction: float = SETTLE_FRACTION) -> Optional[float]:
+    """
+    Return the first time from which V stays below ``fraction`` V(0) to the end.
+
+    None if V(0) is not positive or V is not below it at the last sample.
+    """
+    V0 = float(V[0])
+    if not (math.isfinite(V0) and V0 > 0.0):
+        return None
+    below = V < fraction * V0
+    if not below[-1]:
+        return None
+    above = np.flatnonzero(~below)
+    return float(t[above[-1] + 1]) if above.size else float(t[0])

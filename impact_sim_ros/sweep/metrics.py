@@ -38,10 +38,11 @@ from dataclasses import dataclass
 import math
 from typing import Dict, Optional, Tuple
 
-from impact_sim_ros.core.log_analysis import _contact_fraction, analyze, SETTLE_FRACTION
+from impact_sim_ros.core.log_analysis import analyze, contact_fraction
 from impact_sim_ros.core.log_reader import (
     CommandSamples, RecordedLog, RecordedParameters, StateSamples)
-from impact_sim_ros.core.lyapunov import check_decrease, dissipation
+from impact_sim_ros.core.lyapunov import check_decrease, dissipation, SETTLE_FRACTION
+from impact_sim_ros.core.lyapunov import settle_time
 from impact_sim_ros.core.params import stability_conditions
 import numpy as np
 
@@ -123,23 +124,6 @@ def metric(name: str) -> Metric:
     raise ValueError(f'unknown metric {name!r}; valid: {", ".join(METRIC_NAMES)}')
 
 
-def settle_time(t: np.ndarray, V: np.ndarray,
-                fraction: float = SETTLE_FRACTION) -> Optional[float]:
-    """
-    Return the first time from which V stays below ``fraction`` V(0) to the end.
-
-    None if V(0) is not positive or V is not below it at the last sample.
-    """
-    V0 = float(V[0])
-    if not (math.isfinite(V0) and V0 > 0.0):
-        return None
-    below = V < fraction * V0
-    if not below[-1]:
-        return None
-    above = np.flatnonzero(~below)
-    return float(t[above[-1] + 1]) if above.size else float(t[0])
-
-
 def dissipated_energies(result) -> Tuple[float, float]:
     """Return ``(E_contact, E_damping)`` of ``result`` [J of V] (see the module docstring)."""
     plant, gains = result.scenario.plant, result.scenario.gains
@@ -151,7 +135,7 @@ def dissipated_energies(result) -> Tuple[float, float]:
     impact = np.broadcast_to(terms.contact_loss + terms.impact_control, (n,))
     contact = result.contact
     h = np.diff(result.t)
-    fraction = _contact_fraction(contact, u, 1.0 + plant.p * du)
+    fraction = contact_fraction(contact, u, 1.0 + plant.p * du)
     in_contact = np.where(contact, impact, 0.0)
     E_contact = float(np.sum(0.5 * h * fraction * (in_contact[:-1] + in_contact[1:])))
     E_damping = float(np.sum(0.5 * h * (damping[:-1] + damping[1:])))
