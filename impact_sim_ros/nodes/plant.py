@@ -11,13 +11,17 @@ Modes (``mode``, read-only):
 
   The ticks run in a thread of their own (``_Ticker``, sleeping to absolute deadlines), not as
   an rclpy timer, and each tick takes the commands that came since the last one straight from
-  the subscription (``lifecycle.PolledGroup``): an rclpy executor wake costs about 150 us of
-  Python per entity ready, twice a tick with a timer and a subscription, which on a 2-core
-  machine shared with the controller made the timer late (p99 period 2-3 ms at 1 kHz). The
-  executor thread serves the services, the parameters and the diagnostics; ``lock`` keeps
-  them and the ticks apart.
+  the subscription (in a ``lifecycle.PolledGroup``, which the executor never takes from): an
+  rclpy executor wake costs about 150 us of Python per entity ready, twice a tick with a timer
+  and a subscription, which on a 2-core machine shared with the controller made the timer late
+  (p99 period 2-3 ms at 1 kHz). The executor thread serves the services, the parameters and
+  the diagnostics; ``lock`` keeps them and the ticks apart.
 - ``lockstep``: deterministic. Publish state k and /clock, wait for the command stamped k, then
   advance. It runs as fast as the loop allows, and waits (without spinning) for a controller.
+  A thread of its own (``_CommandWaiter``) waits on the command subscription alone and steps
+  the plant for each command: the node's executor, with its nine services, timers and QoS
+  event handlers in every wait, cost 2.5 times the CPU of a step (415 us against 166 us a
+  step, 0.63-0.78 of a bare ping-pong's rate against 0.93).
 
 Services: ``~/reset`` (std_srvs/Trigger) returns to the initial state, simulation time going
 on (in lockstep the initial state takes the next tick's stamp); ``~/pause`` (std_srvs/SetBool)
@@ -53,6 +57,8 @@ from impact_sim_ros.nodes.interface import (
 from impact_sim_ros.nodes.lifecycle import diagnostics, PolledGroup, spin_node
 from impact_sim_ros.nodes.parameters import declare, ParameterSpec, validate_change
 from rclpy.clock import Clock, ClockType
+from rclpy.exceptions import InvalidHandle
+from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
 from rosgraph_msgs.msg import Clock as ClockMessage
 from sensor_msgs.msg import JointState
@@ -98,6 +104,8 @@ SPECS = {spec.name: spec for spec in PHYSICS + INITIAL + LOOP}
 # Lockstep re-sends the pending state this often when no command comes: a controller that
 # joined late (its subscription matched after the state was sent) then still gets it.
 RESEND_PERIOD = 0.5
+# The lockstep command thread looks at its stop flag this often [ns].
+WAIT_SLICE_NS = 100_000_000
 DIAGNOSTICS_PERIOD = 1.0
 # Exact free-flight steps one tick may need (some 30 ms of work): the plant's fastest rate
 # max(sqrt(k/m), c/m) must stay below INTERVAL_PHASE * MAX_FREE_STEPS_PER_TICK * rate_hz,
@@ -259,6 +267,47 @@ class _Ticker(threading.Thread):
             self.join(timeout=1.0)
 
 
+class _CommandWaiter(threading.Thread):
+    """Lockstep: wait on the command subscription alone and hand each command to ``handle``."""
+
+    def __init__(self, subscription, context, handle):
+        super().__init__(name='plant-commands', daemon=True)
+        self.subscription = subscription
+        self.handle = handle
+        self.wait_set = _rclpy.WaitSet(1, 0, 0, 0, 0, 0, context.handle)
+        self.stopping = threading.Event()
+        self.reported_at = -math.inf
+
+    def run(self) -> None:
+        subscription = self.subscription
+        wait_set = self.wait_set
+        while not self.stopping.is_set():
+            try:
+                handle = subscription.handle
+                with handle:
+                    wait_set.clear_entities()
+                    wait_set.add_subscription(handle)
+                    wait_set.wait(WAIT_SLICE_NS)
+                    if not wait_set.get_ready_entities('subscription'):
+                        continue
+                    taken = handle.take_message(subscription.msg_type, False)
+                if taken is not None:
+                    self.handle(taken[0])
+            except InvalidHandle:
+                return  # the node is being destroyed
+            except Exception as error:  # noqa: B902 - the loop must outlive one bad command
+                now = time.monotonic()
+                if now - self.reported_at >= 1.0:  # at most one line a second
+                    self.reported_at = now
+                    print(f'plant: error taking a command: {type(error).__name__}: {error}',
+                          file=sys.stderr, flush=True)
+
+    def stop(self) -> None:
+        self.stopping.set()
+        if self.is_alive() and threading.current_thread() is not self:
+            self.join(timeout=1.0)
+
+
 class PlantNode(Node):
     """Thin ROS wrapper around ``impact_sim_ros.core.plant.Plant``."""
 
@@ -287,10 +336,11 @@ class PlantNode(Node):
         self.diagnostics_publisher = self.create_publisher(
             DiagnosticArray, DIAGNOSTICS_TOPIC, 10)
         self.lock = threading.RLock()
-        # Realtime: polled by the ticks (module docstring); lockstep: each command drives a step.
+        # Never taken by the executor: polled by the ticks in realtime, waited on by a thread
+        # of its own in lockstep (module docstring).
         self.command_subscription = self.create_subscription(
             WrenchStamped, COMMAND_TOPIC, self._on_command, LOOP_QOS,
-            callback_group=PolledGroup() if self.mode == 'realtime' else None)
+            callback_group=PolledGroup())
         self.create_service(Trigger, '~/reset', self._on_reset)
         self.create_service(SetBool, '~/pause', self._on_pause)
 
@@ -313,10 +363,12 @@ class PlantNode(Node):
         self.status = 'starting'
         self.wall_start: Optional[float] = None
         self.tick_at_start = 0
-        self.ticker: Optional[_Ticker] = None
+        self.ticker: Optional[threading.Thread] = None
         if self.mode == 'realtime':
             self.ticker = _Ticker(1.0 / self.rate_hz, self._locked_realtime_tick)
         else:
+            self.ticker = _CommandWaiter(self.command_subscription, self.context,
+                                         self._locked_command)
             self.tick_timer = self.create_timer(0.02, self._on_lockstep_watchdog,
                                                 clock=self.steady)
         self.create_timer(DIAGNOSTICS_PERIOD, self._publish_diagnostics, clock=self.steady)
@@ -327,7 +379,7 @@ class PlantNode(Node):
             self.ticker.start()
 
     def destroy_node(self):
-        """Stop the ticks before the node's entities go."""
+        """Stop the ticks (or the command thread) before the node's entities go."""
         if self.ticker is not None:
             self.ticker.stop()
         return super().destroy_node()
@@ -476,7 +528,15 @@ class PlantNode(Node):
             self.status = 'finished'
             self.get_logger().info(f'duration reached at t = {self.plant.time:.6f} s')
 
+    def _locked_command(self, message: WrenchStamped) -> None:
+        with self.lock:
+            self._on_command(message)
+
     def _on_lockstep_watchdog(self):
+        with self.lock:
+            self._lockstep_watchdog()
+
+    def _lockstep_watchdog(self):
         if self.finished or self.paused or self.failure is not None:
             return
         matched = self.state_publisher.get_subscription_count()
