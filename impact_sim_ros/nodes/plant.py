@@ -231,15 +231,35 @@ class LoopStatistics:
         return self.last_tick_at - self.first_tick_at
 
 
-class _Ticker(threading.Thread):
+class _LoopThread(threading.Thread):
+    """A loop of the plant outside the executor: stoppable, and it outlives its errors."""
+
+    def __init__(self, name: str):
+        super().__init__(name=name, daemon=True)
+        self.stopping = threading.Event()
+        self.reported_at = -math.inf
+
+    def report(self, what: str, error: Exception) -> None:
+        """Print an error of the loop on stderr, at most one line a second."""
+        now = time.monotonic()
+        if now - self.reported_at >= 1.0:
+            self.reported_at = now
+            print(f'plant: error {what}: {type(error).__name__}: {error}', file=sys.stderr,
+                  flush=True)
+
+    def stop(self) -> None:
+        self.stopping.set()
+        if self.is_alive() and threading.current_thread() is not self:
+            self.join(timeout=1.0)
+
+
+class _Ticker(_LoopThread):
     """Call ``tick`` every ``period`` s of the steady clock, on absolute deadlines."""
 
     def __init__(self, period: float, tick):
-        super().__init__(name='plant-ticks', daemon=True)
+        super().__init__('plant-ticks')
         self.period = period
         self.tick = tick
-        self.stopping = threading.Event()
-        self.reported_at = -math.inf
 
     def run(self) -> None:
         deadline = time.monotonic()
@@ -255,28 +275,17 @@ class _Ticker(threading.Thread):
             try:
                 self.tick()
             except Exception as error:  # noqa: B902 - the ticks must outlive one bad tick
-                now = time.monotonic()
-                if now - self.reported_at >= 1.0:  # at most one line a second
-                    self.reported_at = now
-                    print(f'plant: error in a tick: {type(error).__name__}: {error}',
-                          file=sys.stderr, flush=True)
-
-    def stop(self) -> None:
-        self.stopping.set()
-        if self.is_alive() and threading.current_thread() is not self:
-            self.join(timeout=1.0)
+                self.report('in a tick', error)
 
 
-class _CommandWaiter(threading.Thread):
+class _CommandWaiter(_LoopThread):
     """Lockstep: wait on the command subscription alone and hand each command to ``handle``."""
 
     def __init__(self, subscription, context, handle):
-        super().__init__(name='plant-commands', daemon=True)
+        super().__init__('plant-commands')
         self.subscription = subscription
         self.handle = handle
         self.wait_set = _rclpy.WaitSet(1, 0, 0, 0, 0, 0, context.handle)
-        self.stopping = threading.Event()
-        self.reported_at = -math.inf
 
     def run(self) -> None:
         subscription = self.subscription
@@ -296,16 +305,7 @@ class _CommandWaiter(threading.Thread):
             except InvalidHandle:
                 return  # the node is being destroyed
             except Exception as error:  # noqa: B902 - the loop must outlive one bad command
-                now = time.monotonic()
-                if now - self.reported_at >= 1.0:  # at most one line a second
-                    self.reported_at = now
-                    print(f'plant: error taking a command: {type(error).__name__}: {error}',
-                          file=sys.stderr, flush=True)
-
-    def stop(self) -> None:
-        self.stopping.set()
-        if self.is_alive() and threading.current_thread() is not self:
-            self.join(timeout=1.0)
+                self.report('taking a command', error)
 
 
 class PlantNode(Node):
@@ -363,7 +363,7 @@ class PlantNode(Node):
         self.status = 'starting'
         self.wall_start: Optional[float] = None
         self.tick_at_start = 0
-        self.ticker: Optional[threading.Thread] = None
+        self.ticker: Optional[_LoopThread] = None
         if self.mode == 'realtime':
             self.ticker = _Ticker(1.0 / self.rate_hz, self._locked_realtime_tick)
         else:
