@@ -266,8 +266,13 @@ def test_replayed_states_give_the_logged_commands(mode, arguments, ros, case3_lo
         # The states span 1 s of log time; at twice the speed that is 0.5 s of wall time.
         assert wall >= 0.95 * DURATION / 2.0, text
     else:
-        assert f'paced by:       {COMMAND_TOPIC} (geometry_msgs/msg/WrenchStamped), ' \
-               f'{STATES} messages received' in text, text
+        paced = _summary_value(text, 'paced by:')
+        assert paced.startswith(f'{COMMAND_TOPIC} (geometry_msgs/msg/WrenchStamped), '), text
+        # The first answers may miss the replay's reader: the controller's command writer can
+        # match it a moment after the replay's reader matched the writer (DDS discovery runs
+        # both ways); the probe above got every command.
+        answers = int(paced.split(', ')[1].split()[0])
+        assert STATES - 50 <= answers <= STATES, text
 
 
 @pytest.mark.ros
