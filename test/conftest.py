@@ -1,5 +1,5 @@
 """
-Shared fixtures; the DDS isolation of the tests that start nodes (see ros_helpers.py).
+Shared fixtures, the DDS isolation of the node tests (ros_helpers.py), the hypothesis profile.
 
 At configure time, before any test module imports rclpy, this session gets a random
 ``ROS_DOMAIN_ID`` (1..101) and ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` in ``os.environ``;
@@ -8,8 +8,16 @@ every node subprocess gets them too (``ros_helpers.node_environment``).
 
 import os
 
+from hypothesis import settings
 import pytest
 import ros_helpers
+
+# The property tests draw the same examples on every run, so a CI run is reproducible; the
+# examples they once found stay pinned with @example. HYPOTHESIS_PROFILE=explore draws new
+# ones (and keeps failures in .hypothesis/) to look for more.
+settings.register_profile('ci', derandomize=True)
+settings.register_profile('explore', derandomize=False)
+settings.load_profile(os.environ.get('HYPOTHESIS_PROFILE', 'ci'))
 
 
 def pytest_configure(config):

@@ -20,6 +20,7 @@ from impact_sim_ros.core.plant import Plant
 from impact_sim_ros.core.scenario import preset, Scenario
 from impact_sim_ros.core.simulation import simulate
 import numpy as np
+from physics_helpers import assert_decreases_but_for_returns
 import pytest
 
 H_RANGE = (1e2, 1e9)
@@ -33,23 +34,6 @@ def scenario(case: int, H: float, p: float, initial: InitialState = None) -> Sce
     base = preset(case)
     return Scenario(base.plant.replace(H=H, p=p), base.gains,
                     base.initial if initial is None else initial)
-
-
-def assert_decreases_but_for_returns(result, check):
-    """
-    Check that V decreases but where the contact returns inside the wall.
-
-    There V jumps up by the Hertz term a H u^(5/2) (the model's own discontinuity, MODEL.md):
-    every increase must be the first sample after such a return, and at most that jump.
-    """
-    returns = [event for event in result.events
-               if event.entering and event.state[0] - event.state[2] > 0.0]
-    for time, increase in check.violations:
-        assert time in check.jumps_up, (f'V rises by {increase:g} at t = {time} s, not at a '
-                                        f'return into contact', check.violations[:3])
-        event = max((event for event in returns if event.t <= time), key=lambda e: e.t)
-        jump = HERTZ_WEIGHT * result.scenario.plant.H * (event.state[0] - event.state[2]) ** 2.5
-        assert increase <= jump, (time, increase, jump)
 
 
 def assert_finite(result):
