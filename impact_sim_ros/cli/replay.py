@@ -53,7 +53,8 @@ import sys
 import time
 from typing import Callable, Dict, List, Optional, Sequence, TYPE_CHECKING
 
-from impact_sim_ros.cli import check_domain_id, CommandError, one_line, read_log_file
+from impact_sim_ros.cli import check_domain_id, CommandError, one_line, ProgressLine
+from impact_sim_ros.cli import read_log_file
 import numpy as np
 
 if TYPE_CHECKING:  # imported when a log is read: mcap and yaml are not needed for --help
@@ -71,8 +72,6 @@ ANSWER_TIMEOUT = 2.0
 DEFAULT_WINDOW = 500
 STALL_TIMEOUT = 10.0
 # Progress: how often the line is redrawn on a terminal, and printed otherwise [s].
-TTY_PROGRESS_PERIOD = 0.2
-LOG_PROGRESS_PERIOD = 1.0
 WAIT_POLL = 0.02
 
 DESCRIPTION = """\
@@ -429,45 +428,24 @@ class Signals:
         return False
 
 
-class Progress:
-    """The progress line on stderr: redrawn on a terminal, a line per second otherwise."""
+class Progress(ProgressLine):
+    """The replay's progress: messages sent, log time reached, messages per second."""
 
     def __init__(self, plan: Plan, stream=None):
-        self.stream = stream if stream is not None else sys.stderr
+        super().__init__(stream)
         self.plan = plan
-        self.tty = self.stream.isatty()
-        self.period = TTY_PROGRESS_PERIOD if self.tty else LOG_PROGRESS_PERIOD
-        self.next_at = time.monotonic() + self.period
-        self.window = (time.monotonic(), 0)
-        self.drawn = False
 
     def update(self, sent: int, force: bool = False) -> None:
         """Show the progress after ``sent`` messages if its period has passed (or ``force``)."""
-        now = time.monotonic()
-        if not force and now < self.next_at:
+        now = self.due(force)
+        if now is None:
             return
-        self.next_at = now + self.period
         plan = self.plan
         total = len(plan)
-        start, count = self.window
-        rate = (sent - count) / max(now - start, 1e-9)
-        self.window = (now, sent)
+        rate = self.rate(now, sent)
         at = (int(plan.log_time[sent - 1] - plan.log_time[0]) / 1e9) if sent else 0.0
-        text = (f'progress: {sent} of {total} messages ({100.0 * sent / total:3.0f} %), log '
-                f'time {at:.3f} s of {plan.span_ns / 1e9:.3f} s, {rate:.0f} messages/s')
-        if self.tty:
-            self.stream.write('\r\x1b[K' + text)
-            self.drawn = True
-        else:
-            self.stream.write(text + '\n')
-        self.stream.flush()
-
-    def end(self) -> None:
-        """End the redrawn line, if any."""
-        if self.drawn:
-            self.stream.write('\n')
-            self.stream.flush()
-            self.drawn = False
+        self.show(f'progress: {sent} of {total} messages ({100.0 * sent / total:3.0f} %), log '
+                  f'time {at:.3f} s of {plan.span_ns / 1e9:.3f} s, {rate:.0f} messages/s')
 
 
 class Replayer:

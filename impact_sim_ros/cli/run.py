@@ -64,7 +64,8 @@ from typing import Dict, List, NamedTuple, Optional, Tuple
 from impact_sim_ros.cli import add_scenario_arguments, check_domain_id, CommandError, one_line
 from impact_sim_ros.cli import analyze as analyze_verb
 from impact_sim_ros.cli import default_run_folder, die_with_parent
-from impact_sim_ros.cli import positive_float, prepare_output, scenario_from_args
+from impact_sim_ros.cli import positive_float, prepare_output, ProgressLine
+from impact_sim_ros.cli import scenario_from_args
 
 NAME = 'run'
 PACKAGE = 'impact_sim_ros'
@@ -94,8 +95,6 @@ READY_TIMEOUT = 30.0
 STALL_TIMEOUT = 10.0
 STOP_TIMEOUT = 5.0
 # Progress: how often the line is redrawn on a terminal, and printed otherwise [s].
-TTY_PROGRESS_PERIOD = 0.2
-LOG_PROGRESS_PERIOD = 1.0
 # The executor's wait: the longest a signal or a dead process goes unnoticed [s].
 SPIN_PERIOD = 0.05
 # The verb's own receive queue: deep enough for 10 s at 1 kHz, should printing stall it.
@@ -602,48 +601,26 @@ def _resume_plant(monitor: Monitor, children, signals: Signals) -> None:
         raise RunError(f'{PAUSE_SERVICE} refused to start the plant: {message}')
 
 
-class Progress:
-    """The progress line: one redrawn line on a terminal, a line per second otherwise."""
+class Progress(ProgressLine):
+    """The run's progress: simulation time reached, states received, steps per second."""
 
     def __init__(self, duration: float, stream=None):
-        self.stream = stream if stream is not None else sys.stderr
+        super().__init__(stream)
         self.duration = duration
-        self.tty = self.stream.isatty()
-        self.period = TTY_PROGRESS_PERIOD if self.tty else LOG_PROGRESS_PERIOD
-        self.next_at = time.monotonic() + self.period
-        self.window = (time.monotonic(), 0)
-        self.drawn = False
 
     def text(self, monitor: Monitor, now: float) -> str:
         """Return the progress of ``monitor``'s states at wall time ``now``."""
         count = len(monitor.rows)
         t = monitor.rows[-1][0] if monitor.rows else 0.0
-        window_start, window_count = self.window
-        rate = (count - window_count) / max(now - window_start, 1e-9)
-        self.window = (now, count)
+        rate = self.rate(now, count)
         return (f'progress: t = {t:.3f} s of {self.duration:g} s '
                 f'({100.0 * t / self.duration:3.0f} %), {count} states, {rate:.0f} steps/s')
 
     def update(self, monitor: Monitor, force: bool = False) -> None:
         """Show the progress if its period has passed (or ``force``)."""
-        now = time.monotonic()
-        if not force and now < self.next_at:
-            return
-        self.next_at = now + self.period
-        text = self.text(monitor, now)
-        if self.tty:
-            self.stream.write('\r\x1b[K' + text)
-            self.drawn = True
-        else:
-            self.stream.write(text + '\n')
-        self.stream.flush()
-
-    def end(self):
-        """End the redrawn line, if any."""
-        if self.drawn:
-            self.stream.write('\n')
-            self.stream.flush()
-            self.drawn = False
+        now = self.due(force)
+        if now is not None:
+            self.show(self.text(monitor, now))
 
 
 def _follow(monitor: Monitor, children, signals: Signals, progress: Progress, duration: float,
