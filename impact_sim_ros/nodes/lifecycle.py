@@ -7,7 +7,10 @@ Ctrl-C and an external shutdown end it quietly; the node is destroyed and rclpy 
 every case.
 """
 
+import math
 import sys
+import threading
+import time
 from typing import Callable, Dict
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
@@ -65,3 +68,25 @@ class PolledGroup(CallbackGroup):
 
     def ending_execution(self, entity) -> None:
         pass
+
+
+class LoopThread(threading.Thread):
+    """A loop of the plant outside the executor: stoppable, and it outlives its errors."""
+
+    def __init__(self, name: str):
+        super().__init__(name=name, daemon=True)
+        self.stopping = threading.Event()
+        self.reported_at = -math.inf
+
+    def report(self, what: str, error: Exception) -> None:
+        """Print an error of the loop on stderr, at most one line a second."""
+        now = time.monotonic()
+        if now - self.reported_at >= 1.0:
+            self.reported_at = now
+            print(f'plant: error {what}: {type(error).__name__}: {error}', file=sys.stderr,
+                  flush=True)
+
+    def stop(self) -> None:
+        self.stopping.set()
+        if self.is_alive() and threading.current_thread() is not self:
+            self.join(timeout=1.0)

@@ -54,7 +54,7 @@ from impact_sim_ros.core.scenario import INITIAL_STATE_NAMES
 from impact_sim_ros.nodes.interface import (
     CLOCK_QOS, CLOCK_TOPIC, COMMAND_TOPIC, DIAGNOSTICS_TOPIC, LOOP_QOS, ns_from_stamp,
     parse_command, stamp_from_ns, state_message, STATE_TOPIC, ThrottledWarning)
-from impact_sim_ros.nodes.lifecycle import diagnostics, PolledGroup, spin_node
+from impact_sim_ros.nodes.lifecycle import diagnostics, LoopThread, PolledGroup, spin_node
 from impact_sim_ros.nodes.parameters import declare, ParameterSpec, validate_change
 from rclpy.clock import Clock, ClockType
 from rclpy.exceptions import InvalidHandle
@@ -231,29 +231,7 @@ class LoopStatistics:
         return self.last_tick_at - self.first_tick_at
 
 
-class _LoopThread(threading.Thread):
-    """A loop of the plant outside the executor: stoppable, and it outlives its errors."""
-
-    def __init__(self, name: str):
-        super().__init__(name=name, daemon=True)
-        self.stopping = threading.Event()
-        self.reported_at = -math.inf
-
-    def report(self, what: str, error: Exception) -> None:
-        """Print an error of the loop on stderr, at most one line a second."""
-        now = time.monotonic()
-        if now - self.reported_at >= 1.0:
-            self.reported_at = now
-            print(f'plant: error {what}: {type(error).__name__}: {error}', file=sys.stderr,
-                  flush=True)
-
-    def stop(self) -> None:
-        self.stopping.set()
-        if self.is_alive() and threading.current_thread() is not self:
-            self.join(timeout=1.0)
-
-
-class _Ticker(_LoopThread):
+class _Ticker(LoopThread):
     """Call ``tick`` every ``period`` s of the steady clock, on absolute deadlines."""
 
     def __init__(self, period: float, tick):
@@ -278,7 +256,7 @@ class _Ticker(_LoopThread):
                 self.report('in a tick', error)
 
 
-class _CommandWaiter(_LoopThread):
+class _CommandWaiter(LoopThread):
     """Lockstep: wait on the command subscription alone and hand each command to ``handle``."""
 
     def __init__(self, subscription, context, handle):
@@ -363,7 +341,7 @@ class PlantNode(Node):
         self.status = 'starting'
         self.wall_start: Optional[float] = None
         self.tick_at_start = 0
-        self.ticker: Optional[_LoopThread] = None
+        self.ticker: Optional[LoopThread] = None
         if self.mode == 'realtime':
             self.ticker = _Ticker(1.0 / self.rate_hz, self._locked_realtime_tick)
         else:
