@@ -1,0 +1,172 @@
+"""
+The rules of the digital loop that the ROS nodes follow, without ROS: what the plant applies.
+
+A sampled loop holds a force over each tick ``[t_k, t_k+1)``. With a delay of d whole ticks
+that force is the law at the state of tick k - d (``doc/MODEL.md``, "The digital loop"). The
+realtime plant decides at every tick which command it holds, by two rules:
+
+- **Newest state.** Of the commands that came since the last tick, only the one answering the
+  newest state counts (``newest``); the controller likewise answers only the newest of the
+  states waiting for it, so a backlog is skipped, never worked through.
+- **Freshness.** A command is applied only while the state it answers is recent: its delay
+  ``t_k - t_answered`` (simulation time) is at most ``max_command_delay``. An older one is
+  stale: the plant holds f = 0 instead and counts it (``CommandFreshness``). Commands answering
+  a state from before the start or the last reset never count.
+
+Every tick's decision goes on ``/plant/applied`` (``APPLIED_TOPIC``,
+``geometry_msgs/msg/Vector3Stamped``), one message per tick, published before the state it
+leads to:
+
+- ``header.stamp`` = t_k, the stamp of the state the tick starts from (the force is held over
+  ``[t_k, t_k+1)``); ``header.frame_id`` = ``world``;
+- ``vector.x`` = f [N], the force held (0 unless a command was applied);
+- ``vector.y`` = the delay of the newest command the plant had, t_k - t_answered [s] (NaN when
+  it had none since the start or the last reset);
+- ``vector.z`` = what the plant did: ``APPLIED_FRESH`` (0: held that command),
+  ``APPLIED_NONE`` (1: no command yet: f = 0) or ``APPLIED_STALE`` (2: the newest command was
+  older than ``max_command_delay``: f = 0).
+
+With it a log says exactly which force each tick held, so the analysis of a realtime log is as
+exact as that of a lockstep one.
+"""
+
+from dataclasses import dataclass
+import math
+from typing import List, NamedTuple, Optional, Sequence, Tuple, TypeVar
+
+APPLIED_TOPIC = '/plant/applied'
+APPLIED_TYPE = 'geometry_msgs/msg/Vector3Stamped'
+APPLIED_FRESH = 0
+APPLIED_NONE = 1
+APPLIED_STALE = 2
+APPLIED_CODES = {APPLIED_FRESH: 'fresh', APPLIED_NONE: 'none', APPLIED_STALE: 'stale'}
+# The plant's default bound on a command's delay [s of simulation time]: 5 ticks at 1 kHz.
+DEFAULT_MAX_COMMAND_DELAY = 0.005
+
+Message = TypeVar('Message')
+
+
+def newest(taken: Sequence[Message]) -> Tuple[Optional[Message], int]:
+    """
+    Return the newest of the messages ``taken`` in order of arrival, and how many it skips.
+
+    Both the states the controller finds waiting and the commands the plant finds waiting are
+    published in stamp order on one reliable topic, so the last one taken is the newest.
+    """
+    if not taken:
+        return None, 0
+    return taken[-1], len(taken) - 1
+
+
+class Command(NamedTuple):
+    """A valid command as the plant holds it: the stamp of the state it answers, and f."""
+
+    stamp_ns: int
+    force: float
+
+
+class Applied(NamedTuple):
+    """What the plant held over one tick (the payload of ``/plant/applied``)."""
+
+    force: float
+    delay_ns: Optional[int]  # t_k - t_answered of the newest command; None: no command
+    code: int
+
+    @property
+    def delay_s(self) -> float:
+        """Return the delay [s], NaN without a command."""
+        return math.nan if self.delay_ns is None else self.delay_ns * 1e-9
+
+
+@dataclass
+class CommandFreshness:
+    """
+    The realtime plant's choice of the force of each tick (module docstring).
+
+    Parameters
+    ----------
+    max_delay_ns : int
+        A command whose state is older than this at the tick [ns of simulation time] is
+        stale.
+
+    """
+
+    max_delay_ns: int
+    held: Optional[Command] = None
+    # Commands answering states stamped before this (the start, a reset) never count.
+    fresh_from_ns: int = 0
+
+    def offer(self, command: Command, published_ns: int) -> bool:
+        """
+        Take a command in; return False if it answers no state the plant can use.
+
+        Usable: it answers a state published since ``fresh_from_ns`` (``published_ns`` is the
+        stamp of the newest state published) and is newer than the one held.
+        """
+        if command.stamp_ns < self.fresh_from_ns or command.stamp_ns > published_ns:
+            return False
+        if self.held is not None and command.stamp_ns < self.held.stamp_ns:
+            return False
+        self.held = command
+        return True
+
+    def restart(self, fresh_from_ns: int) -> None:
+        """Forget the held command: from now on only answers to states from ``fresh_from_ns``."""
+        self.held = None
+        self.fresh_from_ns = fresh_from_ns
+
+    def apply(self, tick_ns: int) -> Applied:
+        """Return what the tick starting at ``tick_ns`` holds."""
+        held = self.held
+        if held is None:
+            return Applied(0.0, None, APPLIED_NONE)
+        delay = tick_ns - held.stamp_ns
+        if delay > self.max_delay_ns:
+            return Applied(0.0, delay, APPLIED_STALE)
+        return Applied(held.force, delay, APPLIED_FRESH)
+
+
+def max_delay_ns(seconds: float) -> int:
+    """Return a ``max_command_delay`` [s] as the integer bound the rule uses [ns]."""
+    return int(round(seconds * 1e9))
+
+
+class DelayWindow:
+    """
+    The delays and decisions of the ticks since the last report, for the diagnostics.
+
+    ``add`` takes each tick's ``Applied``; ``report`` returns the figures and starts anew.
+    """
+
+    def __init__(self):
+        self.delays: List[float] = []
+        self.counts = [0, 0, 0]
+
+    def add(self, applied: Applied) -> None:
+        self.counts[applied.code] += 1
+        if applied.delay_ns is not None:
+            self.delays.append(applied.delay_ns * 1e-9)
+
+    def report(self) -> dict:
+        """Return ``command_delay_p50_s``, ``_p99_s``, ``_max_s`` and the tick counts."""
+        delays = sorted(self.delays)
+        ticks = sum(self.counts)
+
+        def quantile(q: float) -> float:
+            if not delays:
+                return math.nan
+            return delays[min(len(delays) - 1, int(q * len(delays)))]
+
+        figures = {
+            'command_delay_p50_s': quantile(0.5),
+            'command_delay_p99_s': quantile(0.99),
+            'command_delay_max_s': delays[-1] if delays else math.nan,
+            'window_ticks': ticks,
+            'window_fresh_ticks': self.counts[APPLIED_FRESH],
+            'window_stale_ticks': self.counts[APPLIED_STALE],
+            'window_no_command_ticks': self.counts[APPLIED_NONE],
+            'fresh_share': self.counts[APPLIED_FRESH] / ticks if ticks else math.nan,
+        }
+        self.delays = []
+        self.counts = [0, 0, 0]
+        return figures
