@@ -381,6 +381,17 @@ def diagnostics_of(recorder: Recorder, status_name: str, start: int = 0):
     return result
 
 
+def loop_closed(level: int, message: str, values: Dict[str, str]) -> bool:
+    """
+    Return whether a realtime plant status says the loop runs on the controller's commands.
+
+    Not paused, not silent, and some ticks of the report's window held a fresh command; the
+    level may be WARN on a loaded machine, where some commands come too late.
+    """
+    return (values.get('paused') == 'False' and 'no command for' not in message
+            and level != 2 and int(values.get('window_fresh_ticks', 0)) > 0)
+
+
 # -- closed loop ----------------------------------------------------------------------------
 
 

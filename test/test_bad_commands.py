@@ -137,8 +137,9 @@ def test_realtime_bad_commands_never_replace_the_held_force(ros):
     states = ros.record(JointState, STATE_TOPIC)
     diagnostics = ros.record(DiagnosticArray, DIAGNOSTICS_TOPIC, 50)
     publisher = ros.node.create_publisher(WrenchStamped, COMMAND_TOPIC, LOOP_QOS)
+    # The one good command answers state 0: max_command_delay keeps it fresh for the test.
     start_plant(ros, 'realtime', '-p', f'max_force:={max_force!r}',
-                '-p', 'command_timeout:=1000.0')
+                '-p', 'command_timeout:=1000.0', '-p', 'max_command_delay:=1000.0')
     ros.wait_until(lambda: publisher.get_subscription_count() >= 1, 20.0,
                    'the plant subscribing to the commands')
     ros.wait_until(lambda: states.publisher_count() >= 1, 20.0, 'the plant publishing states')
@@ -155,15 +156,17 @@ def test_realtime_bad_commands_never_replace_the_held_force(ros):
                 sent += 1
         ros.spin_for(0.05)
 
-    # Phase 1, no valid command yet: bad ones must not move the plant off f = 0.
-    ros.wait_until(lambda: len(states) >= 50, 20.0, '50 states')
+    # Phase 1, no valid command yet: bad ones must not start the loop, which waits at state 0
+    # for its first answer.
+    ros.wait_until(lambda: len(states) >= 1, 20.0, 'the first state')
     for _ in range(12):
         burst()
-    ros.wait_until(lambda: len(states) >= 600, 20.0, '600 states')
+    ros.wait_until(lambda: int(latest_values(diagnostics, PLANT_STATUS).get(
+        'rejected_commands', -1)) == sent, 10.0, f'rejected_commands = {sent}')
+    assert {state.stamp_ns for state in states_of(states)} == {0}, 'the loop started'
     # Phase 2: a valid command at the limit, then more bad ones: it stays the held force.
     publisher.publish(command_message(0, max_force))
-    count = len(states)
-    ros.wait_until(lambda: len(states) >= count + 100, 20.0, '100 states after the command')
+    ros.wait_until(lambda: len(states) >= 100, 20.0, '100 states after the command')
     for _ in range(12):
         burst()
     count = len(states)
@@ -176,18 +179,15 @@ def test_realtime_bad_commands_never_replace_the_held_force(ros):
     forces = []
     for state, following in zip(recorded, recorded[1:]):
         if following.stamp_ns - state.stamp_ns != tick_ns(1):
-            continue  # the same state published twice when the loop (re)started
+            continue  # the first state, published again while the loop waited
         tick = round(state.stamp_ns / tick_ns(1))
         matches = [force for force in (0.0, max_force)
                    if max(abs(a - b) for a, b in zip(_step(scenario, state, tick, force),
                                                      following.x)) <= 1e-9]
         assert len(matches) == 1, f'the step from tick {tick} used neither f = 0 nor 1.5 N'
         forces.append(matches[0])
-    switch = forces.index(max_force)
-    assert switch >= 500, 'the held force changed before the valid command'
-    assert forces[switch:] == [max_force] * (len(forces) - switch), (
-        'a bad command replaced the held force')
-    assert len(forces) - switch >= 300
+    assert forces == [max_force] * len(forces), 'a bad command replaced the held force'
+    assert len(forces) >= 400
 
 
 def _step(scenario, state, tick, force):
@@ -247,25 +247,37 @@ def test_controller_ignores_bad_states_with_a_throttled_warning(ros):
         ros.spin_for(0.005)
     burst = time.monotonic() - started
     assert bad >= 1000
-    ros.wait_until(lambda: len(commands) >= len(good), 20.0, f'{len(good)} commands')
-    ros.wait_until(lambda: int(latest_values(diagnostics, CONTROLLER_STATUS).get(
-        'ignored_states', -1)) == bad, 10.0, f'ignored_states = {bad}')
+    last_good = max(good)
+    ros.wait_until(lambda: last_good in {stamp for stamp, _, _ in commands_of(commands)}, 20.0,
+                   'the answer to the last good state')
+
+    def accounted():
+        values = latest_values(diagnostics, CONTROLLER_STATUS)
+        return sum(int(values.get(name, -10 ** 6)) for name in (
+            'commands', 'ignored_states', 'skipped_states')) == bad + len(good)
+
+    # Every state is answered, ignored (it breaks the contract) or skipped (a newer valid one
+    # was waiting: the controller answers only the newest).
+    ros.wait_until(accounted, 10.0, f'commands + ignored + skipped = {bad + len(good)}')
+    values = latest_values(diagnostics, CONTROLLER_STATUS)
+    assert int(values['ignored_states']) >= 1
     elapsed = time.monotonic() - started
 
-    # Exactly the good states were answered, each by the law.
+    # Only good states were answered, each by the law.
     answered = {stamp: force for stamp, force, _ in commands_of(commands)}
-    assert sorted(answered) == sorted(good)
-    for stamp, x in good.items():
-        assert answered[stamp] == control_force(x[0], x[1], 0.0, scenario.gains)
+    assert set(answered) <= set(good)
+    for stamp, force in answered.items():
+        x = good[stamp]
+        assert force == control_force(x[0], x[1], 0.0, scenario.gains)
 
-    # It still answers good states after the flood.
+    # The controller still answers a good state.
     count = len(commands)
     publisher.publish(state_message(tick_ns(tick), (-0.1, 0.0, 0.0, 0.0), 0.0))
     ros.wait_until(lambda: len(commands) > count, 10.0, 'the answer to a good state')
     assert controller.alive()
 
     ros.wait_until(lambda: int(latest_values(diagnostics, CONTROLLER_STATUS).get(
-        'commands', -1)) == len(good) + 1, 10.0, f'commands = {len(good) + 1}')
+        'commands', -1)) == len(answered) + 1, 10.0, f'commands = {len(answered) + 1}')
     ros.stop_all()
     lines = [line for line in controller.log(last=10 ** 7).splitlines()
              if 'ignored state' in line]

@@ -229,8 +229,10 @@ def assert_law_switch(loop: Loop, start: int, at_response: int, old: ControllerG
                       new: ControllerGains) -> None:
     """Every command after some switch, within 0.2 s of the response, follows the new gains."""
     harness, closed = loop.harness, loop.closed
-    harness.wait_until(lambda: len(closed.commands) >= at_response + 20, 20.0,
-                       '20 commands after the change')
+    # Enough commands that some are in contact, where a change of Kf shows (a realtime
+    # controller answers the newest state, not every one).
+    harness.wait_until(lambda: len(closed.commands) >= at_response + 100, 20.0,
+                       '100 commands after the change')
     answered = [stamp for stamp, _, _ in commands_of(closed.commands, start)]
     harness.wait_until(
         lambda: set(answered) <= {state.stamp_ns for state in states_of(closed.states)},

@@ -208,8 +208,11 @@ def _start_controller(ros, case=3):
     qos = QoSProfile(history=LOOP_QOS.history, depth=10 * STATES,
                      reliability=LOOP_QOS.reliability, durability=LOOP_QOS.durability)
     commands = ros.record(WrenchStamped, COMMAND_TOPIC, qos)
+    # Every replayed state answered: the replay runs ahead of the controller, which would
+    # otherwise answer only the newest state waiting.
     controller = ros.start('controller', [
-        '--ros-args', '--params-file', ros_helpers.config_file(case)])
+        '--ros-args', '--params-file', ros_helpers.config_file(case),
+        '-p', 'answer_every_state:=true'])
     ros.wait_until(lambda: commands.publisher_count() >= 1, 20.0,
                    'the probe matched to the controller on /controller/command')
     ros.wait_for_graph(STATE_TOPIC, subscribers=1)

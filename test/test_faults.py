@@ -23,8 +23,8 @@ from impact_sim_ros.core.log_reader import read_log
 from impact_sim_ros.nodes.interface import COMMAND_TOPIC, DIAGNOSTICS_TOPIC, STATE_TOPIC
 import pytest
 from ros_helpers import (
-    commands_of, config_file, cpu_seconds, diagnostics_of, offline_simulation, states_of,
-    tick_ns)
+    commands_of, config_file, cpu_seconds, diagnostics_of, loop_closed, offline_simulation,
+    states_of, tick_ns)
 from sensor_msgs.msg import JointState
 from std_srvs.srv import SetBool
 
@@ -33,7 +33,6 @@ pytestmark = pytest.mark.ros
 RATE = 1000.0
 PLANT_STATUS = 'plant: loop'
 WARN = ord(DiagnosticStatus.WARN)
-OK = ord(DiagnosticStatus.OK)
 # A waiting plant may use at most this share of one core (the issue: under 10 %).
 IDLE_CPU_SHARE = 0.10
 IDLE_WINDOW = 2.0  # s
@@ -87,9 +86,8 @@ def test_controller_restart_in_realtime(ros, tmp_path):
     _wait_recorder_ready(ros)
     ros.wait_for_graph(STATE_TOPIC, publishers=1, subscribers=3)
     assert ros.call(SetBool, '/plant/pause', SetBool.Request(data=False)).success
-    ros.wait_until(lambda: any(level == OK and values['paused'] == 'False'
-                               for level, _, values in _plant_status(diagnostics)), 15.0,
-                   'an OK plant status while running (commands arriving)')
+    ros.wait_until(lambda: any(loop_closed(*status) for status in _plant_status(diagnostics)),
+                   15.0, 'a plant status while running with commands arriving')
     ros.wait_until(lambda: len(commands) >= 500, 15.0, '0.5 s of commands')
 
     # Killed, not stopped: no goodbye, the plant only notices that commands stop.
@@ -105,7 +103,7 @@ def test_controller_restart_in_realtime(ros, tmp_path):
                 if status[0] == WARN and 'holding f = 0' in status[1]]
 
     ros.wait_until(holding, 10.0, 'a WARN plant status holding f = 0')
-    assert float(holding()[0][2]['command_age_s']) > COMMAND_TIMEOUT
+    assert float(holding()[0][2]['command_silence_s']) > COMMAND_TIMEOUT
     assert int(holding()[0][2]['stale_commands']) > 0
     ros.wait_until(lambda: 'holding f = 0' in plant.log(last=10 ** 7)[plant_log:], 5.0,
                    'the plant logging that it holds f = 0')
@@ -116,9 +114,9 @@ def test_controller_restart_in_realtime(ros, tmp_path):
     ros.start('controller', ['--ros-args', '--params-file', params])
     ros.wait_until(lambda: len(commands) >= killed_at + 500, 20.0,
                    '0.5 s of commands of the new controller')
-    ros.wait_until(lambda: any(level == OK and values['paused'] == 'False'
-                               for level, _, values in _plant_status(diagnostics, mark)),
-                   10.0, 'an OK plant status again')
+    ros.wait_until(lambda: any(loop_closed(*status)
+                               for status in _plant_status(diagnostics, mark)),
+                   10.0, 'a plant status with commands arriving again')
     assert 'commands again' in plant.log(last=10 ** 7)[plant_log:], plant.log()
 
     recorder.interrupt()
@@ -136,8 +134,9 @@ def test_controller_restart_in_realtime(ros, tmp_path):
     assert outage['duration'] > COMMAND_TIMEOUT and not outage['ongoing']
     assert outage['wall_s'] > COMMAND_TIMEOUT
     assert f'controller silent: t = {outage["t_start"]:.6g} s' in analysis.summary()
+    # No repeats but of the first state, which the plant sends until the controller answers.
     stamps = [state.stamp_ns for state in states_of(states)]
-    assert stamps == sorted(set(stamps))
+    assert stamps == [0] * stamps.count(0) + sorted(set(stamps) - {0})
 
 
 # -- no controller in lockstep ---------------------------------------------------------------
@@ -221,7 +220,10 @@ def test_plant_killed_leaves_the_others_running_quietly(ros, tmp_path):
     recorder.interrupt()
     assert recorder.stop(30.0) == 0, recorder.log()
     log = read_log(str(output))
-    assert not log.truncated and log.warnings == [], log.warnings
+    # The realtime plant re-sends its first state until the controller answers it (the
+    # controller may match after the recorder): identical copies, which the reader drops.
+    warnings = [warning for warning in log.warnings if 're-sent, identical' not in warning]
+    assert not log.truncated and warnings == [], log.warnings
     recorded = log.states.stamp_ns.tolist()
     # Everything the plant published before it died, up to what was still in flight.
     assert recorded == [tick_ns(k) for k in range(len(recorded))]

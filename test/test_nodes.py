@@ -21,7 +21,8 @@ import pytest
 from rclpy.parameter import Parameter
 from ros_helpers import (
     check_lockstep_run, commands_of, config_file, diagnostics_of, executable, last_stamp,
-    node_environment, offline_simulation, run_lockstep, start_closed_loop, states_of, tick_ns)
+    loop_closed, node_environment, offline_simulation, run_lockstep, start_closed_loop,
+    states_of, tick_ns)
 from sensor_msgs.msg import JointState
 from std_srvs.srv import SetBool, Trigger
 
@@ -30,7 +31,6 @@ pytestmark = pytest.mark.ros
 RATE = 1000.0
 PLANT_STATUS = 'plant: loop'
 WARN = ord(DiagnosticStatus.WARN)
-OK = ord(DiagnosticStatus.OK)
 
 
 def _diagnostics(ros):
@@ -86,28 +86,38 @@ def test_lockstep_is_deterministic(ros, case3_run):
 # -- 3: realtime ----------------------------------------------------------------------------
 
 
-def test_realtime_stream_is_gapless_and_tracks_wall_time(ros):
+def test_realtime_stream_is_gapless_and_keeps_up_or_says_it_cannot(ros):
+    diagnostics = ros.record(DiagnosticArray, DIAGNOSTICS_TOPIC, 50)
     loop = start_closed_loop(ros, config_file(3), mode='realtime', rate_hz=RATE)
     ros.wait_until(lambda: len(loop.states) > 0, 10.0, 'the first state')
     first = loop.states.messages[0]
     ros.wait_until(lambda: loop.states.messages[-1].arrival - first.arrival >= 2.0
                    and len(loop.commands) > 0, 20.0, '2 s of states and a command')
+    mark = len(diagnostics)
+    ros.wait_until(lambda: diagnostics_of(diagnostics, PLANT_STATUS, mark), 5.0,
+                   'a plant status after 2 s of states')
     states = states_of(loop.states)
     stamps = [state.stamp_ns for state in states]
     steps = [b - a for a, b in zip(stamps, stamps[1:])]
     bad = [(k, step) for k, step in enumerate(steps) if step != tick_ns(1)]
     assert not bad, f'{len(bad)} gaps or repeats in {len(stamps)} states, first {bad[:5]}'
     assert all(all(math.isfinite(value) for value in state) for state in states)
-    sim_elapsed = (stamps[-1] - stamps[0]) / 1e9
-    wall_elapsed = loop.states.messages[-1].arrival - first.arrival
-    assert abs(sim_elapsed - wall_elapsed) <= 0.2 * wall_elapsed, (
-        f'{sim_elapsed:.3f} s of simulation time in {wall_elapsed:.3f} s of wall time')
-    # The controller closed the loop: once its first command came (on a loaded machine its
-    # subscription may match the plant late), commands came for most states.
-    first_command = commands_of(loop.commands)[0][0] if len(loop.commands) else None
-    assert first_command is not None, 'no command in 2 s of states'
-    answered = [state for state in states if state.stamp_ns >= first_command]
-    assert len(commands_of(loop.commands)) >= 0.5 * len(answered)
+    # The plant's own account (the probe's arrival times lag on a loaded machine): its
+    # simulation time keeps up with the wall time of its ticks, or it says how far behind it
+    # is, as a WARN status.
+    level, message, values = diagnostics_of(diagnostics, PLANT_STATUS, mark)[-1]
+    sim, wall = float(values['sim_time_s']), float(values['run_wall_time_s'])
+    behind = float(values['behind_s'])
+    if abs(sim - wall) > 0.1 * wall + 0.01:
+        assert behind > 0.05 and level == WARN and 'behind the wall clock' in message, (
+            f'{sim:.3f} s of simulation time in {wall:.3f} s of wall time, reported: '
+            f'{message!r}, behind_s = {behind}')
+    # The controller closed the loop: it answered states from the first one on (the plant
+    # waits for that answer), the newest of those waiting each time.
+    answered = commands_of(loop.commands)
+    assert answered and answered[0][0] == 0
+    assert len(answered) >= 0.2 * len(states)
+    assert int(values['window_fresh_ticks']) > 0
 
 
 # -- 4: parameters at run time --------------------------------------------------------------
@@ -199,9 +209,8 @@ def test_plant_holds_zero_force_when_the_controller_stops(ros):
     def plant_status(start=0):
         return diagnostics_of(diagnostics, PLANT_STATUS, start)
 
-    ros.wait_until(lambda: any(level == OK and values['paused'] == 'False'
-                               for level, _, values in plant_status()), 15.0,
-                   'an OK plant status while running (commands arriving)')
+    ros.wait_until(lambda: any(loop_closed(*status) for status in plant_status()), 15.0,
+                   'a plant status while running with commands arriving')
     assert len(commands_of(loop.commands)) > 0
     mark = len(diagnostics)
     loop.controller.stop()
@@ -213,7 +222,7 @@ def test_plant_holds_zero_force_when_the_controller_stops(ros):
     ros.wait_until(lambda: len(warned()) >= 2, 10.0, 'two WARN plant statuses')
     first, second = warned()[:2]
     assert int(second[2]['stale_commands']) > int(first[2]['stale_commands']) > 0
-    assert float(first[2]['command_age_s']) > 0.05
+    assert float(first[2]['command_silence_s']) > 0.05
 
     # Every step after the first WARN report used f = 0.
     since = float(first[2]['sim_time_s'])

@@ -19,6 +19,7 @@ from impact_sim_ros.core.log_reader import read_log
 from impact_sim_ros.core.mcap_writer import (
     COUNTS_METADATA, LIBRARY, McapRecording, qos_profile, qos_yaml, stamped)
 from impact_sim_ros.core.msgdefs import full_definition
+from impact_sim_ros.core.realtime import APPLIED_TOPIC
 from impact_sim_ros.core.scenario import preset
 from mcap.exceptions import McapError
 from mcap.reader import make_reader
@@ -30,6 +31,8 @@ import yaml
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 TOPICS = ('/plant/state', '/controller/command', '/clock', '/diagnostics', '/parameter_events')
+# What the recorder records of a running loop: the plant's applied force too.
+LOOP_TOPICS = TOPICS + (APPLIED_TOPIC,)
 # States (at 1 kHz) a SIGKILL may lose beyond one chunk: a poll period and the write of the
 # chunk before.
 SIGKILL_SLACK_STATES = 100
@@ -288,10 +291,10 @@ def test_a_signal_finishes_the_file_with_every_message(ros, tmp_path, stop_signa
     assert clocks == _gapless(clocks[-1]) and len(clocks) > 1500
     _assert_holds_what_the_probe_got(clocks, _stamps_clock(clock), '/clock')
     counts = _metadata(output)[COUNTS_METADATA]
-    assert {topic: int(counts[topic]) for topic in TOPICS} == {
-        topic: log.counts.get(topic, 0) for topic in TOPICS}
+    assert {topic: int(counts[topic]) for topic in LOOP_TOPICS} == {
+        topic: log.counts.get(topic, 0) for topic in LOOP_TOPICS}
     assert 'wrote ' in recorder.log() and f'/plant/state {len(log.states)}' in recorder.log()
-    _check_bag(tmp_path, str(output), {topic: log.counts.get(topic, 0) for topic in TOPICS})
+    _check_bag(tmp_path, str(output), {topic: log.counts.get(topic, 0) for topic in LOOP_TOPICS})
     # The start parameters, from the nodes' parameter services.
     initial = log.parameters.initial
     assert initial['plant.mode'] == 'realtime' and initial['plant.rate_hz'] == 1000.0
@@ -389,7 +392,7 @@ def test_impact_sim_run_records_and_analyses(tmp_path):
     assert initial['plant.mode'] == 'lockstep' and initial['plant.rate_hz'] == 1000.0
     assert initial['controller.Kv'] == gains.Kv
     assert _summary(path) is not None
-    _check_bag(out, str(path), {topic: log.counts.get(topic, 0) for topic in TOPICS})
+    _check_bag(out, str(path), {topic: log.counts.get(topic, 0) for topic in LOOP_TOPICS})
     # The analysis: printed, and written beside the log.
     assert 'verdict:        V decreases' in result.stdout, result.stdout
     with open(out / 'analysis.json', encoding='utf-8') as stream:

@@ -46,8 +46,9 @@ Results: ``states.csv`` (the states this node received) and, after a complete ru
 analysis of the recording (``impact_sim_ros.core.log_analysis``, as ``impact-sim analyze``):
 its summary printed, ``analysis.json`` and ``analysis.png`` beside the log. The verdict does
 not change the exit code (0 for a complete run; ``impact-sim analyze LOG`` exits 1 on a
-violation): a realtime run's verdict depends on how well the analysis can tell the force the
-plant held. A recording that is missing or cannot be analysed is an error (exit code 1).
+violation or a degraded loop): a realtime run's verdict depends on the machine it ran on as
+much as on the code. A recording that is missing or cannot be analysed is an error (exit code
+1).
 """
 
 import argparse
@@ -66,6 +67,7 @@ from impact_sim_ros.cli import analyze as analyze_verb
 from impact_sim_ros.cli import default_run_folder, die_with_parent
 from impact_sim_ros.cli import positive_float, prepare_output, ProgressLine
 from impact_sim_ros.cli import scenario_from_args
+from impact_sim_ros.core.realtime import APPLIED_TOPIC
 
 NAME = 'run'
 PACKAGE = 'impact_sim_ros'
@@ -158,6 +160,16 @@ def add_parser(subparsers):
         help=f'plant tick rate [Hz], one state and one command per tick '
              f'(default {DEFAULT_RATE:g})')
     parser.add_argument(
+        '--realtime-priority', type=_priority, default=0, metavar='N',
+        help='SCHED_FIFO priority 1-99 for the loop threads of the plant and the controller, '
+             'with their memory locked (needs root or CAP_SYS_NICE; refused: one warning and '
+             'normal scheduling); 0: normal scheduling (default 0)')
+    parser.add_argument(
+        '--max-command-delay', type=positive_float('s'), default=None, metavar='S',
+        help='realtime: the plant applies a command only while the state it answers is at '
+             'most this old [s of simulation time], else holds f = 0 (default: the plant '
+             "parameter's, 0.005)")
+    parser.add_argument(
         '--out', metavar='DIR',
         help='run folder, created with its parents; must not hold a run already (default: a '
              'new folder runs/YYYYmmdd-HHMMSS-NAME under the current directory, NAME the case '
@@ -166,6 +178,16 @@ def add_parser(subparsers):
         '-v', '--verbose', action='store_true',
         help="print the processes' command lines and PIDs, and echo their output")
     return parser
+
+
+def _priority(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        value = -1
+    if not 0 <= value <= 99:
+        raise argparse.ArgumentTypeError(f'{text!r} must be a whole number from 0 to 99')
+    return value
 
 
 # -- preparation (no ROS) -----------------------------------------------------------------
@@ -275,7 +297,7 @@ def _processes(args, scenario, params_path: str) -> List[Process]:
         # No use_sim_time: a time source would deserialize every /clock message as well.
         _ros_arguments(params_path, {'output': recording}),
         (*(Endpoint(topic, 'subscription', 'recorder') for topic in (
-            STATE_TOPIC, COMMAND_TOPIC, CLOCK_TOPIC, DIAGNOSTICS_TOPIC,
+            STATE_TOPIC, COMMAND_TOPIC, APPLIED_TOPIC, CLOCK_TOPIC, DIAGNOSTICS_TOPIC,
             PARAMETER_EVENTS_TOPIC)),
          # Created once the start parameters are stored (see the module docstring).
          Endpoint(DIAGNOSTICS_TOPIC, 'publisher', 'recorder')))
@@ -285,7 +307,8 @@ def _processes(args, scenario, params_path: str) -> List[Process]:
         _ros_arguments(params_path, {
             'use_sim_time': True,
             # The plant's k1 and c1, for the controller's check of the stability conditions.
-            'k1': float(scenario.plant.k1), 'c1': float(scenario.plant.c1)}),
+            'k1': float(scenario.plant.k1), 'c1': float(scenario.plant.c1),
+            'realtime_priority': args.realtime_priority}),
         (Endpoint(STATE_TOPIC, 'subscription', 'controller'),
          Endpoint(COMMAND_TOPIC, 'publisher', 'controller'),
          Endpoint(DIAGNOSTICS_TOPIC, 'publisher', 'controller')))
@@ -293,9 +316,13 @@ def _processes(args, scenario, params_path: str) -> List[Process]:
     state_subscribers = 1 + sum(  # 1: this node
         1 for process in before_plant + after_plant for endpoint in process.ready
         if endpoint.topic == STATE_TOPIC and endpoint.kind == 'subscription')
+    loop = {'realtime_priority': args.realtime_priority}
+    if args.max_command_delay is not None:
+        loop['max_command_delay'] = float(args.max_command_delay)
     plant = Process(
         'plant', 'plant',
         _ros_arguments(params_path, {
+            **loop,
             'mode': args.mode, 'rate_hz': float(args.rate), 'duration': float(args.duration),
             # The clock's source: no use_sim_time, which would make it subscribe to its own
             # /clock and deserialize every message it publishes there (up to +48 % CPU a
@@ -303,6 +330,7 @@ def _processes(args, scenario, params_path: str) -> List[Process]:
             'start_paused': True,
             'min_subscribers': state_subscribers}),
         (Endpoint(STATE_TOPIC, 'publisher', 'plant'),
+         Endpoint(APPLIED_TOPIC, 'publisher', 'plant'),
          Endpoint(DIAGNOSTICS_TOPIC, 'publisher', 'plant')))
     return [*before_plant, plant, *after_plant]
 
@@ -794,8 +822,8 @@ def _analyze_recording(children, folder: str, args) -> int:
     Analyse the recording of a complete run as ``impact-sim analyze`` does; return 0 or 1.
 
     The summary goes to stdout, then the files written (the log, analysis.json and
-    analysis.png). Any verdict gives 0; a recorder that failed or a log that cannot be
-    analysed is an error (1).
+    analysis.png). Any verdict (decrease, degraded, violated) gives 0; a recorder that failed
+    or a log that cannot be analysed is an error (1).
     """
     log_path = os.path.join(folder, RECORDING_FILE)
     recorder = next((child for child in children if child.name == 'recorder'), None)

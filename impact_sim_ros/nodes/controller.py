@@ -1,8 +1,14 @@
 """
-The controller node: one command per plant state, by the paper's law (3).
+The controller node: one command for the newest plant state, by the paper's law (3).
 
 f = -Kp (x1 - xd) - Kv x1' - Kf fw x1', computed only from the state message it answers (fw
-comes with the state) and stamped with that state's stamp. Gains are tunable at run time
+comes with the state) and stamped with that state's stamp. A thread of its own waits on the
+state subscription, outside the executor, and at each wake takes every state waiting and
+answers only the newest (valid) one: a controller that fell behind skips the backlog (counted
+as ``skipped_states``) instead of answering states that are long gone. In lockstep only one
+state is outstanding at a time, so every state is answered. ``answer_every_state`` answers
+each one in order instead, for a replayed log. ``realtime_priority`` runs that
+thread with SCHED_FIFO. Gains are tunable at run time
 (``ros2 param set /controller Kp 20.0``: a double, an integer is refused); a change applies to
 the next state received. Gains that break the paper's stability conditions for the plant's k1,
 c1 are rejected with the condition named, unless ``allow_unstable`` is true. A state that
@@ -17,10 +23,12 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import WrenchStamped
 from impact_sim_ros.core.control import control_force, gain_problems
 from impact_sim_ros.core.params import ControllerGains
+from impact_sim_ros.core.realtime import newest
 from impact_sim_ros.nodes.interface import (
     command_message, COMMAND_TOPIC, DIAGNOSTICS_TOPIC, LOOP_QOS, parse_state, STATE_TOPIC,
     ThrottledWarning)
-from impact_sim_ros.nodes.lifecycle import diagnostics, spin_node
+from impact_sim_ros.nodes.lifecycle import (
+    diagnostics, PolledGroup, prepare_realtime, spin_node, SubscriptionWaiter)
 from impact_sim_ros.nodes.parameters import declare, ParameterSpec, validate_change
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
@@ -41,6 +49,14 @@ OPTIONS = (
                   'N/m', 'k1', None),
     ParameterSpec('c1', math.nan, "the plant's damping, for the stability check", 'N s/m',
                   'c1', None),
+    ParameterSpec('answer_every_state', False,
+                  'answer every state waiting, in order, not only the newest: for replaying a '
+                  'recorded state stream into the controller (a regression test), never for a '
+                  'live loop, which must not work through a backlog', '', '', None,
+                  read_only=True),
+    ParameterSpec('realtime_priority', 0,
+                  'SCHED_FIFO priority of the thread answering the states, with memory locked '
+                  '(0: normal scheduling)', '', '', '0..99', read_only=True),
 )
 SPECS = {spec.name: spec for spec in GAINS + OPTIONS}
 DIAGNOSTICS_PERIOD = 1.0
@@ -84,17 +100,30 @@ class ControllerNode(Node):
         self.add_on_set_parameters_callback(self._validate_parameters)
         self.add_post_set_parameters_callback(self._apply_parameters)
         self.command_publisher = self.create_publisher(WrenchStamped, COMMAND_TOPIC, LOOP_QOS)
-        self.create_subscription(JointState, STATE_TOPIC, self._on_state, LOOP_QOS)
+        # Never taken by the executor: the answering thread waits on it alone.
+        self.state_subscription = self.create_subscription(
+            JointState, STATE_TOPIC, self._on_state, LOOP_QOS, callback_group=PolledGroup())
         self.diagnostics_publisher = self.create_publisher(
             DiagnosticArray, DIAGNOSTICS_TOPIC, 10)
         self.create_timer(DIAGNOSTICS_PERIOD, self._publish_diagnostics,
                           clock=Clock(clock_type=ClockType.STEADY_TIME))
         self.commands = 0
         self.ignored_states = 0
+        self.skipped_states = 0
         self.window_commands = 0
         self.window_start = time.monotonic()
         self.last_state_at = None
+        prepare_realtime(self, values['realtime_priority'])
+        self.answer_every_state = values['answer_every_state']
+        self.answering = SubscriptionWaiter('controller-states', self, self.state_subscription,
+                                            self._on_states, values['realtime_priority'])
         self.get_logger().info(f'controller ready: {self.gains}')
+        self.answering.start()
+
+    def destroy_node(self):
+        """Stop the answering thread before the node's entities go."""
+        self.answering.stop()
+        return super().destroy_node()
 
     def _validate_parameters(self, parameters):
         return validate_change(parameters, SPECS, lambda values: _check(values) or None,
@@ -106,18 +135,32 @@ class ControllerNode(Node):
             self.gains = ControllerGains(
                 **{spec.name: self.get_parameter(spec.name).value for spec in GAINS})
 
-    def _on_state(self, message: JointState):
+    def _on_states(self, messages) -> None:
+        """Answer the newest valid state of those waiting; the older ones are skipped."""
+        if self.answer_every_state:
+            for message in messages:
+                self._on_state(message)
+            return
+        for index in range(len(messages) - 1, -1, -1):
+            if self._on_state(messages[index]):
+                _, skipped = newest(messages[:index + 1])
+                self.skipped_states += skipped
+                return
+
+    def _on_state(self, message: JointState) -> bool:
+        """Answer one state; False (counted, warned) if it breaks the topic contract."""
         try:
             sample = parse_state(message)
         except ValueError as error:
             self.ignored_states += 1
             self.warn_ignored(error)
-            return
+            return False
         force = control_force(sample.x1, sample.v1, sample.fw, self.gains)
         self.command_publisher.publish(command_message(sample.stamp_ns, force))
         self.commands += 1
         self.window_commands += 1
         self.last_state_at = time.monotonic()
+        return True
 
     def _publish_diagnostics(self):
         now = time.monotonic()
@@ -128,7 +171,8 @@ class ControllerNode(Node):
         level = DiagnosticStatus.OK if silent < 1.0 else DiagnosticStatus.WARN
         message = 'running' if silent < 1.0 else f'no state for {silent:.1f} s'
         figures = {'commands': self.commands, 'command_rate_hz': rate,
-                   'ignored_states': self.ignored_states, 'Kp': self.gains.Kp,
+                   'ignored_states': self.ignored_states,
+                   'skipped_states': self.skipped_states, 'Kp': self.gains.Kp,
                    'Kv': self.gains.Kv, 'Kf': self.gains.Kf, 'xd': self.gains.xd}
         self.diagnostics_publisher.publish(diagnostics(self, level, message, figures))
 

@@ -31,6 +31,8 @@ _RULES = {
     '> 0': (lambda value: value > 0.0, 0.0),
     '>= 0': (lambda value: value >= 0.0, 0.0),
     'finite': (lambda value: True, None),
+    # A SCHED_FIFO priority (0: normal scheduling).
+    '0..99': (lambda value: 0 <= value <= 99, 0),
 }
 
 
@@ -56,6 +58,8 @@ def descriptor(spec: ParameterSpec) -> ParameterDescriptor:
         text += f' [{spec.unit}]'
     if spec.rule in ('> 0', '>= 0'):
         text += f'; must be {spec.rule}'
+    elif spec.rule == '0..99':
+        text += '; 0 to 99'
     if spec.choices:
         text += f'; one of {", ".join(spec.choices)}'
     # dynamic_typing: the type is checked by declare and validate_change (module docstring).
@@ -70,6 +74,8 @@ def descriptor(spec: ParameterSpec) -> ParameterDescriptor:
     elif spec.rule in ('> 0', '>= 0') and isinstance(spec.default, int):
         result.integer_range = [IntegerRange(
             from_value=1 if spec.rule == '> 0' else 0, to_value=2 ** 62, step=0)]
+    elif spec.rule == '0..99':
+        result.integer_range = [IntegerRange(from_value=0, to_value=99, step=1)]
     return result
 
 
@@ -93,8 +99,9 @@ def declare(node: Node, specs: Iterable[ParameterSpec]) -> Dict[str, object]:
         except InvalidParameterValueException as error:
             # rclpy's range check: restate it as the rule, with the value it quotes.
             quoted = re.search(r'value \(([^)]*)\)', str(error))
-            if quoted and spec.rule in ('> 0', '>= 0'):
-                raise ValueError(f'{spec.name} = {quoted.group(1)} must be {spec.rule}') from None
+            if quoted and spec.rule in ('> 0', '>= 0', '0..99'):
+                rule = 'in 0..99' if spec.rule == '0..99' else spec.rule
+                raise ValueError(f'{spec.name} = {quoted.group(1)} must be {rule}') from None
             raise ValueError(f'parameter {spec.name}: {error}'.splitlines()[0]) from None
         expected = _parameter_type(spec.default)
         if parameter.type_ != expected:
@@ -119,7 +126,8 @@ def check_value(spec: ParameterSpec, value) -> Optional[str]:
         return f'{spec.name} = {value!r} must be finite'
     test, _ = _RULES[spec.rule]
     if not test(value):
-        return f'{spec.name} = {value!r} must be {spec.rule}'
+        rule = 'in 0..99' if spec.rule == '0..99' else spec.rule
+        return f'{spec.name} = {value!r} must be {rule}'
     return None
 
 

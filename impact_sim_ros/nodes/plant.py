@@ -46,19 +46,21 @@ import time
 from typing import Dict, Optional
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
-from geometry_msgs.msg import WrenchStamped
+from geometry_msgs.msg import Vector3Stamped, WrenchStamped
 from impact_sim_ros.core.integrator import free_flight_problem
 from impact_sim_ros.core.params import InitialState, PlantParams
 from impact_sim_ros.core.plant import Plant
+from impact_sim_ros.core.realtime import (
+    Applied, APPLIED_FRESH, APPLIED_NONE, APPLIED_STALE, APPLIED_TOPIC, Command,
+    CommandFreshness, DEFAULT_MAX_COMMAND_DELAY, DelayWindow, max_delay_ns)
 from impact_sim_ros.core.scenario import INITIAL_STATE_NAMES
 from impact_sim_ros.nodes.interface import (
     CLOCK_QOS, CLOCK_TOPIC, COMMAND_TOPIC, DIAGNOSTICS_TOPIC, LOOP_QOS, ns_from_stamp,
-    parse_command, stamp_from_ns, state_message, STATE_TOPIC, ThrottledWarning)
-from impact_sim_ros.nodes.lifecycle import diagnostics, LoopThread, PolledGroup, spin_node
+    parse_command, stamp_from_ns, STATE_FRAME, state_message, STATE_TOPIC, ThrottledWarning)
+from impact_sim_ros.nodes.lifecycle import (
+    diagnostics, LoopThread, PolledGroup, prepare_realtime, spin_node, SubscriptionWaiter)
 from impact_sim_ros.nodes.parameters import declare, ParameterSpec, validate_change
 from rclpy.clock import Clock, ClockType
-from rclpy.exceptions import InvalidHandle
-from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
 from rosgraph_msgs.msg import Clock as ClockMessage
 from sensor_msgs.msg import JointState
@@ -88,8 +90,13 @@ LOOP = (
     ParameterSpec('rate_hz', 1000.0, 'plant tick rate', 'Hz', '', '> 0', read_only=True),
     ParameterSpec('mode', 'realtime', 'loop mode', '', '', None, read_only=True,
                   choices=('realtime', 'lockstep')),
+    ParameterSpec('max_command_delay', DEFAULT_MAX_COMMAND_DELAY,
+                  'realtime: a command is applied only while the state it answers is at most '
+                  'this old (simulation time); an older one is stale and f = 0 is held', 's',
+                  '', '> 0'),
     ParameterSpec('command_timeout', 0.05,
-                  'realtime: a command older than this gives f = 0', 's', '', '> 0'),
+                  'realtime: no command for this long after a state (wall time) is reported '
+                  'as the controller gone silent', 's', '', '> 0'),
     ParameterSpec('max_force', 1.0e6, 'commands with |f| above this are rejected', 'N', '',
                   '> 0'),
     ParameterSpec('duration', 0.0,
@@ -97,16 +104,21 @@ LOOP = (
     ParameterSpec('start_paused', False, 'start paused (resume with ~/pause false)', '', '',
                   None, read_only=True),
     ParameterSpec('min_subscribers', 1,
-                  'lockstep: state subscribers to wait for before the first state', '', '',
+                  'state subscribers to wait for before the loop starts', '', '',
                   '>= 0', read_only=True),
+    ParameterSpec('realtime_priority', 0,
+                  'SCHED_FIFO priority of the loop thread, with memory locked (0: normal '
+                  'scheduling)', '', '', '0..99', read_only=True),
 )
 SPECS = {spec.name: spec for spec in PHYSICS + INITIAL + LOOP}
 # Lockstep re-sends the pending state this often when no command comes: a controller that
 # joined late (its subscription matched after the state was sent) then still gets it.
 RESEND_PERIOD = 0.5
-# The lockstep command thread looks at its stop flag this often [ns].
-WAIT_SLICE_NS = 100_000_000
 DIAGNOSTICS_PERIOD = 1.0
+# Realtime diagnostics turn WARN below this share of ticks with a fresh command in a report's
+# window, or this far behind the wall clock [s].
+FRESH_SHARE_WARN = 0.9
+BEHIND_WARN = 0.05
 # Exact free-flight steps one tick may need (some 30 ms of work): the plant's fastest rate
 # max(sqrt(k/m), c/m) must stay below INTERVAL_PHASE * MAX_FREE_STEPS_PER_TICK * rate_hz,
 # 5e6 1/s at 1 kHz. A tiny mass or a huge spring beyond that would take minutes to ages a tick.
@@ -204,6 +216,7 @@ class LoopStatistics:
         self.last_tick_at: Optional[float] = None
         self.late_ticks = 0
         self.stale_commands = 0
+        self.no_command_ticks = 0
         self.rejected_commands = 0
         self.ignored_commands = 0
         self.window_ticks = 0
@@ -234,14 +247,14 @@ class LoopStatistics:
 class _Ticker(LoopThread):
     """Call ``tick`` every ``period`` s of the steady clock, on absolute deadlines."""
 
-    def __init__(self, period: float, tick):
-        super().__init__('plant-ticks')
+    def __init__(self, node: Node, period: float, tick, priority: int):
+        super().__init__('plant-ticks', node, priority)
         self.period = period
         self.tick = tick
 
-    def run(self) -> None:
+    def loop(self) -> None:
         deadline = time.monotonic()
-        while not self.stopping.is_set():
+        while self.running():
             deadline += self.period
             delay = deadline - time.monotonic()
             if delay > 0.0:
@@ -256,34 +269,20 @@ class _Ticker(LoopThread):
                 self.report('in a tick', error)
 
 
-class _CommandWaiter(LoopThread):
-    """Lockstep: wait on the command subscription alone and hand each command to ``handle``."""
+def _warm_up(plant: Plant) -> None:
+    """
+    Step a copy of ``plant`` through free flight and contact once, and throw it away.
 
-    def __init__(self, subscription, context, handle):
-        super().__init__('plant-commands')
-        self.subscription = subscription
-        self.handle = handle
-        self.wait_set = _rclpy.WaitSet(1, 0, 0, 0, 0, 0, context.handle)
-
-    def run(self) -> None:
-        subscription = self.subscription
-        wait_set = self.wait_set
-        while not self.stopping.is_set():
-            try:
-                handle = subscription.handle
-                with handle:
-                    wait_set.clear_entities()
-                    wait_set.add_subscription(handle)
-                    wait_set.wait(WAIT_SLICE_NS)
-                    if not wait_set.get_ready_entities('subscription'):
-                        continue
-                    taken = handle.take_message(subscription.msg_type, False)
-                if taken is not None:
-                    self.handle(taken[0])
-            except InvalidHandle:
-                return  # the node is being destroyed
-            except Exception as error:  # noqa: B902 - the loop must outlive one bad command
-                self.report('taking a command', error)
+    The first step of each kind loads and builds what it needs (modules, the matrix
+    exponential's tables); done here, that happens before the loop starts, not in its first
+    ticks, and before the memory is locked.
+    """
+    for x1 in (-0.1, 1e-3):
+        copy = Plant(plant.params, InitialState(x1=x1, v1=0.0, x2=0.0, v2=0.0), plant.rate_hz)
+        try:
+            copy.step(0.0)
+        except Exception:  # noqa: B902 - a warm-up only; the loop reports its own failures
+            pass
 
 
 class PlantNode(Node):
@@ -300,17 +299,22 @@ class PlantNode(Node):
         self.plant = Plant(_plant_from(values), _initial_from(values), self.rate_hz)
         self.plant.integrator.max_steps = MAX_STEPS_PER_TICK
         self.command_timeout = values['command_timeout']
+        self.freshness = CommandFreshness(max_delay_ns(values['max_command_delay']))
         self.max_force = values['max_force']
         self.duration = values['duration']
         self.min_subscribers = values['min_subscribers']
         self.paused = values['start_paused']
         self.stats = LoopStatistics()
+        self.delays = DelayWindow()
         self.warn_rejected = ThrottledWarning(self.get_logger(), 'rejected command')
         self.add_on_set_parameters_callback(self._validate_parameters)
         self.add_post_set_parameters_callback(self._apply_parameters)
 
         self.state_publisher = self.create_publisher(JointState, STATE_TOPIC, LOOP_QOS)
         self.clock_publisher = self.create_publisher(ClockMessage, CLOCK_TOPIC, CLOCK_QOS)
+        self.applied_publisher = self.create_publisher(Vector3Stamped, APPLIED_TOPIC, LOOP_QOS)
+        self.applied_message = Vector3Stamped()
+        self.applied_message.header.frame_id = STATE_FRAME
         self.diagnostics_publisher = self.create_publisher(
             DiagnosticArray, DIAGNOSTICS_TOPIC, 10)
         self.lock = threading.RLock()
@@ -324,8 +328,9 @@ class PlantNode(Node):
 
         # Wall-time timers: the plant is the clock's source and must not wait on /clock.
         self.steady = Clock(clock_type=ClockType.STEADY_TIME)
-        self.force = 0.0
-        self.command_received_at: Optional[float] = None
+        # Realtime: when the controller was last heard from (a command, or the start or a
+        # resume of the loop, from which its silence counts) [monotonic s].
+        self.heard_at: Optional[float] = None
         self.command_stamp_ns: Optional[int] = None
         self.pending_stamp_ns: Optional[int] = None
         self.pending_since = time.monotonic()
@@ -333,20 +338,27 @@ class PlantNode(Node):
         self.waiting_for_ns: Optional[int] = None
         self.started = False
         self.finished = False
-        # Realtime: holding f = 0 for want of a fresh command, since that simulation time.
-        self.holding_zero = True
-        self.zero_since: Optional[float] = None
+        # Realtime: the controller silent for over command_timeout, since that simulation time.
+        self.silent = False
+        self.silent_since: Optional[float] = None
+        self.last_step_at: Optional[float] = None
+        # Realtime, before the first tick: the state subscribers when the first state went out.
+        self.gate_matched = 0
         # Why the last tick could not be integrated (the loop waits for a reset), or None.
         self.failure: Optional[str] = None
         self.status = 'starting'
         self.wall_start: Optional[float] = None
         self.tick_at_start = 0
         self.ticker: Optional[LoopThread] = None
+        priority = values['realtime_priority']
+        _warm_up(self.plant)
+        prepare_realtime(self, priority)
         if self.mode == 'realtime':
-            self.ticker = _Ticker(1.0 / self.rate_hz, self._locked_realtime_tick)
+            self.ticker = _Ticker(self, 1.0 / self.rate_hz, self._locked_realtime_tick,
+                                  priority)
         else:
-            self.ticker = _CommandWaiter(self.command_subscription, self.context,
-                                         self._locked_command)
+            self.ticker = SubscriptionWaiter('plant-commands', self, self.command_subscription,
+                                             self._locked_commands, priority)
             self.tick_timer = self.create_timer(0.02, self._on_lockstep_watchdog,
                                                 clock=self.steady)
         self.create_timer(DIAGNOSTICS_PERIOD, self._publish_diagnostics, clock=self.steady)
@@ -381,6 +393,7 @@ class PlantNode(Node):
         if names & {spec.name for spec in INITIAL}:
             self.plant.initial = _initial_from(values)
         self.command_timeout = values['command_timeout']
+        self.freshness.max_delay_ns = max_delay_ns(values['max_command_delay'])
         self.max_force = values['max_force']
         self.duration = values['duration']
         resume = False
@@ -400,6 +413,7 @@ class PlantNode(Node):
         self.status = 'running' if not self.paused else 'paused'
         # Re-anchor wall time so that the stop is not integrated as missed ticks.
         self.wall_start = None
+        self.heard_at = None
         if self.mode == 'lockstep' and self.started and not self.paused and not self.finished:
             self._publish_state()
 
@@ -417,6 +431,9 @@ class PlantNode(Node):
             # old state's stamp, it would be applied to the initial state. Give the initial
             # state the next stamp instead, so that command is ignored as answering no state.
             self.plant.tick += 1
+        # Realtime: a command answering a state from before the reset must not act on the
+        # initial state; the controller's answer to the next state will.
+        self.freshness.restart(self.plant.stamp_ns + 1)
         response.success = True
         response.message = f'reset to the initial state at t = {self.plant.time:.6f} s'
         if failed is not None:
@@ -433,13 +450,16 @@ class PlantNode(Node):
     def _pause(self, request, response):
         was_paused = self.paused
         self.paused = bool(request.data)
+        self.last_step_at = None  # a pause is no step period
         response.success = True
         # The state last published is the one stamped with the plant's time.
         response.message = (f'{"paused" if self.paused else "running"} at t = '
                             f'{self.plant.time:.9f} s (tick {self.plant.tick})')
         if was_paused and not self.paused:
-            # Re-anchor wall time so that the pause is not integrated as missed ticks.
+            # Re-anchor wall time so that the pause is not integrated as missed ticks, and
+            # count the controller's silence from the resume: a pause is not silence.
             self.wall_start = None
+            self.heard_at = None
             if self.mode == 'lockstep' and self.started:
                 self._publish_state()
         return response
@@ -456,8 +476,15 @@ class PlantNode(Node):
             return
         stamp_ns = ns_from_stamp(message.header.stamp)
         if self.mode == 'realtime':
-            self.force = force
-            self.command_received_at = time.monotonic() if received_at is None else received_at
+            published = -1 if self.pending_stamp_ns is None else self.pending_stamp_ns
+            if not self.freshness.offer(Command(stamp_ns, force), published):
+                # It answers no state of this run since the start or the last reset (or one
+                # not published yet), or one older than the command held.
+                self.stats.ignored_commands += 1
+                return
+            received_at = time.monotonic() if received_at is None else received_at
+            self.heard_at = received_at if self.heard_at is None else max(self.heard_at,
+                                                                          received_at)
             self.command_stamp_ns = stamp_ns
             return
         if (stamp_ns != self.pending_stamp_ns or self.paused or self.finished
@@ -466,7 +493,12 @@ class PlantNode(Node):
             self.stats.ignored_commands += 1
             return
         self.command_stamp_ns = stamp_ns
-        self.command_received_at = time.monotonic()
+        now = time.monotonic()
+        if self.last_step_at is not None:
+            # Lockstep's period: the wall time of one step of the loop, state to state.
+            self.stats.periods.append(now - self.last_step_at)
+        self.last_step_at = now
+        self._publish_applied(Applied(force, 0, APPLIED_FRESH))
         if self._advance(force):
             self._publish_state()
 
@@ -493,6 +525,17 @@ class PlantNode(Node):
     def _done(self) -> bool:
         return self.duration > 0.0 and self.plant.time >= self.duration - 0.5 / self.rate_hz
 
+    def _publish_applied(self, applied: Applied) -> None:
+        """Publish what the tick from the current state holds (``/plant/applied``)."""
+        message = self.applied_message
+        sec, nanosec = divmod(self.plant.stamp_ns, 1_000_000_000)
+        message.header.stamp.sec = sec
+        message.header.stamp.nanosec = nanosec
+        message.vector.x = applied.force
+        message.vector.y = applied.delay_s
+        message.vector.z = float(applied.code)
+        self.applied_publisher.publish(message)
+
     def _publish_state(self) -> None:
         stamp_ns = self.plant.stamp_ns
         clock = ClockMessage()
@@ -506,9 +549,10 @@ class PlantNode(Node):
             self.status = 'finished'
             self.get_logger().info(f'duration reached at t = {self.plant.time:.6f} s')
 
-    def _locked_command(self, message: WrenchStamped) -> None:
+    def _locked_commands(self, messages) -> None:
         with self.lock:
-            self._on_command(message)
+            for message in messages:
+                self._on_command(message)
 
     def _on_lockstep_watchdog(self):
         with self.lock:
@@ -579,44 +623,85 @@ class PlantNode(Node):
         if self.paused or self.finished:
             self.status = 'paused' if self.paused else 'finished'
             return
+        if not self.started:
+            self._realtime_gate(now)
+            return
         if self.wall_start is None:
+            # The loop (re)starts from the state last published, whose answer may be held.
             self.wall_start = now
             self.tick_at_start = self.plant.tick
+            self.heard_at = now if self.heard_at is None else self.heard_at
             self.status = 'running'
-            self._publish_state()
             return
         due = self.tick_at_start + int((now - self.wall_start) * self.rate_hz)
         if due - self.plant.tick > 1:
             stats.late_ticks += due - self.plant.tick - 1
         # The controller's silence is counted from the last state it was given, so that a late
-        # tick (the plant's own stall, during which no state went out) does not drop the held
-        # command: the missed ticks are integrated with it, as in real time.
-        stale = (self.command_received_at is None
-                 or self.pending_since - self.command_received_at > self.command_timeout)
-        if stale != self.holding_zero:
-            self._on_command_stream_change(stale, now)
+        # tick (the plant's own stall, during which no state went out) is not silence.
+        silent = self.pending_since - self.heard_at > self.command_timeout
+        if silent != self.silent:
+            self._on_silence_change(silent)
         while self.plant.tick < due and not self.finished:
-            force = self.force
-            if stale:
-                force = 0.0
+            applied = self.freshness.apply(self.plant.stamp_ns)
+            self.delays.add(applied)
+            if applied.code == APPLIED_STALE:
                 stats.stale_commands += 1
-            if not self._advance(force):
+            elif applied.code == APPLIED_NONE:
+                stats.no_command_ticks += 1
+            self._publish_applied(applied)
+            if not self._advance(applied.force):
                 break
             self._publish_state()
 
-    def _on_command_stream_change(self, stale: bool, now: float) -> None:
-        """Log when the realtime plant starts and stops holding f = 0 for want of commands."""
-        self.holding_zero = stale
-        if stale and self.command_received_at is not None:
+    def _realtime_gate(self, now: float) -> None:
+        """
+        Before the first tick: publish the first state until the controller has answered it.
+
+        The loop must not start silent (f = 0 held while the controller is still connecting).
+        The state goes out once ``min_subscribers`` matched, again when one more matches, and
+        every ``RESEND_PERIOD`` for a controller whose subscription matched before its
+        command publisher did.
+        """
+        matched = self.state_publisher.get_subscription_count()
+        if matched < self.min_subscribers:
+            self._set_status(f'waiting for subscribers: {matched} of {self.min_subscribers} '
+                             f'on {STATE_TOPIC}')
+            return
+        if self.freshness.held is not None:
+            self.started = True
+            self.wall_start = now
+            self.tick_at_start = self.plant.tick
+            self.heard_at = now
+            self._set_status('running')
+            self.get_logger().info(
+                f'the controller answered the state stamped {self.pending_stamp_ns / 1e9:.6f} '
+                's: the loop runs')
+            return
+        if (self.pending_stamp_ns is None or matched > self.gate_matched
+                or now - self.pending_since > RESEND_PERIOD):
+            # Again at once for a subscriber that matched since (the controller, maybe).
+            self.gate_matched = matched
+            self._publish_state()
+        controllers = self.count_publishers(COMMAND_TOPIC)
+        if controllers == 0:
+            self._set_status(f'waiting for a controller (no publisher on {COMMAND_TOPIC})')
+        else:
+            self._set_status(f'waiting for the controller to answer the state stamped '
+                             f'{self.pending_stamp_ns / 1e9:.6f} s')
+
+    def _on_silence_change(self, silent: bool) -> None:
+        """Log when the realtime controller goes silent for over ``command_timeout``, and back."""
+        self.silent = silent
+        if silent:
             self.get_logger().warn(
-                f'no command for {self.pending_since - self.command_received_at:.3f} s after '
-                f'a state (command_timeout {self.command_timeout:g} s): holding f = 0 from '
-                f't = {self.plant.time:.6f} s')
-        elif not stale and self.zero_since is not None:
+                f'no command for {self.pending_since - self.heard_at:.3f} s after a state '
+                f'(command_timeout {self.command_timeout:g} s): holding f = 0 once the last '
+                f'command is older than max_command_delay, from t = {self.plant.time:.6f} s')
+        elif self.silent_since is not None:
             self.get_logger().info(
                 f'commands again at t = {self.plant.time:.6f} s after '
-                f'{self.plant.time - self.zero_since:.3f} s with f = 0')
-        self.zero_since = self.plant.time if stale else None
+                f'{self.plant.time - self.silent_since:.3f} s of silence')
+        self.silent_since = self.plant.time if silent else None
 
     def _set_status(self, status: str) -> None:
         """Set the status the diagnostics report; log a waiting one when it first appears."""
@@ -643,22 +728,42 @@ class PlantNode(Node):
         def quantile(q):
             return periods[min(len(periods) - 1, int(q * len(periods)))] if periods else 0.0
 
-        age = (now - self.command_received_at) if self.command_received_at else math.inf
+        silence = (self.pending_since - self.heard_at) if self.heard_at is not None else math.inf
+        delays = self.delays.report()
+        # How far the simulation is behind the wall clock (realtime): the ticks due and not
+        # integrated yet. A plant that keeps up is at most a tick behind.
+        behind = 0.0
+        if (self.mode == 'realtime' and self.wall_start is not None and not self.paused
+                and not self.finished and self.failure is None):
+            due = self.tick_at_start + int((now - self.wall_start) * self.rate_hz)
+            behind = max(0, due - self.plant.tick) / self.rate_hz
         level = DiagnosticStatus.OK
         message = self.status
         if self.failure is not None:
             level = DiagnosticStatus.ERROR
-        elif self.mode == 'realtime' and self.holding_zero and not self.paused:
+        elif self.mode == 'realtime' and self.silent and not self.paused:
             level = DiagnosticStatus.WARN
-            message = f'{self.status}; no command for {age:.3f} s: holding f = 0'
+            message = f'{self.status}; no command for {silence:.3f} s: holding f = 0'
         elif self.status.startswith('waiting'):
             level = DiagnosticStatus.WARN
+        elif self.mode == 'realtime' and delays['window_ticks'] and (
+                delays['fresh_share'] < FRESH_SHARE_WARN):
+            level = DiagnosticStatus.WARN
+            message = (f'{self.status}; only {100 * delays["fresh_share"]:.0f} % of the ticks '
+                       f'held a fresh command (max_command_delay '
+                       f'{self.freshness.max_delay_ns / 1e9:g} s)')
+        elif behind > BEHIND_WARN:
+            level = DiagnosticStatus.WARN
+            message = f'{self.status}; {behind:.3f} s behind the wall clock'
         figures = {
             'mode': self.mode, 'rate_hz': self.rate_hz, 'achieved_rate_hz': achieved,
             'period_p50_s': quantile(0.5), 'period_p99_s': quantile(0.99),
             'period_max_s': periods[-1] if periods else 0.0,
             'late_ticks': stats.late_ticks, 'ticks': stats.ticks,
-            'command_age_s': age, 'stale_commands': stats.stale_commands,
+            'command_silence_s': silence, 'stale_commands': stats.stale_commands,
+            'no_command_ticks': stats.no_command_ticks,
+            'max_command_delay_s': self.freshness.max_delay_ns / 1e9,
+            'behind_s': behind, **delays,
             'rejected_commands': stats.rejected_commands,
             'ignored_commands': stats.ignored_commands,
             'sim_time_s': self.plant.time, 'paused': self.paused, 'finished': self.finished,

@@ -2,9 +2,9 @@
 The recorder node: the loop's topics into one MCAP file that ``ros2 bag`` and Foxglove open.
 
 Subscribes, serialized (``raw=True``: no message is deserialized), to ``topics`` (default
-/plant/state, /controller/command, /clock, /diagnostics, /parameter_events) and writes
-``output`` as rosbag2_storage_mcap does (``impact_sim_ros.core.mcap_writer``), plus rosbag2's
-``metadata.yaml`` beside it (``metadata_yaml``), which makes the folder a rosbag2 bag.
+/plant/state, /controller/command, /plant/applied, /clock, /diagnostics, /parameter_events)
+and writes ``output`` as rosbag2_storage_mcap does (``impact_sim_ros.core.mcap_writer``), plus
+rosbag2's ``metadata.yaml`` beside it (``metadata_yaml``), which makes the folder a rosbag2 bag.
 
 Self-describing. At the start the full parameter sets of ``plant_node`` and
 ``controller_node`` are fetched through their parameter services (list_parameters, then
@@ -58,6 +58,7 @@ from typing import Dict, List, Optional
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from impact_sim_ros.core.mcap_writer import (
     BAG_METADATA_FILE, COMPRESSIONS, McapRecording, qos_profile)
+from impact_sim_ros.core.realtime import APPLIED_TOPIC, APPLIED_TYPE
 from impact_sim_ros.nodes.interface import (
     CLOCK_TOPIC, COMMAND_TOPIC, DIAGNOSTICS_TOPIC, STATE_TOPIC)
 from impact_sim_ros.nodes.lifecycle import diagnostics, PolledGroup
@@ -73,12 +74,13 @@ from rclpy.qos import (
 from rclpy.signals import SignalHandlerOptions
 
 PARAMETER_EVENTS_TOPIC = '/parameter_events'
-DEFAULT_TOPICS = (STATE_TOPIC, COMMAND_TOPIC, CLOCK_TOPIC, DIAGNOSTICS_TOPIC,
+DEFAULT_TOPICS = (STATE_TOPIC, COMMAND_TOPIC, APPLIED_TOPIC, CLOCK_TOPIC, DIAGNOSTICS_TOPIC,
                   PARAMETER_EVENTS_TOPIC)
 # Types of the loop's topics, so that they are subscribed before any publisher exists.
 KNOWN_TYPES = {
     STATE_TOPIC: 'sensor_msgs/msg/JointState',
     COMMAND_TOPIC: 'geometry_msgs/msg/WrenchStamped',
+    APPLIED_TOPIC: APPLIED_TYPE,
     CLOCK_TOPIC: 'rosgraph_msgs/msg/Clock',
     DIAGNOSTICS_TOPIC: 'diagnostic_msgs/msg/DiagnosticArray',
     PARAMETER_EVENTS_TOPIC: 'rcl_interfaces/msg/ParameterEvent',
@@ -87,7 +89,7 @@ PARAMETERS_METADATA = 'impact_sim_ros.parameters'
 # What the plant and the controller publish for the loop, by the prefix of their parameters:
 # the recorder is ready only once it has matched a publisher of each that it records.
 LOOP_PUBLISHED_TYPES = {
-    'plant': (KNOWN_TYPES[STATE_TOPIC], KNOWN_TYPES[CLOCK_TOPIC]),
+    'plant': (KNOWN_TYPES[STATE_TOPIC], KNOWN_TYPES[APPLIED_TOPIC], KNOWN_TYPES[CLOCK_TOPIC]),
     'controller': (KNOWN_TYPES[COMMAND_TOPIC],),
 }
 SPECS = (
