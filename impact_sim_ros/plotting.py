@@ -3,7 +3,8 @@ Figures of a simulation in the layout of the paper's Figs. 2-6, written as PNG.
 
 The figure stacks panels on one time axis: x1 and x2 [m], the contact force fw [N] and the
 Lyapunov function V [J] on a log axis, with every contact interval shaded in all of them. Any
-number of extra panels (``Panel``) can be stacked below, e.g. dV/dt from a log analysis.
+number of extra panels (``Panel``) can be stacked below, e.g. dV/dt from a log analysis, each
+with an optional text box (``Panel.note``).
 
 Only matplotlib's object-oriented API with the Agg canvas is used: no pyplot, so no global
 figure registry, no GUI backend and no interference with a caller that uses pyplot itself.
@@ -46,12 +47,16 @@ class Panel:
         ``(legend label, values at t)`` per curve; a label of ``''`` gets no legend entry.
     yscale : str
         ``'linear'`` or ``'log'``; on a log axis non-positive values are left out.
+    note : str
+        Text drawn in a box in the panel's upper left corner (e.g. a verdict and its
+        figures); '' for none.
 
     """
 
     ylabel: str
     curves: Tuple[Tuple[str, object], ...]
     yscale: str = 'linear'
+    note: str = ''
 
     def __post_init__(self):
         if self.yscale not in ('linear', 'log'):
@@ -184,6 +189,12 @@ def draw_panel(ax, t, panel: Panel) -> None:
     ax.set_ylabel(panel.ylabel)
     if labelled:
         ax.legend(loc='upper right', fontsize='small')
+    if panel.note:
+        # Upper left: the legend takes the upper right.
+        ax.text(0.01, 0.95, panel.note, transform=ax.transAxes, ha='left', va='top',
+                fontsize='small', zorder=5,
+                bbox={'boxstyle': 'round', 'facecolor': 'white', 'edgecolor': '0.6',
+                      'alpha': 0.9})
 
 
 def _check_lengths(t: np.ndarray, **series) -> None:

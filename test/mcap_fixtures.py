@@ -5,15 +5,20 @@ A lockstep run publishes state k (stamp k / rate) and waits for the command answ
 is the control law at that state; the plant then holds that force for one tick. ``run_from_result``
 takes these from a ``simulate(..., control='sampled')`` result sampled at the tick rate;
 ``lockstep_run`` steps the core ``Plant`` itself (the code path of the plant node), which also
-allows parameter changes during the run; ``realtime_run`` steps it as the realtime plant node
-does, stalls and catch-up bursts included, with the recorder's receive times. ``write_log``
+allows parameter changes during the run; ``realtime_run`` steps it as the realtime plant nodes
+before ``/plant/applied`` did, stalls and catch-up bursts included, with the recorder's receive
+times; ``delayed_run`` steps it with the force from state k - d chosen by the plant node's rule
+(``core.realtime.CommandFreshness``) and records what each tick held, as the plant publishes it
+on ``/plant/applied`` (``with_applied`` adds those of a lockstep run). ``write_log``
 writes what the recorder would: profile ``ros2``, ``ros2msg`` schemas from
 ``msgdefs.full_definition``, CDR payloads, channel metadata ``offered_qos_profiles``, the
 ``impact_sim_ros.parameters`` metadata at the start, /clock, /diagnostics and
 /parameter_events, and rosbag2's ``rosbag2`` metadata record at the end.
 
-State and command payloads are built from a template with numpy (fast); the templates' field
-offsets are checked against mcap_ros2's encoder in the tests.
+State, command and applied payloads are built from a template with numpy (fast); the
+templates' field offsets are checked against mcap_ros2's encoder in the tests. A run's
+``/plant/applied`` messages are written only if it has them (``Run.applied``): the other logs
+are those recorded before the plant published it.
 """
 
 from dataclasses import dataclass, field, replace
@@ -25,6 +30,9 @@ from typing import Dict, List, Optional, Sequence, Tuple
 from impact_sim_ros.core.control import control_force
 from impact_sim_ros.core.msgdefs import full_definition
 from impact_sim_ros.core.plant import Plant, tick_stamp_ns
+from impact_sim_ros.core.realtime import (
+    APPLIED_FRESH, APPLIED_TOPIC, APPLIED_TYPE, Command, CommandFreshness,
+    DEFAULT_MAX_COMMAND_DELAY, max_delay_ns)
 from impact_sim_ros.core.scenario import preset
 from impact_sim_ros.core.simulation import simulate
 from mcap.writer import CompressionType, Writer
@@ -43,7 +51,10 @@ TOPICS = {
     '/clock': CLOCK_TYPE,
     '/diagnostics': DIAGNOSTICS_TYPE,
     '/parameter_events': PARAMETER_EVENT_TYPE,
+    APPLIED_TOPIC: APPLIED_TYPE,
 }
+# The topics of a log recorded before the plant published /plant/applied.
+LEGACY_TOPICS = tuple(topic for topic in TOPICS if topic != APPLIED_TOPIC)
 FRAME = 'world'
 WALL_START_NS = 1_700_000_000_000_000_000
 # Byte offsets in the payloads (CDR header included) of the templates below.
@@ -51,6 +62,8 @@ STATE_SIZE = 124
 STATE_POSITION, STATE_VELOCITY, STATE_EFFORT = 60, 84, 108
 COMMAND_SIZE = 76
 COMMAND_FORCE = 28
+APPLIED_SIZE = 52
+APPLIED_VECTOR = 28
 QOS_YAML = """\
 - history: keep_last
   depth: 1000
@@ -97,6 +110,13 @@ class Run:
     state_receipt_ns: Optional[np.ndarray] = None
     command_receipt_ns: Optional[np.ndarray] = None
     held_command: Optional[np.ndarray] = None
+    # What the plant held over each tick k (from state k to k + 1), as ``/plant/applied`` says:
+    # rows (f, delay [s] or NaN, code); None: a log recorded before the plant published it.
+    applied: Optional[np.ndarray] = None
+    # Per state, whether its command was published (None: all were).
+    answered: Optional[np.ndarray] = None
+    # The plant's max_command_delay [s], for the parameters record (None: not recorded).
+    max_command_delay: Optional[float] = None
 
     def __len__(self) -> int:
         return int(self.stamp_ns.size)
@@ -105,7 +125,8 @@ class Run:
         """Return a copy with some arrays replaced (the others copied)."""
         names = ('stamp_ns', 'x1', 'v1', 'x2', 'v2', 'fw', 'force')
         values = {name: np.array(arrays.get(name, getattr(self, name))) for name in names}
-        for name in ('state_receipt_ns', 'command_receipt_ns', 'held_command'):
+        for name in ('state_receipt_ns', 'command_receipt_ns', 'held_command', 'applied',
+                     'answered'):
             value = arrays.get(name, getattr(self, name))
             if value is not None:
                 values[name] = np.array(value)
@@ -224,6 +245,75 @@ def realtime_run(scenario, duration: float, rate: float = 1000.0,
                command_receipt_ns=published + latency_ns, held_command=held_command)
 
 
+def with_applied(run: Run) -> Run:
+    """Return a lockstep ``run`` with its ``/plant/applied``: each tick the command, delay 0."""
+    ticks = len(run) - 1
+    applied = np.column_stack([run.force[:ticks], np.zeros(ticks),
+                               np.full(ticks, float(APPLIED_FRESH))])
+    return run.copy(applied=applied)
+
+
+def delayed_run(scenario, duration: float, rate: float = 1000.0, delay: int = 1, *,
+                max_command_delay: float = DEFAULT_MAX_COMMAND_DELAY,
+                lost: Sequence[Tuple[int, int]] = (), wait_for_first: bool = True) -> Run:
+    """
+    Step the core ``Plant`` with a loop delay of ``delay`` ticks and the plant node's rules.
+
+    The command answering state j (the control law at it) reaches the plant just before tick
+    j + ``delay``, except those answering the states of a ``lost`` range ``(first, stop)``,
+    which the controller never publishes. At each tick the plant offers what came to
+    ``CommandFreshness`` (``max_command_delay`` [s]) and holds what it decides; that decision
+    is the tick's ``/plant/applied`` row. With ``wait_for_first`` the loop starts once the
+    answer to state 0 came (the realtime node: ticks 0 .. delay - 1 hold it, fresh while it is
+    recent enough); without, ticks before ``delay`` hold f = 0 (code none), the loop of
+    ``MODEL.md``. Wall clock: state k is published at k / rate + 20 us (later by the wait for
+    the first answer from state 1 on), the command answering state j is received half a tick
+    before tick j + ``delay`` (0.4 tick after its state for ``delay`` 0), each applied message
+    just before the state it leads to.
+    """
+    plant = Plant(scenario.plant, scenario.initial, rate)
+    gains = scenario.gains
+    ticks = int(round(duration * rate))
+    period_ns = int(round(1e9 / rate))
+    rule = CommandFreshness(max_delay_ns(max_command_delay))
+    answered = np.ones(ticks + 1, dtype=bool)
+    for first, stop in lost:
+        answered[first:stop] = False
+    rows, stamps = [], []
+    applied = np.empty((ticks, 3))
+    held_command = np.full(ticks, -1, dtype=np.int64)
+
+    def record() -> None:
+        x, fw = plant.state, plant.fw
+        rows.append((x[0], x[1], x[2], x[3], fw, control_force(x[0], x[1], fw, gains)))
+        stamps.append(plant.stamp_ns)
+
+    record()
+    newest = -1  # the state whose command the plant has
+    for k in range(ticks):
+        j = k - delay
+        if j < 0 and wait_for_first:
+            j = 0
+        if j >= 0 and answered[j] and rule.offer(Command(stamps[j], rows[j][5]), stamps[-1]):
+            newest = j
+        decision = rule.apply(stamps[k])
+        applied[k] = (decision.force, decision.delay_s, decision.code)
+        if decision.code == APPLIED_FRESH:
+            held_command[k] = newest
+        plant.step(decision.force)
+        record()
+    out = np.array(rows)
+    lag = int(round((delay - 0.5) * period_ns)) if delay >= 1 else int(0.4 * period_ns)
+    published = np.arange(ticks + 1, dtype=np.int64) * period_ns + 20_000
+    if wait_for_first and delay >= 1:
+        published[1:] += lag  # the timer starts when the answer to state 0 came
+    return Run(scenario=scenario, rate=rate, stamp_ns=np.array(stamps, dtype=np.int64),
+               x1=out[:, 0], v1=out[:, 1], x2=out[:, 2], v2=out[:, 3], fw=out[:, 4],
+               force=out[:, 5], state_receipt_ns=published + 20_000,
+               command_receipt_ns=published + lag, held_command=held_command,
+               applied=applied, answered=answered, max_command_delay=max_command_delay)
+
+
 @functools.lru_cache(maxsize=None)
 def encoders() -> Dict[str, object]:
     """mcap_ros2 CDR encoders for the log's types, from msgdefs.full_definition."""
@@ -248,6 +338,12 @@ def command_message(stamp_ns: int, force) -> dict:
     zero = {'x': 0.0, 'y': 0.0, 'z': 0.0}
     return {'header': {'stamp': _stamp(stamp_ns), 'frame_id': FRAME},
             'wrench': {'force': {'x': float(force), 'y': 0.0, 'z': 0.0}, 'torque': zero}}
+
+
+def applied_message(stamp_ns: int, force, delay, code) -> dict:
+    """Return the Vector3Stamped of the plant node's ``/plant/applied``, for mcap_ros2."""
+    return {'header': {'stamp': _stamp(stamp_ns), 'frame_id': FRAME},
+            'vector': {'x': float(force), 'y': float(delay), 'z': float(code)}}
 
 
 def _stamp_bytes(matrix: np.ndarray, stamp_ns: np.ndarray) -> None:
@@ -281,7 +377,18 @@ def command_payloads(run: Run) -> np.ndarray:
     return matrix
 
 
-def parameters_metadata(scenario, rate: float, mode: str = 'lockstep') -> Dict[str, str]:
+def applied_payloads(run: Run) -> np.ndarray:
+    """Return the ``/plant/applied`` payloads of ``run.applied``, a (ticks, 52) uint8 matrix."""
+    template = bytes(encoders()[APPLIED_TYPE](applied_message(0, 0.0, 0.0, 0)))
+    rows = run.applied
+    matrix = np.tile(np.frombuffer(template, dtype=np.uint8), (len(rows), 1))
+    _stamp_bytes(matrix, run.stamp_ns[:len(rows)])
+    _doubles(matrix, APPLIED_VECTOR, rows[:, 0], rows[:, 1], rows[:, 2])
+    return matrix
+
+
+def parameters_metadata(scenario, rate: float, mode: str = 'lockstep',
+                        max_command_delay: Optional[float] = None) -> Dict[str, str]:
     """Return the ``impact_sim_ros.parameters`` record the recorder writes when it starts."""
     values = {f'plant.{k}': repr(float(v)) for k, v in scenario.plant.to_dict().items()}
     for name, attribute in (('x1_0', 'x1'), ('v1_0', 'v1'), ('x2_0', 'x2'), ('v2_0', 'v2')):
@@ -289,6 +396,8 @@ def parameters_metadata(scenario, rate: float, mode: str = 'lockstep') -> Dict[s
     values['plant.rate_hz'] = repr(float(rate))
     values['plant.mode'] = mode
     values['plant.command_timeout'] = repr(0.05)
+    if max_command_delay is not None:
+        values['plant.max_command_delay'] = repr(float(max_command_delay))
     values.update({f'controller.{k}': repr(float(v)) for k, v in scenario.gains.to_dict().items()})
     return values
 
@@ -325,7 +434,8 @@ def write_log(target, run: Run, *, topics: Optional[Sequence[str]] = None,
     run : Run
         The states and commands.
     topics : sequence of str, optional
-        Topics to write (default all of ``TOPICS``).
+        Topics to write (default all of ``TOPICS``; ``/plant/applied`` only if the run has
+        ``applied`` rows).
     parameters : bool
         Write the ``impact_sim_ros.parameters`` metadata record.
     chunk_size, compression
@@ -346,7 +456,10 @@ def write_log(target, run: Run, *, topics: Optional[Sequence[str]] = None,
         Message counts per topic.
 
     """
-    topics = list(TOPICS) if topics is None else list(topics)
+    if topics is None:
+        topics = [topic for topic in TOPICS
+                  if topic != APPLIED_TOPIC or run.applied is not None]
+    topics = list(topics)
     stream = open(target, 'wb') if isinstance(target, (str, os.PathLike)) else target
     writer = Writer(stream, chunk_size=chunk_size, compression=compression, **writer_options)
     writer.start(profile='ros2', library='rosbag2_storage_mcap (impact_sim_ros test fixture)')
@@ -358,8 +471,11 @@ def write_log(target, run: Run, *, topics: Optional[Sequence[str]] = None,
         channels[topic] = writer.register_channel(
             topic, 'cdr', schema, metadata={'offered_qos_profiles': QOS_YAML})
     if parameters:
+        # The plant's max_command_delay only where the run has one (tests patch this function
+        # with the three-argument form).
+        delay = () if run.max_command_delay is None else (run.max_command_delay,)
         writer.add_metadata('impact_sim_ros.parameters',
-                            parameters_metadata(run.scenario, run.rate, mode))
+                            parameters_metadata(run.scenario, run.rate, mode, *delay))
     counts = dict.fromkeys(topics, 0)
     sequence = dict.fromkeys(topics, 0)
     # A realtime run's messages are written in the order the recorder received them.
@@ -382,6 +498,7 @@ def write_log(target, run: Run, *, topics: Optional[Sequence[str]] = None,
 
     states = state_payloads(run)
     commands = command_payloads(run)
+    applied = applied_payloads(run) if run.applied is not None else np.empty((0, 0))
     extras: Dict[int, List[Tuple[str, bytes]]] = {}
     for topic, tick, payload in extra_messages:
         extras.setdefault(int(tick), []).append((topic, payload))
@@ -404,7 +521,13 @@ def write_log(target, run: Run, *, topics: Optional[Sequence[str]] = None,
             add(topic, wall + 30_000, payload)
         answered = (WALL_START_NS + int(run.command_receipt_ns[k]) if timed
                     else wall + 60_000)
-        add('/controller/command', answered, commands[k].tobytes())
+        if run.answered is None or run.answered[k]:
+            add('/controller/command', answered, commands[k].tobytes())
+        if k < min(len(applied), len(run) - 1):
+            # Published just before the state it leads to.
+            held = (WALL_START_NS + int(run.state_receipt_ns[k + 1]) - 1_000 if timed
+                    else wall + 70_000)
+            add(APPLIED_TOPIC, held, applied[k].tobytes())
         if k % ticks_per_second == 0:
             add('/diagnostics', wall + 80_000,
                 bytes(encode[DIAGNOSTICS_TYPE](_diagnostics(stamp))))

@@ -7,7 +7,8 @@ import subprocess
 import sys
 
 from impact_sim_ros.cli.main import main
-from mcap_fixtures import case_run, log_bytes, write_log, write_other_package_log
+from impact_sim_ros.core.scenario import preset
+from mcap_fixtures import case_run, delayed_run, log_bytes, write_log, write_other_package_log
 import numpy as np
 import pytest
 
@@ -57,8 +58,10 @@ def test_decrease_exits_0_with_json_and_plot(good_log, folder, capsys):
     assert data['verdict'] == 'decrease'
     assert data['samples'] == 20001
     assert len(data['impacts']) == len(case_run(3, 20.0).result.contact_intervals)
-    # Four stacked panels of 300 px: x, fw, V and dV/dt.
-    assert png_size(figure) == (1200, 1200)
+    # Five stacked panels of 300 px: x, fw, V, dV/dt and the hold work.
+    assert png_size(figure) == (1200, 1500)
+    assert data['loop']['source'] == 'lockstep commands'
+    assert 'hold:           hold share 0.00' in out
 
 
 def test_violation_exits_1(planted_log, capsys):
@@ -66,6 +69,34 @@ def test_violation_exits_1(planted_log, capsys):
     out, _ = capsys.readouterr()
     assert code == 1
     assert 'VIOLATED' in out and 'violation:    t = 0.2 s' in out
+
+
+@pytest.mark.parametrize('delay, code, verdict', [(1, 0, 'decrease'), (100, 1, 'degraded')])
+def test_realtime_loop_exit_codes(folder, capsys, delay, code, verdict):
+    # Case 3 at 1 kHz with the command of state k - d held in tick k, as /plant/applied says.
+    path = folder / f'realtime_d{delay}.mcap'
+    write_log(path, delayed_run(preset(3), 10.0, 1000.0, delay, max_command_delay=1.0),
+              mode='realtime')
+    report = folder / f'realtime_d{delay}.json'
+    figure = folder / f'realtime_d{delay}.png'
+    assert main(['analyze', str(path), '--json', str(report), '--plot', str(figure)]) == code
+    out, err = capsys.readouterr()
+    assert err == ''
+    data = json.loads(report.read_text())
+    loop = data['loop']
+    assert data['verdict'] == verdict
+    assert loop['source'] == '/plant/applied'
+    assert loop['command_delay_p99_ticks'] == pytest.approx(delay, rel=1e-12)
+    assert loop['fresh_share'] == 1.0
+    assert png_size(figure) == (1200, 1500)
+    if verdict == 'decrease':
+        assert 'verdict:        V decreases' in out
+        assert loop['hold_share'] < 0.07 and loop['degraded_by'] == []
+    else:
+        assert 'verdict:        DEGRADED' in out
+        assert loop['hold_share'] > 0.25 and loop['degraded_by'] == ['hold_share']
+        assert f'hold share {loop["hold_share"]:.3g} > 0.25' in out
+        assert 'command delay p50 100, p99 100, max 100 tick(s)' in out
 
 
 def assert_unusable(argv, capsys, expected):

@@ -258,8 +258,16 @@ def test_realtime_catch_up_burst_after_a_stall_is_no_violation(tmp_path, stalled
     assert np.count_nonzero(old) > 1000
     assert np.all(held[300:420] == 300)
     analysis = analyse_run(stalled_run, tmp_path / 'stall.mcap', mode='realtime')
-    assert analysis.verdict == 'decrease', analysis.summary()
-    assert any('realtime log' in warning for warning in analysis.warnings)
+    assert analysis.violation_count == 0, analysis.summary()
+    assert any('realtime log without /plant/applied' in warning
+               for warning in analysis.warnings)
+    # No violation, but a degraded loop: from the stall on it holds commands 120 ticks old,
+    # and case 2 at a delay of 100 ticks puts in about all the collisions take out. The
+    # share is the candidate check's estimate (the log does not record the held forces).
+    assert analysis.verdict == 'degraded', analysis.summary()
+    assert analysis.loop['degraded_by'][0] == 'hold_share'
+    assert analysis.loop['hold_share_estimated']
+    assert analysis.loop['hold_share'] > 0.5
     # As a lockstep log (the command answering state k held in tick k) it is no valid run.
     assert analyse_run(stalled_run, tmp_path / 'stall_lockstep.mcap',
                        mode='lockstep').verdict == 'violated'
@@ -282,7 +290,11 @@ def test_realtime_commands_count_from_their_receipt(tmp_path):
     # the log (the recorder's receive times) explains every tick. Logged as received 30 ms
     # later than the plant used them, the commands held cannot explain the ticks any more.
     run = realtime_run(preset(2), 2.0, answer_latency=0.02)
-    assert analyse_run(run, tmp_path / 'late.mcap', mode='realtime').verdict == 'decrease'
+    late = analyse_run(run, tmp_path / 'late.mcap', mode='realtime')
+    # Explained, though degraded: a 20-tick delay in case 2 (no dampers) undoes half of what
+    # the collisions dissipate (module docstring of log_analysis: 0.52).
+    assert late.violation_count == 0
+    assert late.verdict == 'degraded' and late.loop['degraded_by'] == ['hold_share']
     shifted = run.copy(command_receipt_ns=run.command_receipt_ns + 30_000_000)
     analysis = analyse_run(shifted, tmp_path / 'shifted.mcap', mode='realtime')
     assert analysis.verdict == 'violated'

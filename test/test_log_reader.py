@@ -8,12 +8,15 @@ from impact_sim_ros.core import log_reader
 from impact_sim_ros.core.log_reader import LogError, read_log, scan_log
 from impact_sim_ros.core.msgdefs import (
     DefinitionNotFoundError, DELIMITER, field_dependencies, full_definition)
+from impact_sim_ros.core.realtime import (
+    APPLIED_FRESH, APPLIED_NONE, APPLIED_STALE, APPLIED_TOPIC, APPLIED_TYPE)
+from impact_sim_ros.core.scenario import preset
 from mcap.records import Schema
 from mcap.writer import CompressionType, IndexType
 from mcap_fixtures import (
-    case_run, command_message, command_payloads, encoders, lockstep_run, log_bytes,
-    state_message, state_payloads, STATE_POSITION, STATE_VELOCITY, write_log,
-    write_other_package_log)
+    applied_message, applied_payloads, APPLIED_SIZE, APPLIED_VECTOR, case_run, command_message,
+    command_payloads, delayed_run, encoders, lockstep_run, log_bytes, state_message,
+    state_payloads, STATE_POSITION, STATE_VELOCITY, write_log, write_other_package_log)
 from mcap_ros2.decoder import DecoderFactory
 from mcap_ros2.reader import read_ros2_messages
 import numpy as np
@@ -23,7 +26,7 @@ from rosbags.typesys.msg import get_types_from_msg
 VENV_PREFIX = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), '.venv')
 LOG_TYPES = ('sensor_msgs/msg/JointState', 'geometry_msgs/msg/WrenchStamped',
              'rosgraph_msgs/msg/Clock', 'diagnostic_msgs/msg/DiagnosticArray',
-             'rcl_interfaces/msg/ParameterEvent')
+             'rcl_interfaces/msg/ParameterEvent', 'geometry_msgs/msg/Vector3Stamped')
 
 
 def delimited(text):
@@ -66,6 +69,8 @@ def test_dependencies_are_depth_first_in_set_order():
     assert delimited(full_definition('geometry_msgs/msg/WrenchStamped')) == [
         'geometry_msgs/Wrench', 'geometry_msgs/Vector3', 'std_msgs/Header',
         'builtin_interfaces/Time']
+    assert delimited(full_definition(APPLIED_TYPE)) == [
+        'geometry_msgs/Vector3', 'std_msgs/Header', 'builtin_interfaces/Time']
     assert delimited(full_definition('rcl_interfaces/msg/ParameterEvent')) == [
         'builtin_interfaces/Time', 'rcl_interfaces/Parameter', 'rcl_interfaces/ParameterValue']
 
@@ -425,6 +430,121 @@ def test_parameter_events_are_read(tmp_path):
     assert [(c.node, c.name, c.value) for c in changes] == [
         ('/controller', 'Kv', 6.0), ('/plant', 'k2', 400.0)]
     assert changes[0].log_time_ns < changes[1].log_time_ns
+
+
+# -- /plant/applied ----------------------------------------------------------------------------
+
+@pytest.fixture(scope='module')
+def applied_log(tmp_path_factory):
+    """Write a realtime log with all three codes: none at tick 0, stale while answers are lost."""
+    run = delayed_run(preset(2), 0.6, 1000.0, 1, lost=[(300, 350)], wait_for_first=False)
+    path = tmp_path_factory.mktemp('applied') / 'applied.mcap'
+    write_log(path, run, mode='realtime')
+    return run, str(path)
+
+
+def test_applied_decode_equals_mcap_ros2(applied_log):
+    run, path = applied_log
+    log = read_log(path)
+    assert log.warnings == []
+    assert log.topics[APPLIED_TOPIC] == APPLIED_TYPE
+    rows = []
+    for message in read_ros2_messages(path, topics=[APPLIED_TOPIC]):
+        stamp = message.ros_msg.header.stamp
+        vector = message.ros_msg.vector
+        assert message.ros_msg.header.frame_id == 'world'
+        rows.append((stamp.sec * 1_000_000_000 + stamp.nanosec, vector.x, vector.y, vector.z,
+                     message.log_time_ns))
+    stamp, force, delay, code, log_time = (np.array(column) for column in zip(*rows))
+    applied = log.applied
+    assert len(applied) == len(rows) == len(run) - 1
+    np.testing.assert_array_equal(applied.stamp_ns, stamp)
+    np.testing.assert_array_equal(applied.t, stamp / 1e9)
+    np.testing.assert_array_equal(applied.f, force)
+    np.testing.assert_array_equal(applied.delay_s, delay)  # NaN where code is none
+    np.testing.assert_array_equal(applied.code, code)
+    np.testing.assert_array_equal(applied.log_time_ns, log_time)
+    assert applied.code.dtype == np.int64 and applied.stamp_ns.dtype == np.int64
+    # And the fixture's rows: the stamp of the state each tick starts from.
+    np.testing.assert_array_equal(applied.stamp_ns, run.stamp_ns[:-1])
+    np.testing.assert_array_equal(applied.f, run.applied[:, 0])
+    assert set(applied.code.tolist()) == {APPLIED_FRESH, APPLIED_NONE, APPLIED_STALE}
+    assert np.isnan(applied.delay_s[applied.code == APPLIED_NONE]).all()
+    assert log.decode[APPLIED_TOPIC].vectorised == len(applied)
+
+
+def test_fixture_applied_payloads_are_mcap_ros2_encodings(applied_log):
+    run, _ = applied_log
+    matrix = applied_payloads(run)
+    assert matrix.shape == (len(run) - 1, APPLIED_SIZE)
+    encode = encoders()[APPLIED_TYPE]
+    for k in (0, 1, 320, len(run) - 2):
+        force, delay, code = run.applied[k]
+        assert matrix[k].tobytes() == bytes(encode(applied_message(run.stamp_ns[k], force,
+                                                                   delay, code)))
+    payload = bytes(encode(applied_message(7, 1.25, 2e-3, 2)))
+    assert struct.unpack_from('<3d', payload, APPLIED_VECTOR) == (1.25, 2e-3, 2.0)
+
+
+NAN, INF = float('nan'), float('inf')
+
+
+@pytest.mark.parametrize('vector, rule', [
+    ((0.5, 1e-3, 0.0), None),  # a valid one: decoded
+    ((0.0, NAN, 1.0), None),
+    ((0.0, 9e-3, 2.0), None),
+    ((0.0, 1e-3, 3.0), 'vector.z (the code) not 0 (fresh), 1 (none) or 2 (stale)'),
+    ((0.0, 1e-3, 0.5), 'vector.z (the code) not 0 (fresh), 1 (none) or 2 (stale)'),
+    ((0.0, 1e-3, NAN), 'vector.z (the code) not 0 (fresh), 1 (none) or 2 (stale)'),
+    ((NAN, 1e-3, 0.0), 'a non-finite vector.x (the force)'),
+    ((INF, 1e-3, 0.0), 'a non-finite vector.x (the force)'),
+    ((1.0, 9e-3, 2.0), 'vector.x (the force) != 0 with a code other than 0 (fresh)'),
+    ((1.0, NAN, 1.0), 'vector.x (the force) != 0 with a code other than 0 (fresh)'),
+    ((1.0, NAN, 0.0), 'vector.y (the delay) not finite with code 0 or 2'),
+    ((0.0, INF, 2.0), 'vector.y (the delay) not finite with code 0 or 2'),
+    ((1.0, -1e-3, 0.0), 'vector.y (the delay) < 0'),
+    ((0.0, 1e-3, 1.0), 'vector.y (the delay) not NaN with code 1'),
+])
+def test_bad_applied_messages_are_skipped(tmp_path, vector, rule):
+    run = delayed_run(preset(3), 0.05, 1000.0, 1)
+    # Between the applied messages of ticks 9 and 10 (written after state 10): in order.
+    odd_stamp = int(run.stamp_ns[9]) + 500_000
+    odd = bytes(encoders()[APPLIED_TYPE](applied_message(odd_stamp, *vector)))
+    path = tmp_path / 'odd_applied.mcap'
+    write_log(path, run, mode='realtime', extra_messages=[(APPLIED_TOPIC, 10, odd)])
+    log = read_log(str(path))
+    regular = np.isin(log.applied.stamp_ns, run.stamp_ns)
+    np.testing.assert_array_equal(log.applied.f[regular], run.applied[:, 0])
+    assert np.count_nonzero(regular) == len(run) - 1
+    skipped = [warning for warning in log.warnings if warning.startswith(APPLIED_TOPIC)]
+    if rule is None:
+        assert skipped == [] and len(log.applied) == len(run)
+        row = np.flatnonzero(log.applied.stamp_ns == odd_stamp)[0]
+        np.testing.assert_array_equal(
+            [log.applied.f[row], log.applied.delay_s[row], log.applied.code[row]], vector)
+    else:
+        assert len(skipped) == 1, log.warnings
+        assert skipped[0].startswith(f'{APPLIED_TOPIC}: skipped 1 message(s) with {rule}')
+        assert len(log.applied) == len(run) - 1
+
+
+def test_applied_repeats_and_absence(tmp_path):
+    run = delayed_run(preset(3), 0.05, 1000.0, 1, wait_for_first=False)
+    assert run.applied[0, 2] == APPLIED_NONE
+    repeat = applied_payloads(run)[0].tobytes()  # NaN delay: still identical
+    path = tmp_path / 'repeat_applied.mcap'
+    write_log(path, run, mode='realtime', extra_messages=[(APPLIED_TOPIC, 3, repeat)])
+    log = read_log(str(path))
+    np.testing.assert_array_equal(log.applied.stamp_ns, run.stamp_ns[:-1])
+    assert log.warnings == [f'{APPLIED_TOPIC}: 1 message(s) out of stamp order; sorted by '
+                            'stamp', f'{APPLIED_TOPIC}: dropped 1 message(s) with a repeated '
+                            'stamp (re-sent, identical)']
+    # A log recorded before the plant published the topic: no applied messages.
+    lockstep = tmp_path / 'lockstep.mcap'
+    write_log(lockstep, case_run(3, 20.0))
+    old = read_log(str(lockstep))
+    assert len(old.applied) == 0 and APPLIED_TOPIC not in old.topics
+    assert old.applied.code.dtype == np.int64 and APPLIED_TOPIC not in old.decode
 
 
 # -- truncation and unusable input -------------------------------------------------------------

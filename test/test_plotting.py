@@ -144,6 +144,19 @@ def test_extra_panels_are_stacked_below(tmp_path, no_warnings):
     assert axes[4].get_yscale() == 'log'
 
 
+def test_a_panel_note_is_a_text_box(no_warnings):
+    t, x1, x2, fw, V, _ = bouncing()
+    panels = [plotting.Panel('energy [J]', [('a', np.cumsum(V)), ('b', V)],
+                             note='verdict degraded\nhold share 0.85'),
+              plotting.Panel('dV/dt [W]', [('dV/dt', np.gradient(V, t))])]
+    figure = plotting.figure_from_arrays(t, x1, x2, fw, V, extra_panels=panels)
+    axes = figure.get_axes()
+    texts = [text for text in axes[3].texts if text.get_text()]
+    assert [text.get_text() for text in texts] == ['verdict degraded\nhold share 0.85']
+    assert texts[0].get_bbox_patch() is not None
+    assert not [text for text in axes[4].texts if text.get_text()]
+
+
 def test_plot_result_titles_scenario_and_control(tmp_path, no_warnings):
     t, x1, x2, fw, V, contact = bouncing()
     result = FakeResult(t=t, x1=x1, x2=x2, fw=fw, V=V,

@@ -172,6 +172,21 @@ def test_sampled_control_verdict_accounts_for_the_held_force():
     assert values['max_increase'] > 0.0
 
 
+def test_sampled_control_without_dissipation_is_degraded():
+    # Case 1 dissipates nothing: the zero-order hold's work, small as it is, is all V gets, and
+    # V grows. A loop the analysis calls degraded; the sweep names it so.
+    result = simulate(preset(1), duration=2.0, control='sampled', sample_rate=1000.0,
+                      output_rate=1000.0)
+    values = trajectory_metrics(result)
+    assert values['verdict'] == 'degraded'
+    assert values['V_ratio'] > 1.0
+    assert 'degraded' in metric('verdict').categories
+    # Case 3 at the same rate is not.
+    healthy = simulate(preset(3), duration=2.0, control='sampled', sample_rate=1000.0,
+                       output_rate=1000.0)
+    assert trajectory_metrics(healthy)['verdict'] == 'decrease'
+
+
 def test_sweep_in_sampled_control_samples_at_the_controller_rate():
     spec = small_spec('Kv=3:3:1', 'p=0.1:0.1:1', duration=1.0, control='sampled', rate=250.0)
     row = dict(zip(spec.columns, evaluate_point(spec, 0)))
@@ -268,11 +283,12 @@ def test_summary_best_points_are_stable_ones(tmp_path):
     summary = SummaryCollector(spec)
     summary.add(_row(spec, 0, verdict='violated', V_ratio=1e-9, settle_time=0.1))
     summary.add(_row(spec, 1, verdict='decrease', V_ratio=0.5, settle_time=3.0))
-    summary.add(_row(spec, 2, verdict='decrease', V_ratio=0.5, settle_time=math.inf))
+    # A degraded point (the sampled loop undoes the damping) is no best point either.
+    summary.add(_row(spec, 2, verdict='degraded', V_ratio=0.1, settle_time=math.inf))
     summary.add(_row(spec, 3, status='invalid'))
     result = summary.to_json(status='complete', wall_time=2.0, cluster='test', files=[])
     assert result['counts'] == {'points': 4, 'done': 4, 'ok': 3, 'invalid': 1, 'failed': 0}
-    assert result['verdicts'] == {'decrease': 2, 'violated': 1}
+    assert result['verdicts'] == {'decrease': 1, 'degraded': 1, 'violated': 1}
     assert result['best']['V_ratio'] == {'value': 0.5, 'index': 1,
                                          'parameters': {'Kv': 0.0, 'p': 1.0}}
     assert result['range']['V_ratio']['min']['index'] == 0

@@ -3,9 +3,10 @@
 
 Reads ``LOG.mcap`` (``impact_sim_ros.core.log_reader``), analyses it
 (``impact_sim_ros.core.log_analysis``), prints a summary, and optionally writes the full result
-as JSON and a figure. Exit code 0 when V decreases, 1 when the check finds a violation, 2 when
-the log (or an option) is unusable. A truncated log (killed recorder) is analysed up to its last
-complete record, with a warning on stderr.
+as JSON and a figure. Exit code 0 when V decreases, 1 when the check finds a violation or the
+loop is degraded (its held force undoes more than ``DEGRADED_SHARE`` of the damping, or V
+grew), 2 when the log (or an option) is unusable. A truncated log (killed recorder) is analysed
+up to its last complete record, with a warning on stderr.
 """
 
 import json
@@ -17,19 +18,23 @@ from impact_sim_ros.cli import read_log_file
 
 NAME = 'analyze'
 VIOLATED = 1
+DEGRADED = 1
 
 DESCRIPTION = """\
 Analyse a log recorded from the ROS loop (an MCAP file with /plant/state and
 /controller/command): the Lyapunov function V at every state, a per-sample check that V rises
 by no more than the held force's control-work mismatch explains (exit code 1 if it does), the
-energy balance, every contact with its restitution against (A15), and convergence. Parameters
-come from the log's impact_sim_ros.parameters metadata unless --params-file is given."""
+loop's command delay and hold share (exit code 1 if the loop is degraded: the held force's
+mismatch work is more than a quarter of the dissipation, or V grew), the energy balance, every
+contact with its restitution against (A15), and convergence. Parameters come from the log's
+impact_sim_ros.parameters metadata unless --params-file is given."""
 
 
 def add_parser(subparsers):
     """Add the ``analyze`` sub-parser to ``subparsers`` and return it."""
     parser = subparsers.add_parser(
-        NAME, help='analyse a recorded MCAP log (exit 0 decrease, 1 violated, 2 unusable)',
+        NAME, help='analyse a recorded MCAP log (exit 0 decrease, 1 degraded or violated, '
+                   '2 unusable)',
         description=DESCRIPTION)
     parser.add_argument('log', metavar='LOG.mcap', help='the recorded log')
     parser.add_argument(
@@ -41,7 +46,8 @@ def add_parser(subparsers):
         help='write the full analysis as JSON; parent directories are created')
     parser.add_argument(
         '--plot', metavar='FILE.png',
-        help='write the figure (x1, x2; fw; V on a log axis; dV/dt; contacts shaded) as PNG')
+        help='write the figure (x1, x2; fw; V on a log axis; dV/dt; the hold work against '
+             'the dissipation; contacts shaded) as PNG')
     return parser
 
 
@@ -55,16 +61,18 @@ def _read(path):
 
 
 def _plot(analysis, path) -> None:
-    from impact_sim_ros.core.log_analysis import dvdt_curves, impact_intervals
+    from impact_sim_ros.core.log_analysis import (
+        dvdt_curves, hold_curves, hold_note, impact_intervals)
     from impact_sim_ros.plotting import Panel, plot_arrays
     plant = analysis.params['plant']
     gains = analysis.params['controller']
     caption = '  '.join(f'{k}={v:g}' for k, v in {**plant, **gains}.items())
     title = (f'{os.path.basename(analysis.log["path"])}: verdict {analysis.verdict}'
              f'{" (truncated log)" if analysis.log["truncated"] else ""}\n{caption}')
-    panel = Panel('dV/dt [W]', dvdt_curves(analysis))
+    panels = (Panel('dV/dt [W]', dvdt_curves(analysis)),
+              Panel('energy of V [J]', hold_curves(analysis), note=hold_note(analysis)))
     plot_arrays(path, analysis.t, analysis.x1, analysis.x2, analysis.fw, analysis.V,
-                impact_intervals(analysis), title=title, extra_panels=(panel,))
+                impact_intervals(analysis), title=title, extra_panels=panels)
 
 
 def run(args) -> int:
@@ -107,4 +115,6 @@ def run(args) -> int:
     print(analysis.summary())
     for path in written:
         print(f'wrote:          {path}')
-    return 0 if analysis.ok else VIOLATED
+    if analysis.ok:
+        return 0
+    return DEGRADED if analysis.verdict == 'degraded' else VIOLATED

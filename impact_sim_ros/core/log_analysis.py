@@ -6,7 +6,10 @@ recorded state, with the parameters of the log's ``impact_sim_ros.parameters`` m
 a given scenario, which wins) and a new segment at every parameter change on
 ``/parameter_events``. It reports
 
-- the verdict of the per-sample decrease check (below), with every violation;
+- the verdict: ``violated`` if the per-sample decrease check (below) fails, else ``degraded``
+  if the loop's hold undoes the damping (below), else ``decrease``; with every violation;
+- the loop: the command delay, the share of ticks that held a fresh command, and the hold
+  share (``loop`` in the JSON);
 - the energy balance: V's drop against the integrated dissipation terms (14)/(20), with the
   control-work mismatch of the held force included so that the balance closes;
 - one entry per contact interval: start and end (interpolated between samples), approach and
@@ -74,12 +77,16 @@ any increase of physical size is caught, while the ZOH increases of V itself (up
 tick in cases 1 and 2) are explained by M_k and not flagged. The check does not see an anomaly
 smaller than the tick's own dissipation (V still falls): the energy balance residual does.
 
-The force held in each tick: in lockstep (``plant.mode`` = lockstep, or unknown) the command
-stamped with the state's stamp, else the latest earlier command, else the law at the state.
+The force held in each tick is the one the plant recorded for it on ``/plant/applied``
+(``core.realtime``: the message stamped t_k, ``vector.x``), in both modes: with it the check of
+a realtime log is the exact one of a lockstep log. A tick without that message (a log recorded
+before the plant published it, or a lost message, counted and warned about) falls back to the
+rules below: in lockstep (``plant.mode`` = lockstep, or unknown) the command stamped with the
+state's stamp, else the latest earlier command, else the law at the state.
 
-Realtime logs
--------------
-In realtime the log does not say which command a tick held. The plant holds the last command
+Realtime logs without ``/plant/applied``
+----------------------------------------
+Then the log does not say which command a tick held. The plant held the last command
 it has taken from its subscription (the commands come in their stamp order) and f = 0 once that
 one is older than ``command_timeout``; a late tick integrates the missed ticks in a burst with
 the command held then. When the plant took a command is in no log. The plant now takes every
@@ -105,6 +112,38 @@ beyond ``2 max|F| |dx1|``), not a held force that is off by less than the spread
 candidates. The excess and the energy balance reported for a realtime log are those of one
 explaining candidate per tick, the one of a few (0, the command the check settled on, the newest
 ones) that closes the tick's energy balance best.
+
+The digital loop: command delay, hold share and the degraded verdict
+---------------------------------------------------------------------
+The per-sample check accepts every rise of V that the held force's work explains, however
+large; a delayed loop can so pass it while its hold undoes the damping (``MODEL.md``, "The
+digital loop"). The ``loop`` figures say how far:
+
+- the command delay, t_k - t_answered, of every tick that had a command (fresh or stale), as
+  p50, p99 and max, in seconds and in ticks (times ``rate_hz``), and the counts of fresh, stale
+  and none ticks with ``fresh_share``; from ``/plant/applied``, or for a lockstep log without
+  it from the exact command matches (delay 0); a realtime log without it has none;
+- ``hold_work`` = the sum of M_k over the ticks checked (the mismatch work of the held force
+  against the law), ``dissipated`` = the sum of D_k, and ``hold_share`` = their ratio (inf if
+  nothing dissipates but the hold puts energy in). For a realtime log without the topic the
+  forces are those the candidate check settled on, and the share is an estimate.
+
+The loop is ``degraded`` when ``hold_share`` > ``DEGRADED_SHARE`` = 0.25, or when V grew: the
+net change of V within the segments is above the sum of the ticks' tolerances. The threshold
+was measured with an offline delayed sampled loop (1 kHz, 10 s, the force held over
+``[t_k, t_k+1)`` the law at state k - d, f = 0 while k < d), hold_share by d:
+
+    d         0       1       2      5      10     20     50     100              300
+    case 2    0.014   0.042   0.070  0.15   0.29   0.52   0.92   1.02 (V grows)
+    case 3    0.0023  0.0070  0.012  0.027  0.053  0.11   0.35   0.84             1.06 (V 214x)
+    case 5    0.0021  0.0067  0.012  0.029  0.066  0.17   0.73   1.02 (V 1.8x)
+
+(case 2 has no dampers, only the contact dissipates; case 4 is about case 3; at d = 100 case 3
+ends at V(10)/V(0) = 0.017 against 0.0025 at d = 0). A healthy loop (d <= 2) stays below
+``HEALTHY_SHARE`` = 0.07 in every Table 1 case; at share 1 the hold puts in all the dampers
+take out and V stops decaying. 0.25 flags a loop well before that, with 3.5x margin over the
+healthy worst case. The share grows with the tick too (the hold of d = 0 lags half a tick):
+case 2 in lockstep at 50 Hz gives 0.21.
 
 Each time the plant held f = 0 because the controller had been silent for longer than
 ``command_timeout`` after a state (``command_outages``: the plant's rule on the recorder's
@@ -132,6 +171,8 @@ from impact_sim_ros.core.lyapunov import (
 from impact_sim_ros.core.params import (
     ControllerGains, PlantParams, stability_conditions)
 from impact_sim_ros.core.plant import Plant
+from impact_sim_ros.core.realtime import (
+    APPLIED_FRESH, APPLIED_NONE, APPLIED_STALE, APPLIED_TOPIC)
 from impact_sim_ros.core.restitution import restitution_coefficient
 import numpy as np
 
@@ -143,6 +184,10 @@ ROUNDING_FACTOR = 16.0
 INTEGRATOR_FACTOR = 8.0
 # Ticks up to this long [s] get the budget of 4 integrator steps; longer ones proportionally more.
 STEP_BUDGET_PERIOD = 0.005
+# A loop whose held force's mismatch work exceeds this share of the dissipation is degraded;
+# a healthy one (delay <= 2 ticks) stays below HEALTHY_SHARE (module docstring).
+DEGRADED_SHARE = 0.25
+HEALTHY_SHARE = 0.07
 # Violations listed in full in to_json(); the count is always complete.
 MAX_LISTED_VIOLATIONS = 1000
 _PLANT_DEFAULTS = inspect.signature(Plant.__init__).parameters
@@ -240,6 +285,8 @@ class Analysis:
     convergence: Dict[str, object]
     # Realtime: each time the commands stopped for longer than command_timeout (f = 0 held).
     command_outages: List[Dict[str, object]]
+    # The loop: command delays, freshness, hold energy and why it is degraded.
+    loop: Dict[str, object]
     segments: List[Dict[str, object]]
     params: Dict[str, object]
     log: Dict[str, object]
@@ -290,11 +337,43 @@ class Analysis:
             'impacts': self.impact_json(),
             'convergence': self.convergence,
             'command_outages': self.command_outages,
+            'loop': self.loop,
             'segments': self.segments,
             'params': self.params,
             'log': self.log,
             'warnings': list(self.warnings),
         })
+
+    def _loop_lines(self) -> List[str]:
+        """Return the summary's lines on the command delay and the hold energy."""
+        loop = self.loop
+        ticks = loop['ticks']
+        if loop['source'] is None:
+            lines = [f'loop:           no command delay figures (the log has no '
+                     f'{APPLIED_TOPIC})']
+        else:
+            names = ('p50', 'p99', 'max')
+            if loop['command_delay_max_s'] is None:
+                delay = 'no tick held a command'
+            else:
+                ticks_text = ', '.join(f'{name} {loop[f"command_delay_{name}_ticks"]:.3g}'
+                                       for name in names)
+                ms_text = ', '.join(f'{1e3 * loop[f"command_delay_{name}_s"]:.3g}'
+                                    for name in names)
+                delay = f'command delay {ticks_text} tick(s) ({ms_text} ms)'
+
+            share = loop['fresh_share']
+            fresh = f'{100.0 * share:.4g}%' if share is not None else 'n/a'
+            lines = [f'loop:           {delay}; fresh {fresh} of {ticks} tick(s) '
+                     f'({loop["stale_ticks"]} stale, {loop["none_ticks"]} without a command; '
+                     f'from {loop["source"]})']
+        share = loop['hold_share']
+        shown = 'inf' if loop['hold_share_infinite'] else f'{share:.3g}'
+        estimate = ', estimated' if loop['hold_share_estimated'] else ''
+        lines.append(f'hold:           hold share {shown}{estimate}: mismatch work '
+                     f'{loop["hold_work"]:.3g} J against {loop["dissipated"]:.3g} J dissipated '
+                     f'(degraded above {DEGRADED_SHARE:g})')
+        return lines
 
     def summary(self) -> str:
         """Return a human-readable report of a few dozen lines."""
@@ -309,15 +388,16 @@ class Analysis:
         ratio = f'{self.V_end / self.V0:.6g}' if self.V0 > 0.0 else 'n/a'
         lines += [f'V(0):           {self.V0:.6g} J',
                   f'V(end):         {self.V_end:.6g} J (V(end)/V(0) = {ratio})']
-        verdict = 'V decreases' if self.ok else 'VIOLATED'
-        lines.append(f'verdict:        {verdict} (per-sample check with the held force, '
-                     f'tolerance up to {self.tolerance:.3g} J)')
+        check = f'per-sample check with the held force, tolerance up to {self.tolerance:.3g} J'
+        if self.verdict == 'degraded':
+            lines.append(f'verdict:        DEGRADED: the loop undoes the damping ({check}: '
+                         'passed)')
+        else:
+            verdict = 'V decreases' if self.ok else 'VIOLATED'
+            lines.append(f'verdict:        {verdict} ({check})')
         for reason in self.reasons:
             lines.append(f'                {reason}')
-        if self.ok and self.V_end > self.V0:
-            lines.append(f'                V rose overall: the held force did '
-                         f'{self.energy_balance["sampling_work"]:.3g} J of mismatch work '
-                         '(zero-order hold)')
+        lines += self._loop_lines()
         increase = self.max_increase
         if increase.get('t') is not None:
             lines.append(f'largest dV:     {increase["dV"]:.3g} J at t = {increase["t"]:.6g} s '
@@ -478,21 +558,25 @@ def _segment(index, start, stop, states, plant, gains, notes) -> Segment:
 
 # -- the held force ----------------------------------------------------------------------------
 
-def _held_forces(stamp_ns: np.ndarray, commands, law: np.ndarray,
-                 counts: Dict[str, int]) -> np.ndarray:
-    """Force held over each tick k -> k+1 of a lockstep log (module docstring), one per tick."""
+def _held_forces(stamp_ns: np.ndarray, commands, law: np.ndarray, counts: Dict[str, int],
+                 counted: np.ndarray) -> np.ndarray:
+    """
+    Force held over each tick k -> k+1 of a lockstep log (module docstring), one per tick.
+
+    Only the ticks ``counted`` (those without an applied message) go into ``counts``.
+    """
     ticks = stamp_ns[:-1]
     if len(commands) == 0:
-        counts['law'] += ticks.size
+        counts['law'] += int(np.count_nonzero(counted))
         return law[:-1].copy()
     cstamp, cforce = commands.stamp_ns, commands.f
     latest = np.searchsorted(cstamp, ticks, side='right') - 1
     has = latest >= 0
     safe = np.maximum(latest, 0)
     exact = has & (cstamp[safe] == ticks)
-    counts['exact'] += int(np.count_nonzero(exact))
-    counts['held'] += int(np.count_nonzero(has & ~exact))
-    counts['law'] += int(np.count_nonzero(~has))
+    counts['exact'] += int(np.count_nonzero(exact & counted))
+    counts['held'] += int(np.count_nonzero(has & ~exact & counted))
+    counts['law'] += int(np.count_nonzero(~has & counted))
     return np.where(has, cforce[safe], law[:-1])
 
 
@@ -522,8 +606,8 @@ def _newest_receivable(stamp_ns: np.ndarray, log_time_ns: np.ndarray, commands) 
 
 
 def _realtime_forces(excess0: np.ndarray, dx1: np.ndarray, tolerance: np.ndarray,
-                     newest: np.ndarray, force: np.ndarray, residual0: np.ndarray, held: _Held,
-                     counts: Dict[str, int]) -> np.ndarray:
+                     newest: np.ndarray, force: np.ndarray, residual0: np.ndarray,
+                     held: _Held) -> np.ndarray:
     """
     Force taken for each tick of a realtime log (see the module docstring), one per tick.
 
@@ -574,7 +658,6 @@ def _realtime_forces(excess0: np.ndarray, dx1: np.ndarray, tolerance: np.ndarray
         low[k] = earliest
         choice[k] = found
     held.earliest = earliest
-    counts['window'] += ticks
 
     # Reported: of the explaining candidates tried, the one with the smallest residual.
     values = np.where(choice >= 0, force[np.clip(choice, 0, max(force.size - 1, 0))], 0.0)
@@ -622,6 +705,7 @@ class _Tick:
     fw_mismatch: int
     lyapunov_ok: bool
     gaps: int
+    estimated: np.ndarray  # per tick: the force is a candidate's (realtime, none recorded)
 
 
 def contact_fraction(contact: np.ndarray, u: np.ndarray, w: np.ndarray) -> np.ndarray:
@@ -688,7 +772,15 @@ def _tolerance(segment: Segment, x1, v1, x2, v2, fw, V, rest, hertz, h, dx1, own
 
 
 def _analyse_segment(segment: Segment, states, commands, realtime: bool, held: _Held,
-                     rtol: float, atol: float, period: float, counts: Dict[str, int]) -> _Tick:
+                     rtol: float, atol: float, period: float, counts: Dict[str, int],
+                     recorded: np.ndarray) -> _Tick:
+    """
+    Analyse one segment; ``recorded`` is the applied force of each of its ticks (NaN: none).
+
+    A tick with an applied message is checked with that force, exactly, in both modes; the
+    others by the rules for logs without ``/plant/applied`` (the lockstep command match, or the
+    realtime candidates).
+    """
     span = slice(segment.start, segment.stop)
     t = states.t[span]
     x1, v1, x2, v2, fw = (states.x1[span], states.v1[span], states.x2[span], states.v2[span],
@@ -727,28 +819,46 @@ def _analyse_segment(segment: Segment, states, commands, realtime: bool, held: _
     fraction = contact_fraction(contact, u, 1.0 + plant.p * du)
     impact_sum = np.where(contact[:-1], impact[:-1], 0.0) + np.where(contact[1:], impact[1:], 0.0)
     dissipated = 0.5 * h * (smooth[:-1] + smooth[1:]) + 0.5 * h * fraction * impact_sum
-    if realtime and len(commands):
+    exact = np.isfinite(recorded)
+    counts['applied'] += int(np.count_nonzero(exact))
+    candidates = realtime and len(commands) > 0 and not np.all(exact)
+    if candidates:
         # The excess falls by 2 F dx1 with the held force F; the tolerance is taken at the
         # largest |F| of any candidate, so that it bounds the one of every candidate.
         excess0 = dV - (dx1 * (gains.Kp * dx1 - 2.0 * law[:-1]
                                - 2.0 * (gains.Kv + gains.Kf * fw[:-1]) * v1[:-1])
                         + own_trapezoid)
         largest = float(np.max(np.abs(commands.f)))
-        tolerance = _tolerance(segment, x1, v1, x2, v2, fw, V, rest, hertz, h, dx1,
-                               own_trapezoid, largest, None, rtol, atol)
+        candidate_tolerance = _tolerance(segment, x1, v1, x2, v2, fw, V, rest, hertz, h, dx1,
+                                         own_trapezoid, largest, None, rtol, atol)
         newest = _newest_receivable(states.stamp_ns[span], states.log_time_ns[span], commands)
-        force = _realtime_forces(np.where(gap, np.nan, excess0), dx1, tolerance, newest,
-                                 commands.f, excess0 + dissipated, held, counts)
-        excess = excess0 - 2.0 * force * dx1
+        # Ticks whose force the log records are left out (NaN): they say nothing about
+        # which command the plant had reached.
+        candidate = _realtime_forces(np.where(gap | exact, np.nan, excess0), dx1,
+                                     candidate_tolerance, newest, commands.f,
+                                     excess0 + dissipated, held)
+        counts['window'] += int(np.count_nonzero(~exact))
+        force = np.where(exact, recorded, candidate)
+        # As the candidate check computed them: the excess is linear in the force.
+        candidate_excess = excess0 - 2.0 * force * dx1
+    else:
+        force = _held_forces(states.stamp_ns[span], commands, law, counts, ~exact)
+        force = np.where(exact, recorded, force)
+    if candidates and not np.any(exact):
+        # A log without /plant/applied: the rule for such logs alone, as it always was.
+        excess, tolerance = candidate_excess, candidate_tolerance
         mismatch = dV - excess
     else:
-        force = _held_forces(states.stamp_ns[span], commands, law, counts)
         closed_form = dx1 * (gains.Kp * dx1 + 2.0 * (force - law[:-1])
                              - 2.0 * (gains.Kv + gains.Kf * fw[:-1]) * v1[:-1])
         mismatch = closed_form + own_trapezoid
         excess = dV - mismatch
         tolerance = _tolerance(segment, x1, v1, x2, v2, fw, V, rest, hertz, h, dx1,
                                own_trapezoid, np.abs(force), force, rtol, atol)
+        if candidates:
+            excess = np.where(exact, excess, candidate_excess)
+            mismatch = np.where(exact, mismatch, dV - excess)
+            tolerance = np.where(exact, tolerance, candidate_tolerance)
     residual = dV + dissipated - mismatch
     penetrated = (u[:-1] > 0.0) & (u[1:] > 0.0)
     jump_down = contact[:-1] & ~contact[1:] & penetrated
@@ -759,7 +869,8 @@ def _analyse_segment(segment: Segment, states, commands, realtime: bool, held: _
     return _Tick(contact=contact, V=V, dV=dV, mismatch=mismatch, dissipated=dissipated,
                  excess=excess, tolerance=tolerance, residual=residual, jump_down=jump_down,
                  jump_up=jump_up, fw_mismatch=fw_mismatch, lyapunov_ok=lyapunov_ok,
-                 gaps=int(np.count_nonzero(gap)))
+                 gaps=int(np.count_nonzero(gap)), estimated=~exact if candidates else
+                 np.zeros(n - 1, dtype=bool))
 
 
 # -- contact intervals -------------------------------------------------------------------------
@@ -856,6 +967,119 @@ def _impacts(t, u, du, contact, fw, V, p) -> List[Impact]:
     return impacts
 
 
+# -- the loop: delays, hold energy, degraded -----------------------------------------------------
+
+def _recorded_forces(stamp_ns: np.ndarray, applied) -> np.ndarray:
+    """Return, per state, the force the applied message stamped with it held (NaN: none)."""
+    forces = np.full(stamp_ns.size, np.nan)
+    if len(applied):
+        index = np.minimum(np.searchsorted(applied.stamp_ns, stamp_ns), len(applied) - 1)
+        match = applied.stamp_ns[index] == stamp_ns
+        forces[match] = applied.f[index[match]]
+    return forces
+
+
+def _quantile(ordered: np.ndarray, q: float) -> Optional[float]:
+    """Return the ``q`` quantile of sorted values by the plant's rule (``DelayWindow``)."""
+    if not ordered.size:
+        return None
+    return float(ordered[min(ordered.size - 1, int(q * ordered.size))])
+
+
+def _loop_figures(applied, counts: Dict[str, int], ticks: int, values: Dict[str, object],
+                  period: float, realtime: bool) -> Dict[str, object]:
+    """
+    Return the command delay and freshness figures of the ``loop`` section.
+
+    From ``/plant/applied`` if the log has it (every message, one per tick the plant ran), else
+    for a lockstep log from the exact command matches (delay 0), else (a realtime log recorded
+    before the topic) none.
+    """
+    rate = _float_parameter(values, 'plant.rate_hz', math.nan)
+    if not rate > 0.0:
+        rate = 1.0 / period if period > 0.0 else math.nan
+    unrecorded = counts['held'] + counts['law'] + counts['window']
+    figures: Dict[str, object] = {
+        'source': None, 'rate_hz': rate, 'ticks': ticks, 'fresh_ticks': None,
+        'stale_ticks': None, 'none_ticks': None, 'fresh_share': None,
+        'unrecorded_ticks': unrecorded}
+    for name in ('p50', 'p99', 'max'):
+        figures[f'command_delay_{name}_s'] = None
+        figures[f'command_delay_{name}_ticks'] = None
+    if len(applied):
+        code = applied.code
+        delays = np.sort(applied.delay_s[code != APPLIED_NONE])
+        figures.update(
+            source=APPLIED_TOPIC, ticks=len(applied),
+            fresh_ticks=int(np.count_nonzero(code == APPLIED_FRESH)),
+            stale_ticks=int(np.count_nonzero(code == APPLIED_STALE)),
+            none_ticks=int(np.count_nonzero(code == APPLIED_NONE)))
+    elif not realtime:
+        # The lockstep plant waits for the command answering each state: delay 0 whenever
+        # the log holds that command; of the other ticks the log does not tell.
+        delays = np.zeros(counts['exact'])
+        figures.update(source='lockstep commands', fresh_ticks=counts['exact'],
+                       stale_ticks=0, none_ticks=0)
+    else:
+        return figures
+    ticks = figures['ticks']
+    figures['fresh_share'] = figures['fresh_ticks'] / ticks if ticks else None
+    for name, q in (('p50', 0.5), ('p99', 0.99), ('max', 1.0)):
+        delay = _quantile(delays, q)
+        figures[f'command_delay_{name}_s'] = delay
+        figures[f'command_delay_{name}_ticks'] = None if delay is None else delay * rate
+    return figures
+
+
+def _hold_figures(ticks, mismatch: np.ndarray, dissipated: np.ndarray, excess: np.ndarray,
+                  tolerances: np.ndarray) -> Dict[str, object]:
+    """
+    Return the hold energy figures of the ``loop`` section (module docstring).
+
+    Sums over the ticks checked (not the gaps, not where V is not finite): ``hold_work`` of
+    M_k, ``dissipated`` of D_k, their ratio ``hold_share``, and V's net change within the
+    segments, ``V_change``, which counts as growth (``V_grew``) beyond the sum of the check's
+    tolerances (rounding, when the loop rests).
+    """
+    counted = (np.isfinite(excess) & np.isfinite(mismatch) & np.isfinite(dissipated)
+               & np.isfinite(tolerances))
+    hold_work = float(np.sum(mismatch[counted]))
+    taken = float(np.sum(dissipated[counted]))
+    if taken > 0.0:
+        share = hold_work / taken
+    else:
+        share = math.inf if hold_work > 0.0 else 0.0
+    change = 0.0
+    for tick in ticks:
+        if tick.V.size and np.isfinite(tick.V[0]) and np.isfinite(tick.V[-1]):
+            change += float(tick.V[-1] - tick.V[0])
+    estimated = bool(any(np.any(tick.estimated) for tick in ticks))
+    return {'hold_work': hold_work, 'dissipated': taken, 'hold_share': share,
+            'hold_share_infinite': share == math.inf, 'hold_share_estimated': estimated,
+            'degraded_share': DEGRADED_SHARE, 'V_change': change,
+            'V_grew': change > float(np.sum(tolerances[counted]))}
+
+
+def _degraded_reasons(loop: Dict[str, object]) -> List[str]:
+    """Return why the loop is degraded (empty: it is not); sets ``loop['degraded_by']``."""
+    reasons, causes = [], []
+    share = loop['hold_share']
+    estimate = ' (estimated: the held forces are not recorded)' if (
+        loop['hold_share_estimated']) else ''
+    if share > DEGRADED_SHARE:
+        causes.append('hold_share')
+        reasons.append(f'hold share {share:.3g} > {DEGRADED_SHARE:g}{estimate}: the held force '
+                       f'did {loop["hold_work"]:.3g} J of mismatch work against the '
+                       f'{loop["dissipated"]:.3g} J the model dissipated (a healthy loop, '
+                       f'delay <= 2 ticks, stays below {HEALTHY_SHARE:g})')
+    if loop['V_grew']:
+        causes.append('V_grew')
+        reasons.append(f'V grew by {loop["V_change"]:.3g} J over the log: the held force put '
+                       'in more than the model dissipated')
+    loop['degraded_by'] = causes
+    return reasons
+
+
 # -- the analysis ------------------------------------------------------------------------------
 
 def _float_parameter(values: Dict[str, object], key: str, default: float) -> float:
@@ -892,7 +1116,7 @@ def analyze(log, scenario=None, *, rtol: Optional[float] = None,
     Returns
     -------
     Analysis
-        Verdict ``'decrease'`` or ``'violated'`` and the figures.
+        Verdict ``'decrease'``, ``'degraded'`` or ``'violated'`` and the figures.
 
     Raises
     ------
@@ -921,25 +1145,39 @@ def _analyze(log, scenario, rtol: Optional[float], atol: Optional[float]) -> Ana
     realtime = mode == 'realtime'
     segments = _segments(log, plant, gains, warnings)
 
-    counts = {'exact': 0, 'held': 0, 'law': 0, 'window': 0}
+    counts = {'applied': 0, 'exact': 0, 'held': 0, 'law': 0, 'window': 0}
     period = float(np.median(np.diff(states.t)))
     held = _Held()
+    applied = log.applied
+    recorded = _recorded_forces(states.stamp_ns, applied)
     ticks = [_analyse_segment(segment, states, log.commands, realtime, held, rtol, atol,
-                              period, counts) for segment in segments]
+                              period, counts, recorded[segment.start:segment.stop - 1])
+             for segment in segments]
     gaps = sum(tick.gaps for tick in ticks)
     if gaps:
         warnings.append(f'{gaps} gap(s) in the state stream (a step over {GAP_FACTOR:g} '
                         'periods): not checked')
-    if len(log.commands) == 0:
+    if len(applied):
+        unrecorded = counts['exact'] + counts['held'] + counts['law'] + counts['window']
+        if unrecorded:
+            rule = ('the check accepts 0 or any command the plant can have held in the tick '
+                    f'(the rule for realtime logs without {APPLIED_TOPIC})' if counts['window']
+                    else 'the command answering their state (else the previous command, else '
+                    'the law) is taken as held')
+            warnings.append(f'{unrecorded} tick(s) without a {APPLIED_TOPIC} message: {rule}')
+    elif len(log.commands) == 0:
         warnings.append('no /controller/command messages: the held force is taken to be the '
                         'control law at each state')
     elif counts['held'] or counts['law']:
         warnings.append(f'{counts["held"] + counts["law"]} tick(s) without the command '
                         'answering their state: the previous command (or the law) is assumed')
-    if realtime and len(log.commands):
-        warnings.append('realtime log: the force held in each tick is not recorded; the check '
-                        'accepts 0 or any command the plant can have held in the tick (one it '
-                        'had received, in the order it received them)')
+    if realtime and not len(applied):
+        warnings.append(f'realtime log without {APPLIED_TOPIC} (recorded before the plant '
+                        'published the force it held): the held force is not recorded; the '
+                        'check accepts 0 or any command the plant can have held in the tick '
+                        '(one it had received, in the order it received them); no command '
+                        'delay figures, and the hold share is an estimate from the forces that '
+                        'check reports')
 
     t = states.t
     nan = np.full(1, np.nan)
@@ -983,8 +1221,14 @@ def _analyze(log, scenario, rtol: Optional[float], atol: Optional[float]) -> Ana
     if np.any(jump_up):
         reasons.append(f'{int(np.count_nonzero(jump_up))} return(s) into contact at u > 0 '
                        '(the paper argues there are none)')
-    verdict = 'violated' if (violation_index.size
-                             or not all(tick.lyapunov_ok for tick in ticks)) else 'decrease'
+    loop = _loop_figures(applied, counts, n - len(segments), values, period, realtime)
+    loop.update(_hold_figures(ticks, mismatch, dissipated, excess, tolerances))
+    degraded = _degraded_reasons(loop)
+    reasons += degraded
+    if violation_index.size or not all(tick.lyapunov_ok for tick in ticks):
+        verdict = 'violated'
+    else:
+        verdict = 'degraded' if degraded else 'decrease'
 
     finite = np.isfinite(dV)
     if np.any(finite):
@@ -1089,7 +1333,7 @@ def _analyze(log, scenario, rtol: Optional[float], atol: Optional[float]) -> Ana
         tolerance_median=float(np.median(finite_tolerance)) if finite_tolerance.size else 0.0,
         violation_count=int(violation_index.size), violations=violations,
         max_increase=max_increase, max_excess=max_excess, energy_balance=energy_balance,
-        impacts=impacts, convergence=convergence, command_outages=outages,
+        impacts=impacts, convergence=convergence, command_outages=outages, loop=loop,
         segments=segment_json, params=params,
         log=log_json, warnings=warnings, t=t, x1=states.x1, x2=states.x2, fw=states.fw, V=V,
         contact=contact, dV=dV, mismatch=mismatch, dissipated=dissipated, excess=excess,
@@ -1155,3 +1399,38 @@ def dvdt_curves(analysis: Analysis) -> Sequence[Tuple[str, np.ndarray]]:
         recorded = analysis.dV / step
         model = (analysis.mismatch - analysis.dissipated) / step
     return (('dV/dt (log)', recorded), ('-D + mismatch', model))
+
+
+def _counted(analysis: Analysis) -> np.ndarray:
+    """Return the ticks (at t[k+1]) the hold figures sum over (see ``_hold_figures``)."""
+    return (np.isfinite(analysis.excess) & np.isfinite(analysis.mismatch)
+            & np.isfinite(analysis.dissipated) & np.isfinite(analysis.tolerances))
+
+
+def hold_curves(analysis: Analysis) -> Sequence[Tuple[str, np.ndarray]]:
+    """
+    Curves of the hold panel: the running sums of the hold work M_k and of the dissipation.
+
+    With the dissipation's ``DEGRADED_SHARE``: a hold work above that line at the end is a
+    degraded loop.
+    """
+    counted = _counted(analysis)
+    work = np.cumsum(np.where(counted, analysis.mismatch, 0.0))
+    taken = np.cumsum(np.where(counted, analysis.dissipated, 0.0))
+    return (('hold work (running sum)', work), ('dissipated (running sum)', taken),
+            (f'{DEGRADED_SHARE:g} x dissipated (degraded above)', DEGRADED_SHARE * taken))
+
+
+def hold_note(analysis: Analysis) -> str:
+    """Return the hold panel's text: the verdict, the hold share and the command delay."""
+    loop = analysis.loop
+    share = 'inf' if loop['hold_share_infinite'] else f'{loop["hold_share"]:.3g}'
+    estimate = ' (estimated)' if loop['hold_share_estimated'] else ''
+    lines = [f'verdict {analysis.verdict}',
+             f'hold share {share}{estimate}, degraded above {DEGRADED_SHARE:g}']
+    if loop['command_delay_p99_ticks'] is not None:
+        lines.append(f'command delay p99 {loop["command_delay_p99_ticks"]:.3g} tick(s), '
+                     f'fresh {100.0 * loop["fresh_share"]:.4g}%')
+    if loop['V_grew']:
+        lines.append(f'V grew by {loop["V_change"]:.3g} J')
+    return '\n'.join(lines)

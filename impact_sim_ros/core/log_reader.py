@@ -8,6 +8,9 @@ The log is what the recorder (and ``ros2 bag record`` with the MCAP storage) wri
   position = [x1, x2], velocity = [x1', x2'], effort = [-fw, fw], header.stamp = simulation time;
 - ``/controller/command`` (geometry_msgs/msg/WrenchStamped): wrench.force.x = f, header.stamp =
   the stamp of the state it answers;
+- ``/plant/applied`` (geometry_msgs/msg/Vector3Stamped, the contract of ``core.realtime``): what
+  the plant held over each tick, header.stamp = t_k, vector = (f, delay t_k - t_answered [s] or
+  NaN, code 0 fresh / 1 none / 2 stale); logs recorded before the plant published it have none;
 - ``/parameter_events`` (rcl_interfaces/msg/ParameterEvent): later parameter changes;
 - ``/clock``, ``/diagnostics`` and anything else: counted only;
 
@@ -47,6 +50,8 @@ import struct
 from typing import Callable, Dict, List, NamedTuple, Optional, Sequence, Tuple
 import zlib
 
+from impact_sim_ros.core.realtime import (
+    APPLIED_CODES, APPLIED_FRESH, APPLIED_NONE, APPLIED_STALE, APPLIED_TOPIC, APPLIED_TYPE)
 from mcap.data_stream import ReadDataStream
 from mcap.records import Channel, Header, Metadata, Schema
 import numpy as np
@@ -159,6 +164,47 @@ class CommandSamples:
         return int(self.t.size)
 
 
+@dataclass(frozen=True)
+class AppliedSamples:
+    """
+    The decoded ``/plant/applied`` messages, sorted by stamp, one per stamp (one per tick).
+
+    Attributes
+    ----------
+    stamp_ns : numpy.ndarray of int64
+        header.stamp [ns]: t_k, the stamp of the state the tick starts from.
+    t : numpy.ndarray of float64
+        ``stamp_ns / 1e9`` [s].
+    f : numpy.ndarray of float64
+        vector.x, the force held over ``[t_k, t_k+1)`` [N] (0 unless ``code`` is fresh).
+    delay_s : numpy.ndarray of float64
+        vector.y, ``t_k - t_answered`` of the newest command the plant had [s]; NaN with code
+        ``APPLIED_NONE``.
+    code : numpy.ndarray of int64
+        vector.z: ``APPLIED_FRESH`` (0), ``APPLIED_NONE`` (1) or ``APPLIED_STALE`` (2).
+    log_time_ns : numpy.ndarray of int64
+        MCAP log time [ns].
+
+    """
+
+    stamp_ns: np.ndarray
+    t: np.ndarray
+    f: np.ndarray
+    delay_s: np.ndarray
+    code: np.ndarray
+    log_time_ns: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.t.size)
+
+
+def no_applied() -> AppliedSamples:
+    """Return the ``AppliedSamples`` of a log without ``/plant/applied``."""
+    empty = np.empty(0, dtype=np.int64)
+    return AppliedSamples(stamp_ns=empty, t=np.empty(0), f=np.empty(0), delay_s=np.empty(0),
+                          code=empty.copy(), log_time_ns=empty.copy())
+
+
 class ParameterChange(NamedTuple):
     """One parameter change from ``/parameter_events``."""
 
@@ -230,6 +276,9 @@ class RecordedLog:
         Topic -> schema (type) name.
     decode : dict of str to DecodeStats
         Per decoded topic.
+    applied : AppliedSamples
+        ``/plant/applied`` (empty if the log has none: recorded before the plant published it,
+        or without that topic).
 
     """
 
@@ -245,6 +294,7 @@ class RecordedLog:
     rosbag2: Dict[str, object] = field(default_factory=dict)
     topics: Dict[str, str] = field(default_factory=dict)
     decode: Dict[str, DecodeStats] = field(default_factory=dict)
+    applied: AppliedSamples = field(default_factory=no_applied)
 
 
 # -- CDR layouts -------------------------------------------------------------------------------
@@ -350,13 +400,23 @@ def _joint_state_layout(payload: bytes) -> _Layout:
     return _Layout(order=walker.order, doubles=tuple(runs), size=size)
 
 
-def _wrench_layout(payload: bytes) -> _Layout:
-    """Layout of a WrenchStamped payload with columns force xyz, torque xyz."""
+def _stamped_doubles_layout(payload: bytes, count: int) -> _Layout:
+    """Layout of a Header followed by ``count`` float64 (the stamped geometry messages)."""
     walker = _CdrWalker(payload)
     walker._take(8)
     walker.string()
-    offset = walker.doubles(6)
-    return _Layout(order=walker.order, doubles=((offset, 6),), size=walker.finish())
+    offset = walker.doubles(count)
+    return _Layout(order=walker.order, doubles=((offset, count),), size=walker.finish())
+
+
+def _wrench_layout(payload: bytes) -> _Layout:
+    """Layout of a WrenchStamped payload with columns force xyz, torque xyz."""
+    return _stamped_doubles_layout(payload, 6)
+
+
+def _vector3_layout(payload: bytes) -> _Layout:
+    """Layout of a Vector3Stamped payload with columns x, y, z."""
+    return _stamped_doubles_layout(payload, 3)
 
 
 @dataclass
@@ -1086,7 +1146,10 @@ def _sorted_unique(stamp_ns: np.ndarray, log_time_ns: np.ndarray, values: np.nda
     keep[1:] = stamp_ns[1:] != stamp_ns[:-1]
     if not np.all(keep):
         first = np.maximum.accumulate(np.where(keep, np.arange(keep.size), 0))
-        differing = ~keep & np.any(values != values[:, first], axis=0)
+        reference = values[:, first]
+        # NaN (an applied message's delay without a command) repeats itself.
+        same = (values == reference) | (np.isnan(values) & np.isnan(reference))
+        differing = ~keep & ~np.all(same, axis=0)
         note = (f'; {int(np.count_nonzero(differing))} of them with other values than the '
                 'first' if np.any(differing) else ' (re-sent, identical)')
         warnings.append(f'{topic}: dropped {int(np.count_nonzero(~keep))} message(s) with a '
@@ -1207,10 +1270,11 @@ def _cdr_channels(records: LogRecords, topic: str, type_name: str, warnings: Lis
 
 
 def _decode_topic(records: LogRecords, raw: np.ndarray, selected: np.ndarray,
-                  layout_of: Callable[[bytes], _Layout], topic: str, warnings: List[str]):
+                  layout_of: Callable[[bytes], _Layout], topic: str, warnings: List[str],
+                  columns: int = 6):
     """Decode the messages ``selected``; return (decoded, stamps, log times, values)."""
     decoded = _decode_payloads(raw, records.offset[selected], records.length[selected],
-                               layout_of, 6)
+                               layout_of, columns)
     _reject_warnings(topic, decoded, warnings)
     stamp_ns, values = decoded.stamp_ns, decoded.values
     log_time = records.log_time_ns[selected]
@@ -1218,6 +1282,55 @@ def _decode_topic(records: LogRecords, raw: np.ndarray, selected: np.ndarray,
         stamp_ns, log_time = stamp_ns[decoded.decoded], log_time[decoded.decoded]
         values = values[:, decoded.decoded]
     return decoded, stamp_ns, log_time, values
+
+
+# The checks of /plant/applied messages, in order: (what is wrong, as the warning names it). A
+# message that fails one is skipped (its tick falls back to the rules for logs without the
+# topic); each is counted under the first it fails.
+_APPLIED_RULES = (
+    'vector.z (the code) not 0 (fresh), 1 (none) or 2 (stale)',
+    'a non-finite vector.x (the force)',
+    'vector.x (the force) != 0 with a code other than 0 (fresh): the plant holds f = 0 then',
+    'vector.y (the delay) not finite with code 0 or 2 (a command was held or stale)',
+    'vector.y (the delay) < 0 (a command answering a state after the tick)',
+    'vector.y (the delay) not NaN with code 1 (none: the plant had no command)',
+)
+
+
+def _applied(records: LogRecords, raw: np.ndarray, warnings: List[str],
+             decode: Dict[str, DecodeStats]) -> AppliedSamples:
+    """Decode ``/plant/applied`` (see ``AppliedSamples``); empty if the log has none."""
+    ids = _cdr_channels(records, APPLIED_TOPIC, APPLIED_TYPE, warnings, required=False)
+    selected = _select(records, ids)
+    if selected.size == 0:
+        return no_applied()
+    decoded, stamp, log_time, values = _decode_topic(
+        records, raw, selected, _vector3_layout, APPLIED_TOPIC, warnings, columns=3)
+    decode[APPLIED_TOPIC] = decoded.stats
+    force, delay, code = values
+    known = np.isin(code, list(APPLIED_CODES))
+    held = known & ((code == APPLIED_FRESH) | (code == APPLIED_STALE))
+    failures = (
+        ~known,
+        ~np.isfinite(force),
+        (force != 0.0) & (code != APPLIED_FRESH),
+        held & ~np.isfinite(delay),
+        delay < 0.0,
+        (code == APPLIED_NONE) & ~np.isnan(delay),
+    )
+    usable = np.ones(stamp.size, dtype=bool)
+    for rule, failed in zip(_APPLIED_RULES, failures):
+        failed = failed & usable
+        if np.any(failed):
+            warnings.append(f'{APPLIED_TOPIC}: skipped {int(np.count_nonzero(failed))} '
+                            f'message(s) with {rule}')
+            usable &= ~failed
+    if not np.all(usable):
+        stamp, log_time, values = stamp[usable], log_time[usable], values[:, usable]
+    stamp, log_time, values = _sorted_unique(stamp, log_time, values, APPLIED_TOPIC, warnings)
+    return AppliedSamples(stamp_ns=stamp, t=stamp / 1e9, f=values[0].copy(),
+                          delay_s=values[1].copy(), code=values[2].astype(np.int64),
+                          log_time_ns=log_time)
 
 
 def read_log(path: str) -> RecordedLog:
@@ -1232,7 +1345,7 @@ def read_log(path: str) -> RecordedLog:
     Returns
     -------
     RecordedLog
-        The decoded states, commands, parameters, counts and warnings.
+        The decoded states, commands, applied forces, parameters, counts and warnings.
 
     Raises
     ------
@@ -1310,6 +1423,8 @@ def read_log(path: str) -> RecordedLog:
         commands = CommandSamples(stamp_ns=empty, t=np.empty(0), f=np.empty(0),
                                   log_time_ns=empty)
 
+    applied = _applied(records, raw, warnings, decode)
+
     initial: Dict[str, object] = {}
     for record in records.metadata:
         if record.name == PARAMETERS_METADATA:
@@ -1323,4 +1438,5 @@ def read_log(path: str) -> RecordedLog:
         path=path, profile=records.profile, library=records.library, states=states,
         commands=commands, parameters=RecordedParameters(initial=initial, changes=changes),
         counts=counts, truncated=records.truncated, warnings=warnings,
-        rosbag2=_rosbag2_metadata(records.metadata, warnings), topics=topics, decode=decode)
+        rosbag2=_rosbag2_metadata(records.metadata, warnings), topics=topics, decode=decode,
+        applied=applied)

@@ -9,7 +9,7 @@ with matplotlib's object-oriented API on the Agg canvas (no pyplot, no GUI backe
 - x is the pair's first axis as given on the command line, y the second; each cell is one
   point, labelled with the axis values and, on grids up to ``ANNOTATE_CELLS`` cells, its value;
 - a colour bar with the metric's name and unit (a logarithmic scale for V(end)/V(0) when all
-  its values are positive; the verdict as four categories);
+  its values are positive; the verdict as five categories);
 - a point that failed validation or simulation is drawn hatched in red, one without a value
   of this metric (e.g. V never settles) in light grey, both named in the legend.
 
@@ -33,7 +33,8 @@ ANNOTATE_CELLS = 144
 MAX_TICK_LABELS = 12
 UNDEFINED_COLOR = '#d9d9d9'
 ERROR_EDGE = '#b2182b'
-VERDICT_COLORS = ('#1a9850', '#d73027', '#7b3294', '#969696')
+# In the order of metrics.VERDICTS: decrease, violated, diverged, undefined, degraded.
+VERDICT_COLORS = ('#1a9850', '#d73027', '#7b3294', '#969696', '#fdae61')
 
 
 @dataclass(frozen=True)

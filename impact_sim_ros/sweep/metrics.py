@@ -9,9 +9,11 @@ verdict, max_increase, t_max_increase
     holds along the solution, and ``lyapunov.check_decrease`` checks it sample by sample. In
     sampled control V legitimately rises by the work of the held force, so the trajectory goes
     through the log analysis (``log_analysis.analyze``) as the lockstep log the ROS loop would
-    record, which accepts exactly that work. ``'diverged'``: the state or V left the floating
-    point range (the integrator could not follow it); ``'undefined'``: k1 + Kp <= 0, so there is
-    no Lyapunov function (13).
+    record, which accepts exactly that work; it calls the point ``'degraded'`` when that work
+    adds up to more than ``log_analysis.DEGRADED_SHARE`` of the dissipation or V grew (the
+    sampled loop undoes the damping: a low rate, or no damping to speak of, as in case 1).
+    ``'diverged'``: the state or V left the floating point range (the integrator could not
+    follow it); ``'undefined'``: k1 + Kp <= 0, so there is no Lyapunov function (13).
 V0, V_end, V_ratio
     V at the start and the end [J, twice the energy], and V(end)/V(0).
 settle_time
@@ -46,7 +48,8 @@ from impact_sim_ros.core.lyapunov import settle_time
 from impact_sim_ros.core.params import stability_conditions
 import numpy as np
 
-VERDICTS = ('decrease', 'violated', 'diverged', 'undefined')
+# 'degraded' last: the heatmap colours the categories in this order.
+VERDICTS = ('decrease', 'violated', 'diverged', 'undefined', 'degraded')
 
 
 @dataclass(frozen=True)

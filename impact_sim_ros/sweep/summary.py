@@ -5,9 +5,10 @@ The JSON summary of a sweep: grid, settings, counts, best points per metric and 
 it counts statuses and verdicts and keeps, for every numeric metric, the points with the lowest
 and the highest value (the first one in index order on a tie). A metric with a better end
 (``Metric.better``) names its best point: the one at that end among the points where V
-decreases (verdict ``'decrease'``), since a point where it does not is no candidate for
-tuning. ``SummaryCollector.to_json`` adds what only the caller knows (wall time, cluster,
-files, how the run ended).
+decreases (verdict ``'decrease'``), since a point where it does not (``'violated'``, or
+``'degraded'``: the sampled loop undoes the damping) is no candidate for tuning.
+``SummaryCollector.to_json`` adds what only the caller knows (wall time, cluster, files, how
+the run ended).
 """
 
 import json
