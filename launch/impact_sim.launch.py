@@ -7,13 +7,14 @@ Launch the recorder, the plant and the controller of impact_sim_ros (ROS 2 Jazzy
     ros2 launch impact_sim_ros impact_sim.launch.py output:=runs/a/recording.mcap
     ros2 launch impact_sim_ros impact_sim.launch.py record:=false
 
-The plant publishes /clock; the controller runs on that simulation time (use_sim_time), the
-plant on the wall clock. The recorder (``record``, default true) writes every message of the
-loop to ``output`` (an existing file is never overwritten: give a new name each time); it runs
-on the wall clock, so that it does not also deserialize /clock. Unlike ``impact-sim run`` this
-starts the plant at once (not paused): in lockstep it waits by itself for ``min_subscribers``
-state subscribers (the controller, and the recorder when recording) and a command publisher;
-in realtime it ticks from the start, so the recorder may miss the first states. The recorder's
+The plant publishes /clock. Every node runs on the wall clock: a /clock subscription at the
+loop rate would cost the controller as much as the states, and the recorder would deserialize
+/clock as well; the commands carry the stamps of the states they answer. The recorder
+(``record``, default true) writes every message of the loop to ``output`` (an existing file is
+never overwritten: give a new name each time). Unlike ``impact-sim run`` this starts the plant
+at once (not paused): it waits by itself for ``min_subscribers`` state subscribers (the
+controller, and the recorder when recording) and, in realtime, for the controller's answer to
+the first state, in lockstep for a command publisher. The recorder's
 start parameters come from the plant's and the controller's parameter services as soon as they
 answer. Stop it with Ctrl-C: the recorder, stopped with the others, first takes what it has
 received and then finishes its file.
@@ -79,5 +80,5 @@ def generate_launch_description():
         }])
     controller = Node(
         package=PACKAGE, executable='controller', name='controller', output='screen',
-        parameters=[params_file, {'use_sim_time': True}])
+        parameters=[params_file])
     return LaunchDescription([*arguments, recorder, plant, controller])

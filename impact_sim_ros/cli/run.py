@@ -305,7 +305,10 @@ def _processes(args, scenario, params_path: str) -> List[Process]:
     controller = Process(
         'controller', 'controller',
         _ros_arguments(params_path, {
-            'use_sim_time': True,
+            # No use_sim_time: a /clock subscription at the loop rate cost the controller's
+            # executor as much as the states, and its answering thread the GIL (61 % of the
+            # states answered in realtime instead of 90 %). Its logs and diagnostics carry
+            # wall time; its commands carry the stamps of the states they answer.
             # The plant's k1 and c1, for the controller's check of the stability conditions.
             'k1': float(scenario.plant.k1), 'c1': float(scenario.plant.c1),
             'realtime_priority': args.realtime_priority}),
@@ -485,6 +488,7 @@ class Monitor:
     def __init__(self, context, rate: float):
         # rclpy and the message packages load here, not when the CLI starts.
         from impact_sim_ros.nodes.interface import LOOP_QOS, parse_state
+        from impact_sim_ros.nodes.lifecycle import PolledGroup
         from rclpy.executors import SingleThreadedExecutor
         from rclpy.node import Node
         from rclpy.qos import QoSProfile
@@ -499,8 +503,10 @@ class Monitor:
         self.executor.add_node(self.node)
         qos = QoSProfile(history=LOOP_QOS.history, depth=STATE_QUEUE_DEPTH,
                          reliability=LOOP_QOS.reliability, durability=LOOP_QOS.durability)
+        # Polled, not taken by the executor (``spin_once``): an executor wake per state cost
+        # this process a fifth of a core at 1 kHz, which the realtime loop beside it lacked.
         self.subscription = self.node.create_subscription(
-            JointState, STATE_TOPIC, self._on_state, qos)
+            JointState, STATE_TOPIC, self._on_state, qos, callback_group=PolledGroup())
         self.pause_client = self.node.create_client(SetBool, PAUSE_SERVICE)
         self.rows: List[Tuple[float, ...]] = []
         self.last_stamp_ns: Optional[int] = None
@@ -532,8 +538,16 @@ class Monitor:
                           sample.fw))
 
     def spin_once(self):
-        """Handle what is ready, waiting at most SPIN_PERIOD s for something."""
+        """Handle what is ready, waiting at most SPIN_PERIOD s for something; take the states."""
         self.executor.spin_once(timeout_sec=SPIN_PERIOD)
+        subscription = self.subscription
+        handle = subscription.handle
+        with handle:
+            while True:
+                taken = handle.take_message(subscription.msg_type, False)
+                if taken is None:
+                    return
+                self._on_state(taken[0])
 
     def missing_endpoints(self, processes: List[Process]) -> List[str]:
         """
