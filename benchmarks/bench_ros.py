@@ -66,7 +66,8 @@ LOCKSTEP_SIM_TIME = {
     'plant': (True, False),
     'both': (True, True),
 }
-REALTIME_RATES = {'1khz': 1000.0, '5khz': 5000.0}
+# Realtime parts: name -> (rate [Hz], realtime_priority of the plant and the controller).
+REALTIME_PARTS = {'1khz': (1000.0, 0), '1khz_fifo': (1000.0, 80), '5khz': (5000.0, 0)}
 REALTIME_DURATION = 30.0
 DOMAIN_ID_RANGE = (1, 101)
 READY_TIMEOUT = 30.0
@@ -293,16 +294,19 @@ def _boolean(value: bool) -> str:
     return 'true' if value else 'false'
 
 
-def _plant_argv(mode: str, rate: float, duration: float, use_sim_time: bool) -> List[str]:
+def _plant_argv(mode: str, rate: float, duration: float, use_sim_time: bool,
+                priority: int = 0) -> List[str]:
     return [executable('plant'), '--ros-args', '--params-file', CASE_FILE,
             '-p', f'mode:={mode}', '-p', f'rate_hz:={float(rate)!r}',
             '-p', f'duration:={float(duration)!r}', '-p', 'start_paused:=true',
-            '-p', 'min_subscribers:=1', '-p', f'use_sim_time:={_boolean(use_sim_time)}']
+            '-p', 'min_subscribers:=1', '-p', f'use_sim_time:={_boolean(use_sim_time)}',
+            '-p', f'realtime_priority:={priority}']
 
 
-def _controller_argv(use_sim_time: bool) -> List[str]:
+def _controller_argv(use_sim_time: bool, priority: int = 0) -> List[str]:
     return [executable('controller'), '--ros-args', '--params-file', CASE_FILE,
-            '-p', f'use_sim_time:={_boolean(use_sim_time)}']
+            '-p', f'use_sim_time:={_boolean(use_sim_time)}',
+            '-p', f'realtime_priority:={priority}']
 
 
 # -- the parts ------------------------------------------------------------------------------
@@ -439,7 +443,7 @@ class StateStream:
         self.count += 1
 
 
-def realtime(context, log_dir: str, name: str, rate: float) -> Dict[str, float]:
+def realtime(context, log_dir: str, name: str, rate: float, priority: int) -> Dict[str, float]:
     """Run the realtime loop for ``REALTIME_DURATION`` s; return its figures."""
     from rclpy.qos import QoSProfile
     from sensor_msgs.msg import JointState
@@ -459,8 +463,8 @@ def realtime(context, log_dir: str, name: str, rate: float) -> Dict[str, float]:
                                                     qos, raw=True)
             stream.subscription = states
             probe.create_pause_client()
-            controller = children.start('controller', _controller_argv(False))
-            plant = children.start('plant', _plant_argv('realtime', rate, 0.0, False))
+            controller = children.start('controller', _controller_argv(False, priority))
+            plant = children.start('plant', _plant_argv('realtime', rate, 0.0, False, priority))
             probe.wait_until(lambda: (states.get_publisher_count() >= 1
                                       and probe.diagnostics.get_publisher_count() >= 2),
                              READY_TIMEOUT, 'the plant publishing states and diagnostics')
@@ -499,6 +503,7 @@ def realtime(context, log_dir: str, name: str, rate: float) -> Dict[str, float]:
         key + 'ticks': ticks,
         key + 'late_ticks': int(values['late_ticks']),
         key + 'stale_commands': int(values['stale_commands']),
+        key + 'realtime_priority': priority,
         key + 'states_received': stream.count,
         key + 'lost_ticks': stream.lost,
         key + 'gaps': stream.gaps,
@@ -508,6 +513,20 @@ def realtime(context, log_dir: str, name: str, rate: float) -> Dict[str, float]:
         key + 'controller_cpu_share': shares[1],
         key + 'bench_cpu_share': shares[2],
     }
+
+
+def _part(figures: Dict[str, float], name: str, function, *args):
+    """
+    Run one part; if it fails, say so on stderr and in ``ros.<name>.failed`` and go on.
+
+    One scenario that times out must not take the figures of the others with it.
+    """
+    try:
+        return function(*args)
+    except Exception as error:  # noqa: B902 - any failure of a part is reported, not raised
+        print(f'bench_ros: {name} failed: {type(error).__name__}: {error}', file=sys.stderr)
+        figures[f'ros.{name}.failed'] = 1
+        return {}
 
 
 def run() -> Dict[str, float]:
@@ -523,17 +542,24 @@ def run() -> Dict[str, float]:
         try:
             # Ping-pong before and after each lockstep run: the load of this shared machine
             # drifts, and each lockstep run is compared with the two ping-pongs around it.
-            pingpongs.append(pingpong(log_dir, 'pingpong-0'))
+            pingpongs.append(_part(figures, 'pingpong_0', pingpong, log_dir, 'pingpong-0'))
             for name, (plant_sim_time, controller_sim_time) in LOCKSTEP_SIM_TIME.items():
-                figures.update(lockstep(context, log_dir, name, plant_sim_time,
-                                        controller_sim_time))
-                pingpongs.append(pingpong(log_dir, f'pingpong-{len(pingpongs)}'))
-            for name, rate in REALTIME_RATES.items():
-                figures.update(realtime(context, log_dir, name, rate))
+                figures.update(_part(figures, f'lockstep.sim_time_{name}', lockstep, context,
+                                     log_dir, name, plant_sim_time, controller_sim_time))
+                label = f'pingpong-{len(pingpongs)}'
+                pingpongs.append(_part(figures, label.replace('-', '_'), pingpong, log_dir,
+                                       label))
+            for name, (rate, priority) in REALTIME_PARTS.items():
+                figures.update(_part(figures, f'realtime_{name}', realtime, context, log_dir,
+                                     name, rate, priority))
         finally:
             rclpy.try_shutdown(context=context)
+    if not all(pingpongs):
+        return figures  # no baseline for every lockstep part: those figures stand alone
     for index, name in enumerate(LOCKSTEP_SIM_TIME):
         key = f'ros.lockstep.sim_time_{name}.'
+        if key + 'steps_per_s' not in figures:
+            continue
         around = _pingpong_figures(pingpongs[index:index + 2], key + 'pingpong_')
         rate = around[key + 'pingpong_round_trips_per_s']
         figures[key + 'pingpong_round_trips_per_s'] = rate
@@ -545,6 +571,8 @@ def run() -> Dict[str, float]:
     # The headline: the nodes' defaults, and the 2 x PINGPONG_DURATION s of ping-pong around.
     headline = f'ros.lockstep.sim_time_{next(iter(LOCKSTEP_SIM_TIME))}.'
     figures.update(_pingpong_figures(pingpongs[:2], 'ros.pingpong_'))
+    if headline + 'vs_pingpong' not in figures:
+        return figures
     figures['ros.lockstep_steps_per_s'] = figures[headline + 'steps_per_s']
     figures['ros.lockstep_vs_pingpong'] = figures[headline + 'vs_pingpong']
     figures['ros.lockstep_vs_pingpong_cpu'] = figures[headline + 'cpu_vs_pingpong']

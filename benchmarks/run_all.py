@@ -66,6 +66,17 @@ TARGETS: Tuple[Target, ...] = (
     Target('ros.lockstep_vs_pingpong', '>=', 0.8, 'lockstep >= 0.8 x ping-pong'),
     Target('ros.realtime_1khz.period_p99_ms', '<=', 1.5, 'realtime 1 kHz p99 period <= 1.5 ms'),
     Target('ros.realtime_1khz.lost_ticks', '<=', 0, 'realtime 1 kHz: no lost tick'),
+    Target('ros.realtime_1khz_fifo.period_p99_ms', '<=', 1.5,
+           'realtime 1 kHz with realtime_priority: p99 period <= 1.5 ms'),
+    # Fresh feedback (bench_realtime): beside one busy process, with realtime_priority, the
+    # command delay p99 within 5 ms and case 3's V(10)/V(0) within 2x of lockstep's; the
+    # controller answers 5,000 states a second on one core.
+    Target('realtime.busy_fifo.command_delay_p99_ms', '<=', 5.0,
+           'beside a busy process: command delay p99 <= 5 ms'),
+    Target('realtime.busy_fifo.V_ratio_vs_lockstep', '<=', 2.0,
+           'beside a busy process: V(10)/V(0) within 2x of lockstep'),
+    Target('realtime.controller.states_per_core_s', '>=', 5000.0,
+           'controller: >= 5000 states/s on one core'),
     # The recorder (bench_recorder): nothing lost of a 60 s realtime loop at 1 and 5 kHz.
     Target('recorder.*.states_lost', '<=', 0, 'recorder: no state lost'),
     Target('recorder.*.commands_lost', '<=', 0, 'recorder: no command lost'),
