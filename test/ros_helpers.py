@@ -407,7 +407,8 @@ def start_closed_loop(harness: Harness, params_file: str, *, mode: str = 'lockst
                       plant_arguments: Sequence[str] = (),
                       controller_arguments: Sequence[str] = (),
                       prefix: Optional[str] = None, env: Optional[Dict[str, str]] = None,
-                      timeout: float = 20.0) -> ClosedLoop:
+                      timeout: float = 20.0,
+                      programs: Optional[Dict[str, str]] = None) -> ClosedLoop:
     """
     Start the plant and the controller and let the loop run once everything is discovered.
 
@@ -424,8 +425,8 @@ def start_closed_loop(harness: Harness, params_file: str, *, mode: str = 'lockst
 
     states = harness.record(JointState, STATE_TOPIC)
     commands = harness.record(WrenchStamped, COMMAND_TOPIC)
-    programs = {name: executable(name, prefix) if prefix else None
-                for name in ('plant', 'controller')}
+    programs = programs or {name: executable(name, prefix) if prefix else None
+                            for name in ('plant', 'controller')}
     controller = harness.start('controller', ['--ros-args', '--params-file', params_file,
                                               *controller_arguments],
                                program=programs['controller'], env=env)

@@ -218,3 +218,47 @@ def test_the_controller_answers_the_newest_state_of_a_backlog(ros, every):
         # before the stop came into effect.
         assert answered[0] == 0 and answered[-1] == tick_ns(200) and len(answered) <= 5
         assert int(values['skipped_states']) == 201 - len(answered)
+
+
+def test_a_pause_is_not_silence(ros):
+    from ros_helpers import start_closed_loop
+
+    loop = start_closed_loop(ros, config_file(3), mode='realtime', rate_hz=RATE)
+    ros.wait_until(lambda: len(loop.commands) >= 300, 20.0, '300 commands')
+    assert ros.call(SetBool, '/plant/pause', SetBool.Request(data=True)).success
+    ros.spin_for(1.0)  # 20 command_timeouts
+    mark = len(loop.plant.log(last=10 ** 7))
+    count = len(loop.commands)
+    assert ros.call(SetBool, '/plant/pause', SetBool.Request(data=False)).success
+    ros.wait_until(lambda: len(loop.commands) >= count + 300, 20.0, '300 commands after it')
+    after = loop.plant.log(last=10 ** 7)[mark:]
+    assert 'no command for' not in after, after
+
+
+def test_a_refused_realtime_priority_is_one_warning_and_normal_scheduling(ros):
+    # Without CAP_SYS_NICE and CAP_IPC_LOCK (and with the default limits) neither SCHED_FIFO
+    # nor locked memory is allowed: the nodes say so once and run as usual.
+    setpriv = '/usr/bin/setpriv'
+    if not os.access(setpriv, os.X_OK):
+        pytest.skip('setpriv (util-linux) is needed to drop the capabilities')
+    from ros_helpers import executable, start_closed_loop
+
+    wrappers = {}
+    for name in ('plant', 'controller'):
+        path = os.path.join(ros.log_dir, f'unprivileged-{name}')
+        with open(path, 'w', encoding='utf-8') as script:
+            script.write(f'#!/bin/sh\nexec {setpriv} --bounding-set -sys_nice,-ipc_lock '
+                         f'{executable(name)} "$@"\n')
+        os.chmod(path, 0o755)
+        wrappers[name] = path
+    loop = start_closed_loop(
+        ros, config_file(3), mode='realtime', rate_hz=RATE,
+        plant_arguments=['-p', 'realtime_priority:=50'],
+        controller_arguments=['-p', 'realtime_priority:=50'], programs=wrappers)
+    ros.wait_until(lambda: len(loop.commands) >= 300, 20.0, '300 commands')
+    for process in (loop.plant, loop.controller):
+        warnings = [line for line in process.log(last=10 ** 7).splitlines()
+                    if 'realtime_priority 50' in line]
+        assert len(warnings) == 1 and '[WARN]' in warnings[0], warnings
+        assert 'SCHED_FIFO' in warnings[0] and 'locking memory' in warnings[0], warnings
+        assert os.sched_getscheduler(process.pid) == os.SCHED_OTHER

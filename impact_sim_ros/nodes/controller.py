@@ -7,8 +7,8 @@ state subscription, outside the executor, and at each wake takes every state wai
 answers only the newest (valid) one: a controller that fell behind skips the backlog (counted
 as ``skipped_states``) instead of answering states that are long gone. In lockstep only one
 state is outstanding at a time, so every state is answered. ``answer_every_state`` answers
-each one in order instead, for a replayed log. ``realtime_priority`` runs that
-thread with SCHED_FIFO. Gains are tunable at run time
+each one in order instead, for a replayed log. ``realtime_priority`` runs the node's threads
+with SCHED_FIFO. Gains are tunable at run time
 (``ros2 param set /controller Kp 20.0``: a double, an integer is refused); a change applies to
 the next state received. Gains that break the paper's stability conditions for the plant's k1,
 c1 are rejected with the condition named, unless ``allow_unstable`` is true. A state that
@@ -55,8 +55,9 @@ OPTIONS = (
                   'live loop, which must not work through a backlog', '', '', None,
                   read_only=True),
     ParameterSpec('realtime_priority', 0,
-                  'SCHED_FIFO priority of the thread answering the states, with memory locked '
-                  '(0: normal scheduling)', '', '', '0..99', read_only=True),
+                  'SCHED_FIFO priority of every thread of the node, the loop and the middleware '
+                  'threads, with memory locked (0: normal scheduling)', '', '', '0..99',
+                  read_only=True),
 )
 SPECS = {spec.name: spec for spec in GAINS + OPTIONS}
 DIAGNOSTICS_PERIOD = 1.0
@@ -113,10 +114,10 @@ class ControllerNode(Node):
         self.window_commands = 0
         self.window_start = time.monotonic()
         self.last_state_at = None
-        prepare_realtime(self, values['realtime_priority'])
+        priority = prepare_realtime(self, values['realtime_priority'])
         self.answer_every_state = values['answer_every_state']
         self.answering = SubscriptionWaiter('controller-states', self, self.state_subscription,
-                                            self._on_states, values['realtime_priority'])
+                                            self._on_states, priority)
         self.get_logger().info(f'controller ready: {self.gains}')
         self.answering.start()
 

@@ -207,7 +207,7 @@ class SubscriptionWaiter(LoopThread):
                 self.report(f'taking from {subscription.topic_name}', error)
 
 
-def prepare_realtime(node: Node, priority: int) -> None:
+def prepare_realtime(node: Node, priority: int) -> int:
     """
     With ``priority`` > 0, run the whole node as ``chrt -f PRIORITY`` would, memory locked.
 
@@ -216,17 +216,20 @@ def prepare_realtime(node: Node, priority: int) -> None:
     ``priority``, and so do the threads started later, which inherit it. A FIFO loop thread
     alone is not enough beside a busy process: the middleware thread that hands it a message
     waits behind that process (a command delay p99 of 9 ms instead of 1-2). Anything refused
-    is one warning, and the node runs on with normal scheduling there.
+    is one warning, and the node runs on with normal scheduling there. Return the priority
+    granted (0 if SCHED_FIFO was refused), for the loop thread.
     """
     if priority <= 0:
-        return
-    refused = [reason for reason in (_fifo_all_threads(priority), lock_memory()) if reason]
+        return 0
+    fifo = _fifo_all_threads(priority)
+    refused = [reason for reason in (fifo, lock_memory()) if reason]
     if refused:
         node.get_logger().warn(f'realtime_priority {priority} not fully granted, running with '
                                f'what was: {"; ".join(refused)}')
     else:
         node.get_logger().info(f'realtime_priority {priority}: SCHED_FIFO for every thread, '
                                'memory locked')
+    return 0 if fifo else priority
 
 
 def _fifo_all_threads(priority: int) -> Optional[str]:

@@ -38,6 +38,7 @@ reset or a change of the plant's parameters lets it go on.
 
 import bisect
 import collections
+import contextlib
 import itertools
 import math
 import sys
@@ -107,14 +108,18 @@ LOOP = (
                   'state subscribers to wait for before the loop starts', '', '',
                   '>= 0', read_only=True),
     ParameterSpec('realtime_priority', 0,
-                  'SCHED_FIFO priority of the loop thread, with memory locked (0: normal '
-                  'scheduling)', '', '', '0..99', read_only=True),
+                  'SCHED_FIFO priority of every thread of the node, the loop and the middleware '
+                  'threads, with memory locked (0: normal scheduling)', '', '', '0..99',
+                  read_only=True),
 )
 SPECS = {spec.name: spec for spec in PHYSICS + INITIAL + LOOP}
 # Lockstep re-sends the pending state this often when no command comes: a controller that
 # joined late (its subscription matched after the state was sent) then still gets it.
 RESEND_PERIOD = 0.5
 DIAGNOSTICS_PERIOD = 1.0
+# How long a realtime tick leaves the lock to an executor callback waiting for it [s]: a tick
+# that is behind takes the lock again at once, which starved the diagnostics at 5 kHz.
+EXECUTOR_TURN = 0.0002
 # Realtime diagnostics turn WARN below this share of ticks with a fresh command in a report's
 # window, or this far behind the wall clock [s].
 FRESH_SHARE_WARN = 0.9
@@ -318,6 +323,8 @@ class PlantNode(Node):
         self.diagnostics_publisher = self.create_publisher(
             DiagnosticArray, DIAGNOSTICS_TOPIC, 10)
         self.lock = threading.RLock()
+        # Executor callbacks waiting for ``lock`` (``_executor_turn``).
+        self.executor_waiting = 0
         # Never taken by the executor: polled by the ticks in realtime, waited on by a thread
         # of its own in lockstep (module docstring).
         self.command_subscription = self.create_subscription(
@@ -352,7 +359,7 @@ class PlantNode(Node):
         self.ticker: Optional[LoopThread] = None
         priority = values['realtime_priority']
         _warm_up(self.plant)
-        prepare_realtime(self, priority)
+        priority = prepare_realtime(self, priority)
         if self.mode == 'realtime':
             self.ticker = _Ticker(self, 1.0 / self.rate_hz, self._locked_realtime_tick,
                                   priority)
@@ -382,7 +389,7 @@ class PlantNode(Node):
                                self.describe_parameter)
 
     def _apply_parameters(self, parameters):
-        with self.lock:
+        with self._executor_turn():
             self._apply_parameters_locked(parameters)
 
     def _apply_parameters_locked(self, parameters):
@@ -420,7 +427,7 @@ class PlantNode(Node):
     # -- services -------------------------------------------------------------------------
 
     def _on_reset(self, request, response):
-        with self.lock:
+        with self._executor_turn():
             return self._reset(response)
 
     def _reset(self, response):
@@ -444,7 +451,7 @@ class PlantNode(Node):
         return response
 
     def _on_pause(self, request, response):
-        with self.lock:
+        with self._executor_turn():
             return self._pause(request, response)
 
     def _pause(self, request, response):
@@ -555,7 +562,7 @@ class PlantNode(Node):
                 self._on_command(message)
 
     def _on_lockstep_watchdog(self):
-        with self.lock:
+        with self._executor_turn():
             self._lockstep_watchdog()
 
     def _lockstep_watchdog(self):
@@ -611,6 +618,20 @@ class PlantNode(Node):
         with self.lock:
             self._take_commands()
             self._on_realtime_tick()
+        if self.executor_waiting:
+            # A tick that is behind goes on at once; without this pause the executor's
+            # callbacks (diagnostics, services) would not get the lock while it catches up.
+            time.sleep(EXECUTOR_TURN)
+
+    @contextlib.contextmanager
+    def _executor_turn(self):
+        """Hold the lock for an executor callback; the ticks let it in (``EXECUTOR_TURN``)."""
+        self.executor_waiting += 1
+        try:
+            with self.lock:
+                yield
+        finally:
+            self.executor_waiting -= 1
 
     def _on_realtime_tick(self):
         now = time.monotonic()
@@ -712,7 +733,7 @@ class PlantNode(Node):
     # -- diagnostics ----------------------------------------------------------------------
 
     def _publish_diagnostics(self):
-        with self.lock:
+        with self._executor_turn():
             self._publish_diagnostics_locked()
 
     def _publish_diagnostics_locked(self):
