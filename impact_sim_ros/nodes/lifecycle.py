@@ -3,8 +3,8 @@ What every node of the package does the same way: its entry point, diagnostics, 
 
 ``spin_node`` is the Jazzy idiom around ``rclpy.spin``: a ``ValueError`` raised while the node
 is built (a parameter that breaks its rule) ends the process with one line and exit code 1;
-Ctrl-C and an external shutdown end it quietly; the node is destroyed and rclpy shut down in
-every case.
+Ctrl-C and an external shutdown end it quietly, also when they cut a callback short (its
+publisher's context is gone); the node is destroyed and rclpy shut down in every case.
 """
 
 import ctypes
@@ -46,6 +46,11 @@ def spin_node(factory: Callable[[], Node], name: str, args=None) -> int:
         return 1
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except Exception:  # noqa: B902 - re-raised unless the shutdown caused it
+        if node is None or node.context.ok():
+            raise
+        # Ctrl-C or SIGTERM shut the context down while a callback was publishing: that
+        # callback's error is the shutdown, not a failure.
     finally:
         if node is not None:
             node.destroy_node()
