@@ -21,7 +21,7 @@ import threading
 import time
 
 from impact_sim_ros.cli import run as run_verb
-from impact_sim_ros.cli.main import main
+from impact_sim_ros.cli.main import default_ament_prefix, main
 from impact_sim_ros.core.scenario import load_scenario, preset
 from impact_sim_ros.core.simulation import simulate
 import numpy as np
@@ -193,6 +193,8 @@ def test_output_folder_errors(tmp_path, capsys, monkeypatch):
 def test_environment_errors(tmp_path, capsys, monkeypatch):
     out = tmp_path / 'out'
     monkeypatch.delenv('AMENT_PREFIX_PATH', raising=False)
+    # Not from a venv holding the package (that prefix would be added: the next test).
+    monkeypatch.setattr(sys, 'prefix', str(tmp_path / 'elsewhere'))
     code = main(['run', '--case', '3', '--out', str(out)])
     assert_one_error_line(code, capsys.readouterr().err, 'AMENT_PREFIX_PATH is not set')
     empty_prefix = tmp_path / 'prefix'
@@ -205,6 +207,44 @@ def test_environment_errors(tmp_path, capsys, monkeypatch):
     code = main(['run', '--case', '3', '--out', str(out)])
     assert_one_error_line(code, capsys.readouterr().err, 'ROS_DOMAIN_ID', '0 to 232')
     assert not out.exists()
+
+
+@pytest.mark.parametrize('listed, indexed, expected', [
+    (None, True, ['PREFIX']),
+    ('/opt/ros/jazzy', True, ['PREFIX', '/opt/ros/jazzy']),
+    ('PREFIX:/opt/ros/jazzy', True, ['PREFIX', '/opt/ros/jazzy']),
+    ('/opt/ros/jazzy', False, ['/opt/ros/jazzy']),
+    (None, False, None),
+], ids=['unset', 'other-prefix', 'already-listed', 'not-indexed', 'unset-not-indexed'])
+def test_an_activated_venv_names_its_prefix(tmp_path, listed, indexed, expected):
+    prefix = tmp_path / 'venv'
+    if indexed:
+        _fake_prefix(prefix, {})
+    else:
+        prefix.mkdir()
+    environ = {} if listed is None else {
+        'AMENT_PREFIX_PATH': listed.replace('PREFIX', str(prefix))}
+    default_ament_prefix(environ, str(prefix))
+    value = environ.get('AMENT_PREFIX_PATH')
+    assert (value.split(os.pathsep) if value is not None else None) == (
+        None if expected is None else [entry.replace('PREFIX', str(prefix))
+                                       for entry in expected])
+
+
+@pytest.mark.ros
+@needs_nodes
+def test_run_from_an_activated_venv(tmp_path):
+    # What `source .venv/bin/activate` leaves: the venv's bin first on PATH, no
+    # AMENT_PREFIX_PATH.
+    env = ros_environment()
+    env.pop('AMENT_PREFIX_PATH', None)
+    env['PATH'] = os.path.dirname(sys.executable) + os.pathsep + env.get('PATH', '')
+    env['VIRTUAL_ENV'] = sys.prefix
+    out = tmp_path / 'run'
+    result = subprocess.run(['impact-sim', 'run', '--case', '3', '--duration', '0.2', '--out',
+                             str(out)], env=env, capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr
+    assert (out / 'recording.mcap').is_file()
 
 
 def _fake_prefix(root, executables):

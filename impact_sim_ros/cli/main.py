@@ -72,6 +72,27 @@ def _fail(prog: str, message) -> int:
     return USAGE_ERROR
 
 
+def default_ament_prefix(environ: Optional[dict] = None, prefix: Optional[str] = None) -> None:
+    """
+    Add the interpreter's prefix to ``AMENT_PREFIX_PATH`` when the package is indexed there.
+
+    An activated venv made by ``make venv`` holds the package's ament index entry and its
+    executables, but the shell does not name it in ``AMENT_PREFIX_PATH``, which is what
+    ``ros2 run`` (and ``impact-sim run``, to find the executables it starts) searches. A prefix
+    already listed, or one without the entry, changes nothing; the node processes inherit it.
+    ``environ`` and ``prefix`` default to ``os.environ`` and ``sys.prefix``.
+    """
+    environ = os.environ if environ is None else environ
+    prefix = sys.prefix if prefix is None else prefix
+    marker = os.path.join(prefix, 'share', 'ament_index', 'resource_index', 'packages',
+                          'impact_sim_ros')
+    listed = [entry for entry in environ.get('AMENT_PREFIX_PATH', '').split(os.pathsep) if entry]
+    if not os.path.isfile(marker) or any(os.path.realpath(entry) == os.path.realpath(prefix)
+                                         for entry in listed):
+        return
+    environ['AMENT_PREFIX_PATH'] = os.pathsep.join([prefix, *listed])
+
+
 def main(argv: Optional[List[str]] = None) -> int:
     """
     Run ``impact-sim`` with ``argv`` (default ``sys.argv[1:]``) and return the exit code.
@@ -88,6 +109,7 @@ def main(argv: Optional[List[str]] = None) -> int:
         closed early.
 
     """
+    default_ament_prefix()
     parser = build_parser()
     try:
         # Not parse_args: it would blame unknown options on 'impact-sim', not on the verb.
