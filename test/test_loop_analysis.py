@@ -303,3 +303,28 @@ def test_hold_curves_end_at_the_sums(loops):
                                rtol=1e-9)
     note = log_analysis.hold_note(analysis)
     assert 'verdict degraded' in note and 'hold share 0.85' in note
+
+
+@pytest.mark.parametrize('lost, expected', [
+    # No answer to states 500 .. 599: f = 0 from tick 505 (the answer to 499 gone stale) to
+    # tick 600, whose answer is held from tick 601 on. The outage runs from the state the last
+    # held command answered (499) to the first fresh tick.
+    ([(500, 600)], [(0.499, 0.601, 96)]),
+    # Three answers lost: stale for a tick or two, no silent controller.
+    ([(500, 503)], []),
+    # None after 800: ongoing at the end of the log.
+    ([(800, 1001)], [(0.799, 1.0, 195)]),
+], ids=['silent-100-ms', 'three-lost', 'dead-at-the-end'])
+def test_controller_outages_come_from_the_applied_codes(tmp_path, lost, expected):
+    run = delayed_run(preset(2), 1.0, RATE, 1, lost=lost)
+    analysis = analyse_run(run, tmp_path / 'outages.mcap', mode='realtime')
+    found = [(outage['t_start'], outage['t_end'], outage['ticks'])
+             for outage in analysis.command_outages]
+    assert len(found) == len(expected), analysis.command_outages
+    for (start, end, ticks), (start0, end0, ticks0) in zip(found, expected):
+        assert (start, end, ticks) == (pytest.approx(start0), pytest.approx(end0), ticks0)
+    if expected:
+        outage = analysis.command_outages[0]
+        assert outage['ongoing'] == (lost[0][1] > 1000)
+        assert outage['wall_s'] > 0.05
+        assert f'controller silent: t = {outage["t_start"]:.6g} s' in analysis.summary()

@@ -444,8 +444,8 @@ class Analysis:
             end = ('the end of the log' if outage['ongoing']
                    else f't = {outage["t_end"]:.6g} s')
             lines.append(f'controller silent: t = {outage["t_start"]:.6g} s .. {end} '
-                         f'({outage["wall_s"]:.3g} s without a command; f = 0 held after '
-                         f'{outage["command_timeout"]:g} s)')
+                         f'({outage["wall_s"]:.3g} s without a fresh command, over '
+                         f'command_timeout {outage["command_timeout"]:g} s; f = 0 held)')
         if len(self.command_outages) > MAX_LISTED_OUTAGES:
             lines.append(f'  ... {len(self.command_outages) - MAX_LISTED_OUTAGES} more')
         return '\n'.join(lines)
@@ -1304,7 +1304,10 @@ def _analyze(log, scenario, rtol: Optional[float], atol: Optional[float]) -> Ana
     outages = []
     if realtime:
         timeout = _float_parameter(values, 'plant.command_timeout', DEFAULT_COMMAND_TIMEOUT)
-        outages = command_outages(states, log.commands, timeout)
+        if len(log.applied):
+            outages = applied_outages(states, log.applied, timeout)
+        else:
+            outages = command_outages(states, log.commands, timeout)
 
     first = segments[0]
     step = np.diff(t)
@@ -1384,6 +1387,48 @@ def command_outages(states, commands, timeout: float) -> List[Dict[str, object]]
             't_start': start / 1e9, 't_end': end / 1e9, 'duration': (end - start) / 1e9,
             'wall_s': float(silence[first:stop].max()) / 1e9, 'ticks': int(stop - first),
             'command_timeout': timeout, 'ongoing': bool(stop == stale.size)})
+    return outages
+
+
+def applied_outages(states, applied, timeout: float) -> List[Dict[str, object]]:
+    """
+    Return the times a realtime plant held f = 0 for longer than ``timeout``, from its own word.
+
+    ``/plant/applied`` says for every tick whether it held a fresh command; an outage is a run
+    of ticks without one (stale or none) longer than ``timeout`` of simulation time. The same
+    figures as ``command_outages``: ``t_start`` (the stamp of the state the last command held
+    before it answers, or of the first tick), ``t_end`` (the tick from which a fresh command is
+    held again, or the last one: ``ongoing``), ``duration``, ``wall_s`` (the recorder's receive
+    times of the states at both ends), ``ticks`` and ``command_timeout``.
+    """
+    from impact_sim_ros.core.realtime import APPLIED_FRESH
+    held = applied.code != APPLIED_FRESH
+    outages: List[Dict[str, object]] = []
+    if not np.any(held):
+        return outages
+    change = np.diff(held.astype(np.int8))
+    starts = np.flatnonzero(change == 1) + 1
+    ends = np.flatnonzero(change == -1) + 1
+    if held[0]:
+        starts = np.concatenate([[0], starts])
+    if held[-1]:
+        ends = np.concatenate([ends, [held.size]])
+    log_time = dict(zip(states.stamp_ns.tolist(), states.log_time_ns.tolist()))
+    timeout_ns = int(round(timeout * 1e9))
+    for first, stop in zip(starts.tolist(), ends.tolist()):
+        ongoing = stop == held.size
+        end = int(states.stamp_ns[-1] if ongoing else applied.stamp_ns[stop])
+        if end - int(applied.stamp_ns[first]) <= timeout_ns:
+            continue  # a few ticks late, not a silent controller
+        delay = applied.delay_s[first]
+        start = int(applied.stamp_ns[first])
+        if math.isfinite(delay):
+            start -= int(round(delay * 1e9))
+        wall = [log_time.get(stamp) for stamp in (start, end)]
+        outages.append({
+            't_start': start / 1e9, 't_end': end / 1e9, 'duration': (end - start) / 1e9,
+            'wall_s': (wall[1] - wall[0] if None not in wall else end - start) / 1e9,
+            'ticks': int(stop - first), 'command_timeout': timeout, 'ongoing': bool(ongoing)})
     return outages
 
 
