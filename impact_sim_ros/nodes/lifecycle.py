@@ -17,6 +17,7 @@ import time
 from typing import Callable, Dict, Optional
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from impact_sim_ros.nodes.entry import stop_requested
 import rclpy
 from rclpy.callback_groups import CallbackGroup
 from rclpy.exceptions import InvalidHandle
@@ -33,24 +34,31 @@ WAIT_SLICE_NS = 100_000_000
 
 def spin_node(factory: Callable[[], Node], name: str, args=None) -> int:
     """Build the node with ``factory``, spin it until shutdown and return the exit code."""
-    rclpy.init(args=args)
     node = None
+    if stop_requested():
+        return 0
     try:
+        rclpy.init(args=args)
+        if stop_requested():
+            return 0  # before rclpy's handlers were in place
         node = factory()
         # What start-up built stays: the collector's full passes then skip it, which keeps
         # them short if one comes in a tick.
         gc.freeze()
-        rclpy.spin(node)
+        if rclpy.ok():
+            # (rclpy.spin's executor, built on a context shut down already, fails in
+            # __init__ and then again in __del__, on stderr.)
+            rclpy.spin(node)
     except ValueError as error:
         print(f'{name}: error: {error}', file=sys.stderr)
         return 1
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except Exception:  # noqa: B902 - re-raised unless the shutdown caused it
-        if node is None or node.context.ok():
+        if rclpy.ok():
             raise
-        # Ctrl-C or SIGTERM shut the context down while a callback was publishing: that
-        # callback's error is the shutdown, not a failure.
+        # Ctrl-C or SIGTERM shut the context down while the node was being built or a
+        # callback was publishing: that error is the shutdown, not a failure.
     finally:
         if node is not None:
             node.destroy_node()

@@ -59,6 +59,7 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from impact_sim_ros.core.mcap_writer import (
     BAG_METADATA_FILE, COMPRESSIONS, McapRecording, qos_profile)
 from impact_sim_ros.core.realtime import APPLIED_TOPIC, APPLIED_TYPE
+from impact_sim_ros.nodes.entry import stop_requested
 from impact_sim_ros.nodes.interface import (
     CLOCK_TOPIC, COMMAND_TOPIC, DIAGNOSTICS_TOPIC, STATE_TOPIC)
 from impact_sim_ros.nodes.lifecycle import diagnostics, PolledGroup
@@ -656,6 +657,8 @@ def main(args=None):
     # and the messages DDS still holds for the recorder would be lost instead of written.
     stop = _StopSignals()
     stop.install()
+    if stop_requested():
+        return 0  # before the recorder's own handlers were in place
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     node = None
     executor = None

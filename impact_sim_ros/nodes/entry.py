@@ -1,0 +1,56 @@
+"""
+The console entry points of the nodes (``plant``, ``controller``, ``recorder``).
+
+A node takes a second or so to import rclpy, NumPy and the core, and to build itself. A Ctrl-C
+or SIGTERM in that time (a launch stopped at once, a test's stop at a random moment) must end
+it as quietly as one that comes later: exit 0, no traceback. So the entry point first makes
+both signals only noted (``stop_requested``), imports the node's module and returns 0 if one
+came. Raising from the handler instead surfaced inside the import machinery (an "Exception
+ignored" on stderr, or an ImportError of a C extension). The node looks again at the moments
+that matter: ``spin_node`` before and after ``rclpy.init`` (whose handlers, once installed,
+shut the context down), the recorder once its own handlers are installed.
+"""
+
+import importlib
+import signal
+import sys
+
+_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+_stopping = []
+
+
+def _note(signum, frame):
+    _stopping.append(signum)
+
+
+def stop_requested() -> bool:
+    """Return whether SIGINT or SIGTERM came while the entry point's handlers were in place."""
+    return bool(_stopping)
+
+
+def _run(module: str) -> int:
+    for number in _SIGNALS:
+        signal.signal(number, _note)
+    main = importlib.import_module(module).main
+    if _stopping:
+        return 0
+    return main()
+
+
+def plant() -> int:
+    """Run the plant node."""
+    return _run('impact_sim_ros.nodes.plant')
+
+
+def controller() -> int:
+    """Run the controller node."""
+    return _run('impact_sim_ros.nodes.controller')
+
+
+def recorder() -> int:
+    """Run the recorder node."""
+    return _run('impact_sim_ros.nodes.recorder')
+
+
+if __name__ == '__main__':
+    sys.exit(_run(sys.argv.pop(1)))
