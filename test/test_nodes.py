@@ -63,6 +63,49 @@ def test_lockstep_case3_matches_offline_simulation(ros, case3_run):
     assert any(state.fw > 0.0 for state in states)
 
 
+def test_lockstep_diagnostics_report_the_wall_time_of_a_step(ros):
+    diagnostics = ros.record(DiagnosticArray, DIAGNOSTICS_TOPIC, 50)
+    run_lockstep(ros, config_file(3), 2.0)
+    ros.wait_until(lambda: any(values['finished'] == 'True' for _, _, values in
+                               diagnostics_of(diagnostics, PLANT_STATUS)), 10.0,
+                   'a plant status once finished')
+    running = [values for _, _, values in diagnostics_of(diagnostics, PLANT_STATUS)
+               if int(values['ticks']) > 0]
+    assert running
+    last = running[-1]
+    # One period per step, state to state: positive and no longer than the run.
+    wall = float(last['run_wall_time_s'])
+    assert 0.0 < float(last['run_period_p50_s']) <= float(last['run_period_max_s']) <= wall
+    assert int(last['run_period_count']) >= int(last['ticks']) - 2
+    assert any(float(values['period_p50_s']) > 0.0 for values in running)
+
+
+def test_the_controller_checks_its_gains_with_the_plants_k1_and_c1(ros):
+    # The presets' controller sections name no k1 or c1: the controller takes the plant's.
+    start_closed_loop(ros, config_file(3), mode='lockstep', rate_hz=RATE)
+    controller = ros.parameter_client('/controller')
+    plant = ros.parameter_client('/plant')
+
+    def follows(k1, c1):
+        return lambda: (ros.get_parameter(controller, 'k1') == k1
+                        and ros.get_parameter(controller, 'c1') == c1)
+
+    ros.wait_until(follows(10.0, 0.2), 10.0, "the controller taking the plant's k1 and c1")
+    # k1 + Kp = 5 > 0: condition (13) holds with the plant's k1, so Kp = -5 is accepted.
+    result = ros.set_parameter(controller, 'Kp', -5.0)
+    assert result.successful, result.reason
+    result = ros.set_parameter(controller, 'Kp', -20.0)
+    assert not result.successful and '(13)' in result.reason, result.reason
+    # A change of the plant's k1 reaches the check.
+    assert ros.set_parameter(plant, 'k1', 25.0).successful
+    ros.wait_until(follows(25.0, 0.2), 10.0, "the controller following the plant's new k1")
+    assert ros.set_parameter(controller, 'Kp', -20.0).successful
+    # One the gains cannot stand with is refused with the reason, and the old value kept.
+    assert ros.set_parameter(plant, 'k1', 1.0).successful
+    ros.spin_for(1.0)
+    assert ros.get_parameter(controller, 'k1') == 25.0
+
+
 def test_lockstep_case5_pushing_matches_offline_simulation(ros):
     duration = 1.0
     loop = run_lockstep(ros, config_file(5), duration)

@@ -30,8 +30,11 @@ from impact_sim_ros.nodes.interface import (
 from impact_sim_ros.nodes.lifecycle import (
     diagnostics, PolledGroup, prepare_realtime, spin_node, SubscriptionWaiter)
 from impact_sim_ros.nodes.parameters import declare, ParameterSpec, validate_change
+from rcl_interfaces.msg import ParameterEvent
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
+from rclpy.parameter import Parameter, parameter_value_to_python
+from rclpy.parameter_client import AsyncParameterClient
 from sensor_msgs.msg import JointState
 
 GAINS = (
@@ -49,6 +52,9 @@ OPTIONS = (
                   'N/m', 'k1', None),
     ParameterSpec('c1', math.nan, "the plant's damping, for the stability check", 'N s/m',
                   'c1', None),
+    ParameterSpec('plant_node', '/plant',
+                  'the node whose k1 and c1 parameters k1 and c1 follow, at start and on every '
+                  'change (empty: none, k1 and c1 as set)', '', '', None, read_only=True),
     ParameterSpec('answer_every_state', False,
                   'answer every state waiting, in order, not only the newest: for replaying a '
                   'recorded state stream into the controller (a regression test), never for a '
@@ -61,6 +67,11 @@ OPTIONS = (
 )
 SPECS = {spec.name: spec for spec in GAINS + OPTIONS}
 DIAGNOSTICS_PERIOD = 1.0
+# The plant parameters the stability check needs, and how often the controller asks the plant
+# for them until it has answered once [s].
+PLANT_VALUES = ('k1', 'c1')
+PLANT_POLL_PERIOD = 0.5
+PARAMETER_EVENTS_TOPIC = '/parameter_events'
 
 
 def _known(value: float):
@@ -116,6 +127,14 @@ class ControllerNode(Node):
         self.last_state_at = None
         priority = prepare_realtime(self, values['realtime_priority'])
         self.answer_every_state = values['answer_every_state']
+        self.plant_node = values['plant_node']
+        self.plant_request = None
+        if self.plant_node:
+            self.plant_parameters = AsyncParameterClient(self, self.plant_node)
+            self.create_subscription(ParameterEvent, PARAMETER_EVENTS_TOPIC,
+                                     self._on_parameter_event, 100)
+            self.plant_timer = self.create_timer(
+                PLANT_POLL_PERIOD, self._ask_plant, clock=Clock(clock_type=ClockType.STEADY_TIME))
         self.answering = SubscriptionWaiter('controller-states', self, self.state_subscription,
                                             self._on_states, priority)
         self.get_logger().info(f'controller ready: {self.gains}')
@@ -135,6 +154,56 @@ class ControllerNode(Node):
         if any(parameter.name in SPECS for parameter in parameters):
             self.gains = ControllerGains(
                 **{spec.name: self.get_parameter(spec.name).value for spec in GAINS})
+
+    # -- the plant's k1 and c1 ------------------------------------------------------------
+
+    def _ask_plant(self) -> None:
+        """Until the plant has answered once: ask its parameter service for k1 and c1."""
+        if self.plant_request is not None and not self.plant_request.done():
+            return
+        if not self.plant_parameters.services_are_ready():
+            return
+        self.plant_request = self.plant_parameters.get_parameters(list(PLANT_VALUES))
+        self.plant_request.add_done_callback(self._on_plant_values)
+
+    def _on_plant_values(self, future) -> None:
+        try:
+            values = [parameter_value_to_python(value) for value in future.result().values]
+        except Exception as error:  # noqa: B902 - asked again at the next poll
+            self.get_logger().debug(f'{self.plant_node} k1, c1: {error}')
+            return
+        if len(values) != len(PLANT_VALUES):
+            return
+        self.plant_timer.cancel()  # from here on its parameter events say what changes
+        self._follow_plant(dict(zip(PLANT_VALUES, values)))
+
+    def _on_parameter_event(self, event: ParameterEvent) -> None:
+        if event.node != self.plant_node:
+            return
+        changed = {parameter.name: parameter_value_to_python(parameter.value)
+                   for parameter in (*event.new_parameters, *event.changed_parameters)
+                   if parameter.name in PLANT_VALUES}
+        if changed:
+            self._follow_plant(changed)
+
+    def _follow_plant(self, values) -> None:
+        """Take the plant's k1 and c1 as this node's, unless they make the gains unstable."""
+        updates = [Parameter(name, Parameter.Type.DOUBLE, float(value))
+                   for name, value in values.items()
+                   if isinstance(value, float) and math.isfinite(value)
+                   and value != self.get_parameter(name).value]
+        if not updates:
+            return
+        result = self.set_parameters_atomically(updates)
+        taken = ', '.join(f'{update.name} = {update.value:g}' for update in updates)
+        if result.successful:
+            self.get_logger().info(f"stability check with the plant's {taken} "
+                                   f'({self.plant_node})')
+        else:
+            self.get_logger().warn(f"the plant's {taken} ({self.plant_node}) is not taken: "
+                                   f'{result.reason}')
+
+    # -- the states -------------------------------------------------------------------------
 
     def _on_states(self, messages) -> None:
         """Answer the newest valid state of those waiting; the older ones are skipped."""
