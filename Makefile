@@ -22,7 +22,8 @@ PYTEST_ARGS ?=
 
 # ament_index_python (rclpy, our data files) looks packages up in AMENT_PREFIX_PATH: the venv is
 # the prefix the ROS wheels and this package's share/ files are installed into.
-VENV_ENV := AMENT_PREFIX_PATH=$(CURDIR)/$(VENV)
+# A prefix already named (a ROS installation, the ROS tools of .ci/run) stays behind it.
+VENV_ENV := AMENT_PREFIX_PATH=$(CURDIR)/$(VENV)$${AMENT_PREFIX_PATH:+:$$AMENT_PREFIX_PATH}
 
 # Re-install when a dependency list or the packaging changes (config/ and launch/ are linked
 # whole into the venv, so editing their files needs no re-install; creating them does).
