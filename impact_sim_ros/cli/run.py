@@ -488,7 +488,7 @@ class Monitor:
     def __init__(self, context, rate: float):
         # rclpy and the message packages load here, not when the CLI starts.
         from impact_sim_ros.nodes.interface import LOOP_QOS, parse_state
-        from impact_sim_ros.nodes.lifecycle import PolledGroup
+        from impact_sim_ros.nodes.lifecycle import PolledGroup, take_waiting
         from rclpy.executors import SingleThreadedExecutor
         from rclpy.node import Node
         from rclpy.qos import QoSProfile
@@ -496,6 +496,7 @@ class Monitor:
         from std_srvs.srv import SetBool
 
         self._parse_state = parse_state
+        self._take_waiting = take_waiting
         self._set_bool = SetBool
         self.period_ns = 1e9 / rate
         self.node = Node(NODE_NAME, context=context)
@@ -540,14 +541,8 @@ class Monitor:
     def spin_once(self):
         """Handle what is ready, waiting at most SPIN_PERIOD s for something; take the states."""
         self.executor.spin_once(timeout_sec=SPIN_PERIOD)
-        subscription = self.subscription
-        handle = subscription.handle
-        with handle:
-            while True:
-                taken = handle.take_message(subscription.msg_type, False)
-                if taken is None:
-                    return
-                self._on_state(taken[0])
+        for message, _ in self._take_waiting(self.subscription):
+            self._on_state(message)
 
     def missing_endpoints(self, processes: List[Process]) -> List[str]:
         """

@@ -1343,6 +1343,20 @@ def _analyze(log, scenario, rtol: Optional[float], atol: Optional[float]) -> Ana
         tolerances=tolerances)
 
 
+def _runs(flags: np.ndarray) -> List[Tuple[int, int]]:
+    """Return ``(first, stop)`` of every run of True in ``flags``, in order."""
+    if not np.any(flags):
+        return []
+    change = np.diff(flags.astype(np.int8))
+    starts = np.flatnonzero(change == 1) + 1
+    ends = np.flatnonzero(change == -1) + 1
+    if flags[0]:
+        starts = np.concatenate([[0], starts])
+    if flags[-1]:
+        ends = np.concatenate([ends, [flags.size]])
+    return list(zip(starts.tolist(), ends.tolist()))
+
+
 def command_outages(states, commands, timeout: float) -> List[Dict[str, object]]:
     """
     Return the times a realtime plant held f = 0 because the controller had gone silent.
@@ -1370,16 +1384,7 @@ def command_outages(states, commands, timeout: float) -> List[Dict[str, object]]
     silence = published[:-1] - heard
     stale = (silence > timeout_ns) | (newest < 0)
     outages = []
-    if not np.any(stale):
-        return outages
-    change = np.diff(stale.astype(np.int8))
-    starts = np.flatnonzero(change == 1) + 1
-    ends = np.flatnonzero(change == -1) + 1
-    if stale[0]:
-        starts = np.concatenate([[0], starts])
-    if stale[-1]:
-        ends = np.concatenate([ends, [stale.size]])
-    for first, stop in zip(starts, ends):
+    for first, stop in _runs(stale):
         index = newest[first]
         start = int(answered[index]) if index >= 0 else int(states.stamp_ns[0])
         end = int(states.stamp_ns[stop])
@@ -1404,18 +1409,9 @@ def applied_outages(states, applied, timeout: float) -> List[Dict[str, object]]:
     from impact_sim_ros.core.realtime import APPLIED_FRESH
     held = applied.code != APPLIED_FRESH
     outages: List[Dict[str, object]] = []
-    if not np.any(held):
-        return outages
-    change = np.diff(held.astype(np.int8))
-    starts = np.flatnonzero(change == 1) + 1
-    ends = np.flatnonzero(change == -1) + 1
-    if held[0]:
-        starts = np.concatenate([[0], starts])
-    if held[-1]:
-        ends = np.concatenate([ends, [held.size]])
     log_time = dict(zip(states.stamp_ns.tolist(), states.log_time_ns.tolist()))
     timeout_ns = int(round(timeout * 1e9))
-    for first, stop in zip(starts.tolist(), ends.tolist()):
+    for first, stop in _runs(held):
         ongoing = stop == held.size
         end = int(states.stamp_ns[-1] if ongoing else applied.stamp_ns[stop])
         if end - int(applied.stamp_ns[first]) <= timeout_ns:

@@ -14,7 +14,7 @@ import os
 import sys
 import threading
 import time
-from typing import Callable, Dict, Optional
+from typing import Callable, Dict, List, Optional
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from impact_sim_ros.nodes.entry import stop_requested
@@ -178,6 +178,22 @@ class LoopThread(threading.Thread):
             self.join(timeout=1.0)
 
 
+def take_waiting(subscription) -> List[tuple]:
+    """
+    Take every message queued on a polled ``subscription``; return (message, info), oldest first.
+
+    The executor's own call (``take_message``), in a row, without a wait per message.
+    """
+    taken = []
+    handle = subscription.handle
+    with handle:
+        while True:
+            message = handle.take_message(subscription.msg_type, subscription.raw)
+            if message is None:
+                return taken
+            taken.append(message)
+
+
 class SubscriptionWaiter(LoopThread):
     """
     Wait on one subscription alone, outside the executor, and hand over what is waiting.
@@ -199,7 +215,6 @@ class SubscriptionWaiter(LoopThread):
         wait_set = self.wait_set
         while self.running():
             try:
-                taken = []
                 handle = subscription.handle
                 with handle:
                     wait_set.clear_entities()
@@ -207,11 +222,7 @@ class SubscriptionWaiter(LoopThread):
                     wait_set.wait(WAIT_SLICE_NS)
                     if not wait_set.get_ready_entities('subscription'):
                         continue
-                    while True:
-                        message = handle.take_message(subscription.msg_type, False)
-                        if message is None:
-                            break
-                        taken.append(message[0])
+                taken = [message for message, _ in take_waiting(subscription)]
                 if taken:
                     self.handle(taken)
             except InvalidHandle:

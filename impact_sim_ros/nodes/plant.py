@@ -59,7 +59,8 @@ from impact_sim_ros.nodes.interface import (
     CLOCK_QOS, CLOCK_TOPIC, COMMAND_TOPIC, DIAGNOSTICS_TOPIC, LOOP_QOS, ns_from_stamp,
     parse_command, stamp_from_ns, STATE_FRAME, state_message, STATE_TOPIC, ThrottledWarning)
 from impact_sim_ros.nodes.lifecycle import (
-    diagnostics, LoopThread, PolledGroup, prepare_realtime, spin_node, SubscriptionWaiter)
+    diagnostics, LoopThread, PolledGroup, prepare_realtime, spin_node, SubscriptionWaiter,
+    take_waiting)
 from impact_sim_ros.nodes.parameters import declare, ParameterSpec, validate_change
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
@@ -600,19 +601,12 @@ class PlantNode(Node):
 
     def _take_commands(self) -> None:
         """Realtime: take the commands that came since the last tick, in order of arrival."""
-        subscription = self.command_subscription
-        handle = subscription.handle
-        with handle:
-            while True:
-                taken = handle.take_message(subscription.msg_type, False)
-                if taken is None:
-                    return
-                message, info = taken
-                # DDS's reception time (system clock): a tick that comes late must not take a
-                # command that waited for it for fresh.
-                received_ns = info.get('received_timestamp') or time.time_ns()
-                age = max(0.0, (time.time_ns() - received_ns) * 1e-9)
-                self._on_command(message, time.monotonic() - age)
+        for message, info in take_waiting(self.command_subscription):
+            # DDS's reception time (system clock): a tick that comes late must not take a
+            # command that waited for it for fresh.
+            received_ns = info.get('received_timestamp') or time.time_ns()
+            age = max(0.0, (time.time_ns() - received_ns) * 1e-9)
+            self._on_command(message, time.monotonic() - age)
 
     def _locked_realtime_tick(self) -> None:
         with self.lock:
