@@ -106,6 +106,21 @@ def test_the_controller_checks_its_gains_with_the_plants_k1_and_c1(ros):
     assert ros.get_parameter(controller, 'k1') == 25.0
 
 
+def test_a_rejected_call_leaves_the_declared_types_in_the_descriptors(ros):
+    # rclpy writes Kv's new type into its descriptor, then rejects the whole call for the
+    # read-only realtime_priority before any on-set callback runs.
+    start_closed_loop(ros, config_file(3), mode='lockstep', rate_hz=RATE)
+    controller = ros.parameter_client('/controller')
+    results = ros.set_parameters(controller, [Parameter('Kv', value=5),
+                                              Parameter('realtime_priority', value=3)],
+                                 atomic=True)
+    assert not results[0].successful
+    described = ros.wait_future(controller.describe_parameters(['Kv']), 10.0,
+                                'describe_parameters Kv').descriptors[0]
+    assert described.type == Parameter.Type.DOUBLE.value, described
+    assert ros.get_parameter(controller, 'Kv') == 3.0
+
+
 def test_lockstep_case5_pushing_matches_offline_simulation(ros):
     duration = 1.0
     loop = run_lockstep(ros, config_file(5), duration)

@@ -29,7 +29,8 @@ from impact_sim_ros.nodes.interface import (
     ThrottledWarning)
 from impact_sim_ros.nodes.lifecycle import (
     diagnostics, PolledGroup, prepare_realtime, spin_node, SubscriptionWaiter)
-from impact_sim_ros.nodes.parameters import declare, ParameterSpec, validate_change
+from impact_sim_ros.nodes.parameters import (
+    declare, DeclaredTypes, ParameterSpec, validate_change)
 from rcl_interfaces.msg import ParameterEvent
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
@@ -98,8 +99,10 @@ def _check(values) -> str:
     return ''
 
 
-class ControllerNode(Node):
+class ControllerNode(DeclaredTypes, Node):
     """Thin ROS wrapper around ``impact_sim_ros.core.control.control_force``."""
+
+    parameter_specs = SPECS
 
     def __init__(self, **kwargs):
         super().__init__('controller', **kwargs)

@@ -185,3 +185,23 @@ def _parameter_type(default) -> Parameter.Type:
 
 def _type_name(type_: Parameter.Type) -> str:
     return type_.name.lower().replace('_', ' ')
+
+
+class DeclaredTypes:
+    """
+    Node mixin: a parameter's descriptor always reports the type it was declared with.
+
+    With dynamic typing rclpy writes a new value's type into the stored descriptor before it
+    validates the change, and leaves it there when it rejects the whole call before the on-set
+    callbacks run (a read-only parameter in the same call), so ``ros2 param describe`` would
+    then show the type of a value that was never set. ``parameter_specs`` names the node's own.
+    """
+
+    parameter_specs: Dict[str, ParameterSpec] = {}
+
+    def describe_parameter(self, name: str) -> ParameterDescriptor:
+        descriptor = super().describe_parameter(name)
+        spec = self.parameter_specs.get(name)
+        if spec is not None:
+            descriptor.type = _parameter_type(spec.default).value
+        return descriptor

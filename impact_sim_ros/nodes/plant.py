@@ -61,7 +61,8 @@ from impact_sim_ros.nodes.interface import (
 from impact_sim_ros.nodes.lifecycle import (
     diagnostics, LoopThread, PolledGroup, prepare_realtime, spin_node, SubscriptionWaiter,
     take_waiting)
-from impact_sim_ros.nodes.parameters import declare, ParameterSpec, validate_change
+from impact_sim_ros.nodes.parameters import (
+    declare, DeclaredTypes, ParameterSpec, validate_change)
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from rosgraph_msgs.msg import Clock as ClockMessage
@@ -291,8 +292,10 @@ def _warm_up(plant: Plant) -> None:
             pass
 
 
-class PlantNode(Node):
+class PlantNode(DeclaredTypes, Node):
     """Thin ROS wrapper around ``impact_sim_ros.core.plant.Plant``."""
+
+    parameter_specs = SPECS
 
     def __init__(self, **kwargs):
         super().__init__('plant', **kwargs)
