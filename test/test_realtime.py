@@ -4,19 +4,33 @@ import math
 
 from impact_sim_ros.core.realtime import (
     Applied, APPLIED_FRESH, APPLIED_NONE, APPLIED_STALE, Command, CommandFreshness, DelayWindow,
-    max_delay_ns, newest)
+    max_delay_ns, newest_valid)
 import pytest
 
 TICK = 1_000_000  # 1 kHz [ns]
 
 
-@pytest.mark.parametrize('taken, expected', [
-    ([], (None, 0)),
-    (['a'], ('a', 0)),
-    (['a', 'b', 'c'], ('c', 2)),
+def _parse(message: str) -> str:
+    if message.startswith('bad'):
+        raise ValueError(f'{message} breaks the contract')
+    return message.upper()
+
+
+@pytest.mark.parametrize('taken, answered, skipped, ignored', [
+    ([], None, 0, []),
+    (['a'], 'A', 0, []),
+    (['a', 'b', 'c'], 'C', 2, []),
+    # The newest valid one; the invalid newer ones are ignored, the older ones skipped unread.
+    (['bad1', 'a', 'b', 'bad2', 'bad3'], 'B', 2, ['bad3', 'bad2']),
+    (['bad1', 'bad2'], None, 0, ['bad2', 'bad1']),
 ])
-def test_newest_answers_the_last_taken_and_counts_the_skipped(taken, expected):
-    assert newest(taken) == expected
+def test_the_newest_valid_state_is_answered_and_the_rest_accounted(
+        taken, answered, skipped, ignored):
+    sample, count, errors = newest_valid(taken, _parse)
+    assert (sample, count) == (answered, skipped)
+    assert [str(error).split()[0] for error in errors] == ignored
+    # Every message taken is answered, skipped or ignored.
+    assert (sample is not None) + count + len(errors) == len(taken)
 
 
 def test_a_fresh_command_is_held_until_it_is_older_than_the_bound():

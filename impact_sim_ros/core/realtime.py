@@ -6,7 +6,7 @@ that force is the law at the state of tick k - d (``doc/MODEL.md``, "The digital
 realtime plant decides at every tick which command it holds, by two rules:
 
 - **Newest state.** Of the commands that came since the last tick, only the one answering the
-  newest state counts (``newest``); the controller likewise answers only the newest of the
+  newest state counts; the controller likewise (``newest_valid``) answers only the newest of the
   states waiting for it, so a backlog is skipped, never worked through.
 - **Freshness.** A command is applied only while the state it answers is recent: its delay
   ``t_k - t_answered`` (simulation time) is at most ``max_command_delay``. An older one is
@@ -32,7 +32,7 @@ exact as that of a lockstep one.
 
 from dataclasses import dataclass
 import math
-from typing import List, NamedTuple, Optional, Sequence, Tuple, TypeVar
+from typing import Callable, List, NamedTuple, Optional, Sequence, Tuple, TypeVar
 
 APPLIED_TOPIC = '/plant/applied'
 APPLIED_TYPE = 'geometry_msgs/msg/Vector3Stamped'
@@ -44,18 +44,27 @@ APPLIED_CODES = {APPLIED_FRESH: 'fresh', APPLIED_NONE: 'none', APPLIED_STALE: 's
 DEFAULT_MAX_COMMAND_DELAY = 0.005
 
 Message = TypeVar('Message')
+Parsed = TypeVar('Parsed')
 
 
-def newest(taken: Sequence[Message]) -> Tuple[Optional[Message], int]:
+def newest_valid(taken: Sequence[Message], parse: Callable[[Message], Parsed]
+                 ) -> Tuple[Optional[Parsed], int, List[ValueError]]:
     """
-    Return the newest of the messages ``taken`` in order of arrival, and how many it skips.
+    Return the newest valid one of the messages ``taken`` (in order of arrival), parsed.
 
-    Both the states the controller finds waiting and the commands the plant finds waiting are
-    published in stamp order on one reliable topic, so the last one taken is the newest.
+    The states the controller finds waiting are published in stamp order on one reliable
+    topic, so the last one taken is the newest. They are parsed from the newest back until one
+    is valid (``parse`` raises ``ValueError`` for one that is not); the older ones are skipped
+    unread. Returned: that one parsed (None if none is valid), the number skipped, and the
+    errors of the newer invalid ones.
     """
-    if not taken:
-        return None, 0
-    return taken[-1], len(taken) - 1
+    errors: List[ValueError] = []
+    for index in range(len(taken) - 1, -1, -1):
+        try:
+            return parse(taken[index]), index, errors
+        except ValueError as error:
+            errors.append(error)
+    return None, 0, errors
 
 
 class Command(NamedTuple):

@@ -23,7 +23,7 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import WrenchStamped
 from impact_sim_ros.core.control import control_force, gain_problems
 from impact_sim_ros.core.params import ControllerGains
-from impact_sim_ros.core.realtime import newest
+from impact_sim_ros.core.realtime import newest_valid
 from impact_sim_ros.nodes.interface import (
     command_message, COMMAND_TOPIC, DIAGNOSTICS_TOPIC, LOOP_QOS, parse_state, STATE_TOPIC,
     ThrottledWarning)
@@ -214,26 +214,32 @@ class ControllerNode(DeclaredTypes, Node):
             for message in messages:
                 self._on_state(message)
             return
-        for index in range(len(messages) - 1, -1, -1):
-            if self._on_state(messages[index]):
-                _, skipped = newest(messages[:index + 1])
-                self.skipped_states += skipped
-                return
+        sample, skipped, errors = newest_valid(messages, parse_state)
+        for error in errors:
+            self._ignore(error)
+        if sample is not None:
+            self.skipped_states += skipped
+            self._answer(sample)
 
-    def _on_state(self, message: JointState) -> bool:
-        """Answer one state; False (counted, warned) if it breaks the topic contract."""
+    def _on_state(self, message: JointState) -> None:
+        """Answer one state, or ignore it (counted, warned) if it breaks the topic contract."""
         try:
             sample = parse_state(message)
         except ValueError as error:
-            self.ignored_states += 1
-            self.warn_ignored(error)
-            return False
+            self._ignore(error)
+            return
+        self._answer(sample)
+
+    def _ignore(self, error: ValueError) -> None:
+        self.ignored_states += 1
+        self.warn_ignored(error)
+
+    def _answer(self, sample) -> None:
         force = control_force(sample.x1, sample.v1, sample.fw, self.gains)
         self.command_publisher.publish(command_message(sample.stamp_ns, force))
         self.commands += 1
         self.window_commands += 1
         self.last_state_at = time.monotonic()
-        return True
 
     def _publish_diagnostics(self):
         now = time.monotonic()

@@ -342,7 +342,6 @@ class PlantNode(DeclaredTypes, Node):
         # Realtime: when the controller was last heard from (a command, or the start or a
         # resume of the loop, from which its silence counts) [monotonic s].
         self.heard_at: Optional[float] = None
-        self.command_stamp_ns: Optional[int] = None
         self.pending_stamp_ns: Optional[int] = None
         self.pending_since = time.monotonic()
         # Lockstep: the stamp of the state whose command is overdue, while waiting for it.
@@ -496,14 +495,12 @@ class PlantNode(DeclaredTypes, Node):
             received_at = time.monotonic() if received_at is None else received_at
             self.heard_at = received_at if self.heard_at is None else max(self.heard_at,
                                                                           received_at)
-            self.command_stamp_ns = stamp_ns
             return
         if (stamp_ns != self.pending_stamp_ns or self.paused or self.finished
                 or self.failure is not None):
             # An answer to a state already advanced past (a re-sent state answered twice).
             self.stats.ignored_commands += 1
             return
-        self.command_stamp_ns = stamp_ns
         now = time.monotonic()
         if self.last_step_at is not None:
             # Lockstep's period: the wall time of one step of the loop, state to state.
