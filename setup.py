@@ -26,9 +26,9 @@ console_scripts = [
     # Offline command-line front end (no ROS needed at run time).
     'impact-sim = impact_sim_ros.cli.main:main',
     # ROS 2 executables: `ros2 run impact_sim_ros <name>` finds them in lib/impact_sim_ros/.
-    'plant = impact_sim_ros.nodes.entry:plant',
-    'controller = impact_sim_ros.nodes.entry:controller',
-    'recorder = impact_sim_ros.nodes.entry:recorder',
+    'plant = impact_sim_ros.ros.entry:plant',
+    'controller = impact_sim_ros.ros.entry:controller',
+    'recorder = impact_sim_ros.ros.entry:recorder',
 ]
 
 setup(

@@ -35,9 +35,9 @@ import tempfile
 import time
 from typing import Dict
 
-from impact_sim_ros.core.log_analysis import analyze
-from impact_sim_ros.core.log_reader import read_log
-from impact_sim_ros.core.plant import tick_stamp_ns
+from impact_sim_ros.analysis.log_analysis import analyze
+from impact_sim_ros.bag.reader import read_log
+from impact_sim_ros.model.plant import tick_stamp_ns
 from mcap.writer import CompressionType
 import numpy as np
 

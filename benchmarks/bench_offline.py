@@ -20,9 +20,9 @@ import sys
 import time
 from typing import Callable, Dict, List, Tuple
 
-from impact_sim_ros.core.integrator import in_contact, Integrator, sampled_constants
-from impact_sim_ros.core.scenario import CASES, preset, Scenario
-from impact_sim_ros.core.simulation import control_force, simulate
+from impact_sim_ros.model.integrate.integrator import in_contact, Integrator, sampled_constants
+from impact_sim_ros.model.scenario import CASES, preset, Scenario
+from impact_sim_ros.model.simulation import control_force, simulate
 import numpy as np
 import scipy_baseline
 

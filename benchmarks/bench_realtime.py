@@ -89,9 +89,9 @@ def _plant_diagnostics(path: str) -> Dict[str, str]:
 
 def scenario(folder: str, name: str) -> Dict[str, float]:
     """Run one ``impact-sim run`` scenario and return its figures."""
-    from impact_sim_ros.core.log_analysis import analyze
-    from impact_sim_ros.core.log_reader import read_log
-    from impact_sim_ros.core.realtime import APPLIED_FRESH
+    from impact_sim_ros.analysis.log_analysis import analyze
+    from impact_sim_ros.bag.reader import read_log
+    from impact_sim_ros.model.loop import APPLIED_FRESH
 
     mode, priority, busy = SCENARIOS[name]
     out = os.path.join(folder, name)
@@ -148,7 +148,7 @@ def controller_capacity(folder: str) -> Dict[str, float]:
     from rclpy.signals import SignalHandlerOptions
     from sensor_msgs.msg import JointState
 
-    from impact_sim_ros.nodes.interface import (
+    from impact_sim_ros.ros.messages import (
         COMMAND_TOPIC, LOOP_QOS, state_message, STATE_TOPIC)
 
     executable = os.path.join(sys.prefix, 'lib', 'impact_sim_ros', 'controller')

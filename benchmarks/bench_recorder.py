@@ -35,7 +35,7 @@ from typing import Callable, Dict, NamedTuple, Optional
 from bench_ros import (
     BenchError, Children, executable, isolated_dds, Probe, READY_TIMEOUT,
     SPIN_PERIOD, STATE_TOPIC)
-from impact_sim_ros.core.log_reader import read_log
+from impact_sim_ros.bag.reader import read_log
 import numpy as np
 from pingpong import cpu_seconds
 

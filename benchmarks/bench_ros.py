@@ -448,7 +448,7 @@ def realtime(context, log_dir: str, name: str, rate: float, priority: int) -> Di
     from rclpy.qos import QoSProfile
     from sensor_msgs.msg import JointState
 
-    from impact_sim_ros.nodes.interface import LOOP_QOS
+    from impact_sim_ros.ros.messages import LOOP_QOS
     from pingpong import cpu_seconds
 
     label = f'realtime-{name}'

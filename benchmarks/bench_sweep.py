@@ -43,7 +43,7 @@ import tempfile
 import time
 from typing import Dict, Tuple
 
-from impact_sim_ros.core.scenario import preset
+from impact_sim_ros.model.scenario import preset
 from impact_sim_ros.sweep.cluster import connect
 from impact_sim_ros.sweep.grid import Grid, parse_axis
 from impact_sim_ros.sweep.points import evaluate_batch, Settings, SweepSpec

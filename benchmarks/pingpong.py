@@ -28,7 +28,7 @@ from typing import Optional, Tuple
 
 from builtin_interfaces.msg import Time
 from geometry_msgs.msg import WrenchStamped
-from impact_sim_ros.nodes.interface import LOOP_QOS
+from impact_sim_ros.ros.messages import LOOP_QOS
 import rclpy
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node

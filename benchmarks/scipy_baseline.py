@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import math
 from typing import Optional, Tuple
 
-from impact_sim_ros.core.scenario import Scenario
+from impact_sim_ros.model.scenario import Scenario
 import numpy as np
 from scipy.integrate import solve_ivp
 

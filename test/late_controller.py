@@ -16,9 +16,9 @@ import threading
 import time
 
 from geometry_msgs.msg import WrenchStamped
-from impact_sim_ros.core.control import control_force
-from impact_sim_ros.core.params import ControllerGains
-from impact_sim_ros.nodes.interface import (
+from impact_sim_ros.model.control import control_force
+from impact_sim_ros.model.params import ControllerGains
+from impact_sim_ros.ros.messages import (
     command_message, COMMAND_TOPIC, LOOP_QOS, parse_state, STATE_TOPIC)
 import rclpy
 from rclpy.executors import ExternalShutdownException

@@ -27,14 +27,14 @@ import io
 import os
 from typing import Dict, List, Optional, Sequence, Tuple
 
-from impact_sim_ros.core.control import control_force
-from impact_sim_ros.core.msgdefs import full_definition
-from impact_sim_ros.core.plant import Plant, tick_stamp_ns
-from impact_sim_ros.core.realtime import (
+from impact_sim_ros.bag.msgdefs import full_definition
+from impact_sim_ros.model.control import control_force
+from impact_sim_ros.model.loop import (
     APPLIED_FRESH, APPLIED_TOPIC, APPLIED_TYPE, Command, CommandFreshness,
     DEFAULT_MAX_COMMAND_DELAY, max_delay_ns)
-from impact_sim_ros.core.scenario import preset
-from impact_sim_ros.core.simulation import simulate
+from impact_sim_ros.model.plant import Plant, tick_stamp_ns
+from impact_sim_ros.model.scenario import preset
+from impact_sim_ros.model.simulation import simulate
 from mcap.writer import CompressionType, Writer
 from mcap_ros2._dynamic import serialize_dynamic
 import numpy as np

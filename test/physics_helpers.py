@@ -6,7 +6,7 @@ the velocity condition (u > 0) and returns before u reaches 0, V jumps up by the
 V at the return (MODEL.md, Appendix 2). Hypothesis finds such returns with random parameters.
 """
 
-from impact_sim_ros.core.lyapunov import HERTZ_WEIGHT
+from impact_sim_ros.model.lyapunov import HERTZ_WEIGHT
 
 
 def assert_decreases_but_for_returns(result, check):

@@ -244,7 +244,7 @@ class Harness:
 
     def record(self, message_type, topic: str, qos=None) -> Recorder:
         if qos is None:
-            from impact_sim_ros.nodes.interface import LOOP_QOS
+            from impact_sim_ros.ros.messages import LOOP_QOS
             qos = LOOP_QOS
         return Recorder(self.node, message_type, topic, qos)
 
@@ -365,7 +365,7 @@ def last_stamp(recorder: Recorder) -> Optional[int]:
 
 
 def tick_ns(tick: int, rate_hz: float = 1000.0) -> int:
-    from impact_sim_ros.core.plant import tick_stamp_ns
+    from impact_sim_ros.model.plant import tick_stamp_ns
     return tick_stamp_ns(tick, rate_hz)
 
 
@@ -418,7 +418,7 @@ def start_closed_loop(harness: Harness, params_file: str, *, mode: str = 'lockst
     controller has answered a service call.
     """
     from geometry_msgs.msg import WrenchStamped
-    from impact_sim_ros.nodes.interface import COMMAND_TOPIC, STATE_TOPIC
+    from impact_sim_ros.ros.messages import COMMAND_TOPIC, STATE_TOPIC
     from rcl_interfaces.srv import GetParameters
     from sensor_msgs.msg import JointState
     from std_srvs.srv import SetBool
@@ -468,8 +468,8 @@ def run_lockstep(harness: Harness, params_file: str, duration: float, rate_hz: f
 
 def offline_simulation(params_file: str, duration: float, rate_hz: float = 1000.0):
     """Return the offline sampled simulation that a lockstep loop must reproduce."""
-    from impact_sim_ros.core.scenario import load_scenario
-    from impact_sim_ros.core.simulation import simulate
+    from impact_sim_ros.model.scenario import load_scenario
+    from impact_sim_ros.model.simulation import simulate
     return simulate(load_scenario(params_file), duration, control='sampled',
                     sample_rate=rate_hz, output_rate=rate_hz)
 
@@ -483,8 +483,8 @@ def check_lockstep_run(loop: ClosedLoop, params_file: str, duration: float,
     ``tolerance`` in x1, v1, x2, v2, and every command equals the control law (3) of the state
     it answers (and the force the simulation held). Return the states.
     """
-    from impact_sim_ros.core.control import control_force
-    from impact_sim_ros.core.scenario import load_scenario
+    from impact_sim_ros.model.control import control_force
+    from impact_sim_ros.model.scenario import load_scenario
 
     scenario = load_scenario(params_file)
     states = states_of(loop.states)

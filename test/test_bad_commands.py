@@ -15,11 +15,11 @@ import time
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import WrenchStamped
-from impact_sim_ros.core.control import control_force
-from impact_sim_ros.core.params import InitialState
-from impact_sim_ros.core.plant import Plant
-from impact_sim_ros.core.scenario import load_scenario
-from impact_sim_ros.nodes.interface import (
+from impact_sim_ros.model.control import control_force
+from impact_sim_ros.model.params import InitialState
+from impact_sim_ros.model.plant import Plant
+from impact_sim_ros.model.scenario import load_scenario
+from impact_sim_ros.ros.messages import (
     command_message, COMMAND_TOPIC, DIAGNOSTICS_TOPIC, LOOP_QOS, state_message, STATE_TOPIC)
 import pytest
 from rclpy.parameter import Parameter

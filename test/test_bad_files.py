@@ -21,8 +21,8 @@ from typing import List, NamedTuple, Optional
 import warnings
 
 from hypothesis import given, HealthCheck, settings, strategies as st
+from impact_sim_ros.bag.msgdefs import full_definition
 from impact_sim_ros.cli.main import main
-from impact_sim_ros.core.msgdefs import full_definition
 from mcap.writer import CompressionType, Writer
 from mcap_fixtures import (
     case_run, encoders, log_bytes, parameters_metadata, state_message, STATE_TYPE, write_log,

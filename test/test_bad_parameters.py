@@ -23,12 +23,12 @@ from typing import Dict, List, NamedTuple, Optional, Tuple
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from hypothesis import example, given, HealthCheck, settings, strategies as st
-from impact_sim_ros.core.control import control_force
-from impact_sim_ros.core.integrator import body_rate
-from impact_sim_ros.core.params import ControllerGains
-from impact_sim_ros.nodes import controller as controller_node
-from impact_sim_ros.nodes import plant as plant_node
-from impact_sim_ros.nodes.interface import DIAGNOSTICS_TOPIC
+from impact_sim_ros.model.control import control_force
+from impact_sim_ros.model.integrate.integrator import body_rate
+from impact_sim_ros.model.params import ControllerGains
+from impact_sim_ros.ros import controller_node
+from impact_sim_ros.ros import plant_node
+from impact_sim_ros.ros.messages import DIAGNOSTICS_TOPIC
 import pytest
 from rclpy.parameter import Parameter
 from ros_helpers import (

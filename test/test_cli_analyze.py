@@ -7,7 +7,7 @@ import subprocess
 import sys
 
 from impact_sim_ros.cli.main import main
-from impact_sim_ros.core.scenario import preset
+from impact_sim_ros.model.scenario import preset
 from mcap_fixtures import case_run, delayed_run, log_bytes, write_log, write_other_package_log
 import numpy as np
 import pytest

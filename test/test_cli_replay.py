@@ -14,10 +14,10 @@ import struct
 import subprocess
 import sys
 
+from impact_sim_ros.bag.msgdefs import full_definition
+from impact_sim_ros.bag.reader import read_log
 from impact_sim_ros.cli import replay
 from impact_sim_ros.cli.main import main
-from impact_sim_ros.core.log_reader import read_log
-from impact_sim_ros.core.msgdefs import full_definition
 from mcap.writer import CompressionType, Writer
 from mcap_fixtures import case_run, log_bytes, write_log
 import pytest
@@ -200,7 +200,7 @@ def _wait_for_exit(ros, process, timeout=REPLAY_TIMEOUT):
 def _start_controller(ros, case=3):
     """Start a fresh controller; return it and the probe's recorder of its commands."""
     from geometry_msgs.msg import WrenchStamped
-    from impact_sim_ros.nodes.interface import LOOP_QOS
+    from impact_sim_ros.ros.messages import LOOP_QOS
     from rcl_interfaces.srv import GetParameters
     from rclpy.qos import QoSProfile
 

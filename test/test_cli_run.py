@@ -22,8 +22,8 @@ import time
 
 from impact_sim_ros.cli import run as run_verb
 from impact_sim_ros.cli.main import default_ament_prefix, main
-from impact_sim_ros.core.scenario import load_scenario, preset
-from impact_sim_ros.core.simulation import simulate
+from impact_sim_ros.model.scenario import load_scenario, preset
+from impact_sim_ros.model.simulation import simulate
 import numpy as np
 import pytest
 

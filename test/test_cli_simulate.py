@@ -7,8 +7,8 @@ import subprocess
 import sys
 
 from impact_sim_ros.cli.main import main
-from impact_sim_ros.core.scenario import load_scenario, preset
-from impact_sim_ros.core.simulation import simulate
+from impact_sim_ros.model.scenario import load_scenario, preset
+from impact_sim_ros.model.simulation import simulate
 import numpy as np
 import pytest
 

@@ -22,12 +22,12 @@ PROBE = r"""
 import json, os, sys
 from ament_index_python.packages import get_package_prefix, get_package_share_directory
 import impact_sim_ros
-import impact_sim_ros.nodes.plant
+import impact_sim_ros.ros.plant_node
 print(json.dumps({
     'prefix': get_package_prefix('impact_sim_ros'),
     'share': get_package_share_directory('impact_sim_ros'),
     'module': impact_sim_ros.__file__,
-    'plant_module': impact_sim_ros.nodes.plant.__file__,
+    'plant_module': impact_sim_ros.ros.plant_node.__file__,
 }))
 """
 
@@ -108,7 +108,7 @@ def test_installed_executable_imports_installed_package(workspace, installed_env
     loaded = [line for line in result.stderr.splitlines()
               if line.startswith('# code object from') and package_dir in line]
     assert loaded, 'python -v reported no impact_sim_ros module'
-    assert any('nodes/plant.py' in line for line in loaded)
+    assert any('ros/plant_node.py' in line for line in loaded)
     outside = [line for line in loaded if prefix not in line]
     assert not outside, f'modules loaded from outside {prefix}: {outside[:5]}'
 

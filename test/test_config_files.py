@@ -3,7 +3,7 @@
 import glob
 import os
 
-from impact_sim_ros.core.scenario import CASES, load_scenario, preset
+from impact_sim_ros.model.scenario import CASES, load_scenario, preset
 import pytest
 
 CONFIG_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), 'config')

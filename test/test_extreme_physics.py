@@ -13,12 +13,13 @@ import signal
 
 from hypothesis import given, settings, strategies as st
 from impact_sim_ros.cli.main import main
-from impact_sim_ros.core.integrator import IntegrationError, Integrator, sampled_constants
-from impact_sim_ros.core.lyapunov import check_decrease, HERTZ_WEIGHT
-from impact_sim_ros.core.params import InitialState
-from impact_sim_ros.core.plant import Plant
-from impact_sim_ros.core.scenario import preset, Scenario
-from impact_sim_ros.core.simulation import simulate
+from impact_sim_ros.model.integrate.integrator import (
+    IntegrationError, Integrator, sampled_constants)
+from impact_sim_ros.model.lyapunov import check_decrease, HERTZ_WEIGHT
+from impact_sim_ros.model.params import InitialState
+from impact_sim_ros.model.plant import Plant
+from impact_sim_ros.model.scenario import preset, Scenario
+from impact_sim_ros.model.simulation import simulate
 import numpy as np
 from physics_helpers import assert_decreases_but_for_returns
 import pytest

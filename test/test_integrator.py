@@ -2,11 +2,11 @@
 
 import math
 
-from impact_sim_ros.core.integrator import (
+from impact_sim_ros.model.integrate.integrator import (
     continuous_constants, EVENT_TIME_TOLERANCE, in_contact, Integrator, OutputSink,
     sampled_constants)
-from impact_sim_ros.core.params import ControllerGains, PlantParams
-from impact_sim_ros.core.restitution import restitution_coefficient
+from impact_sim_ros.model.params import ControllerGains, PlantParams
+from impact_sim_ros.model.restitution import restitution_coefficient
 import numpy as np
 import pytest
 from scipy.special import beta

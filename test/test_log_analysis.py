@@ -17,13 +17,13 @@ Tolerances used here, and why:
 
 import json
 
-from impact_sim_ros.core.control import control_force
-from impact_sim_ros.core.log_analysis import AnalysisError, analyze
-from impact_sim_ros.core.log_reader import read_log
-from impact_sim_ros.core.lyapunov import check_decrease
-from impact_sim_ros.core.params import ControllerGains
-from impact_sim_ros.core.plant import Plant
-from impact_sim_ros.core.scenario import preset, Scenario
+from impact_sim_ros.analysis.log_analysis import AnalysisError, analyze
+from impact_sim_ros.bag.reader import read_log
+from impact_sim_ros.model.control import control_force
+from impact_sim_ros.model.lyapunov import check_decrease
+from impact_sim_ros.model.params import ControllerGains
+from impact_sim_ros.model.plant import Plant
+from impact_sim_ros.model.scenario import preset, Scenario
 from mcap_fixtures import case_run, lockstep_run, log_bytes, realtime_run, Run, write_log
 import numpy as np
 import pytest
@@ -336,7 +336,7 @@ class _Samples:
 
 
 def test_command_outages_follow_the_plants_rule():
-    from impact_sim_ros.core.log_analysis import command_outages
+    from impact_sim_ros.analysis.log_analysis import command_outages
     ticks = np.arange(400)
     # States every 1 ms of wall time; each answered 0.4 ms later, except states 100..249
     # (the controller dead), and a 70 ms stall of the plant itself after state 300.

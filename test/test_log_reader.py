@@ -4,13 +4,13 @@ import os
 import re
 import struct
 
-from impact_sim_ros.core import log_reader
-from impact_sim_ros.core.log_reader import LogError, read_log, scan_log
-from impact_sim_ros.core.msgdefs import (
+from impact_sim_ros.bag import reader as log_reader
+from impact_sim_ros.bag.msgdefs import (
     DefinitionNotFoundError, DELIMITER, field_dependencies, full_definition)
-from impact_sim_ros.core.realtime import (
+from impact_sim_ros.bag.reader import LogError, read_log, scan_log
+from impact_sim_ros.model.loop import (
     APPLIED_FRESH, APPLIED_NONE, APPLIED_STALE, APPLIED_TOPIC, APPLIED_TYPE)
-from impact_sim_ros.core.scenario import preset
+from impact_sim_ros.model.scenario import preset
 from mcap.records import Schema
 from mcap.writer import CompressionType, IndexType
 from mcap_fixtures import (

@@ -4,10 +4,10 @@ import math
 
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
-from impact_sim_ros.core.lyapunov import (
+from impact_sim_ros.model.lyapunov import (
     check_decrease, contact_force, contact_state, dissipation, Equilibrium, equilibrium,
     lyapunov)
-from impact_sim_ros.core.params import ControllerGains, PlantParams
+from impact_sim_ros.model.params import ControllerGains, PlantParams
 import numpy as np
 import pytest
 from scipy.integrate import solve_ivp

@@ -1,11 +1,11 @@
-"""The figure helpers of impact_sim_ros.plotting, with hand-built arrays (no simulation)."""
+"""The figure helpers of impact_sim_ros.plotting.figures, with hand-built arrays."""
 
 from dataclasses import dataclass
 import struct
 import warnings
 
-from impact_sim_ros import plotting
-from impact_sim_ros.core.scenario import preset
+from impact_sim_ros.model.scenario import preset
+from impact_sim_ros.plotting import figures as plotting
 import numpy as np
 import pytest
 

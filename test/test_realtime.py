@@ -2,7 +2,7 @@
 
 import math
 
-from impact_sim_ros.core.realtime import (
+from impact_sim_ros.model.loop import (
     Applied, APPLIED_FRESH, APPLIED_NONE, APPLIED_STALE, Command, CommandFreshness, DelayWindow,
     max_delay_ns, newest_valid)
 import pytest

@@ -16,12 +16,12 @@ first: re-record with ``make test-data``.
 import json
 import os
 
+from impact_sim_ros.analysis.log_analysis import analyze
+from impact_sim_ros.bag.reader import COMMAND_TOPIC, read_log, STATE_TOPIC
 from impact_sim_ros.cli.main import main
-from impact_sim_ros.core.log_analysis import analyze
-from impact_sim_ros.core.log_reader import COMMAND_TOPIC, read_log, STATE_TOPIC
-from impact_sim_ros.core.restitution import restitution_coefficient
-from impact_sim_ros.core.scenario import preset
-from impact_sim_ros.core.simulation import simulate
+from impact_sim_ros.model.restitution import restitution_coefficient
+from impact_sim_ros.model.scenario import preset
+from impact_sim_ros.model.simulation import simulate
 import numpy as np
 import pytest
 

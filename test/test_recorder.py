@@ -14,13 +14,13 @@ import subprocess
 import sys
 import time
 
-from impact_sim_ros.core.control import control_force
-from impact_sim_ros.core.log_reader import read_log
-from impact_sim_ros.core.mcap_writer import (
+from impact_sim_ros.bag.msgdefs import full_definition
+from impact_sim_ros.bag.reader import read_log
+from impact_sim_ros.bag.writer import (
     COUNTS_METADATA, LIBRARY, McapRecording, qos_profile, qos_yaml, stamped)
-from impact_sim_ros.core.msgdefs import full_definition
-from impact_sim_ros.core.realtime import APPLIED_TOPIC
-from impact_sim_ros.core.scenario import preset
+from impact_sim_ros.model.control import control_force
+from impact_sim_ros.model.loop import APPLIED_TOPIC
+from impact_sim_ros.model.scenario import preset
 from mcap.exceptions import McapError
 from mcap.reader import make_reader
 import mcap_fixtures as fixtures

@@ -3,7 +3,7 @@
 from decimal import Decimal, localcontext
 import math
 
-from impact_sim_ros.core.restitution import (
+from impact_sim_ros.model.restitution import (
     loss_parameter, loss_parameters, restitution_coefficient, restitution_coefficients)
 import numpy as np
 import pytest

@@ -3,10 +3,10 @@
 import math
 
 from hypothesis import example, given, HealthCheck, settings, strategies as st
-from impact_sim_ros.core.lyapunov import check_decrease, dissipation, equilibrium
-from impact_sim_ros.core.params import ControllerGains, InitialState, PlantParams
-from impact_sim_ros.core.scenario import preset, Scenario
-from impact_sim_ros.core.simulation import output_grid, simulate
+from impact_sim_ros.model.lyapunov import check_decrease, dissipation, equilibrium
+from impact_sim_ros.model.params import ControllerGains, InitialState, PlantParams
+from impact_sim_ros.model.scenario import preset, Scenario
+from impact_sim_ros.model.simulation import output_grid, simulate
 import numpy as np
 from physics_helpers import assert_decreases_but_for_returns
 import pytest

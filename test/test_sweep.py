@@ -5,12 +5,12 @@ import json
 import math
 
 from hypothesis import given, settings, strategies
-from impact_sim_ros.core.lyapunov import check_decrease, settle_time
-from impact_sim_ros.core.scenario import preset
-from impact_sim_ros.core.simulation import simulate
+from impact_sim_ros.model.lyapunov import check_decrease, settle_time
+from impact_sim_ros.model.scenario import preset
+from impact_sim_ros.model.simulation import simulate
+from impact_sim_ros.plotting.heatmap import draw_heatmap, HeatmapCollector, slice_indices
 from impact_sim_ros.sweep import points as points_module
 from impact_sim_ros.sweep.grid import apply, Axis, base_value, Grid, PARAMETERS, parse_axis
-from impact_sim_ros.sweep.heatmap import draw_heatmap, HeatmapCollector, slice_indices
 from impact_sim_ros.sweep.metrics import metric, METRIC_NAMES
 from impact_sim_ros.sweep.metrics import trajectory_metrics
 from impact_sim_ros.sweep.points import evaluate_batch, evaluate_point, Settings, SweepSpec

@@ -8,7 +8,7 @@ import os
 import re
 
 from impact_sim_ros.cli.main import main
-from impact_sim_ros.core.scenario import preset
+from impact_sim_ros.model.scenario import preset
 from impact_sim_ros.sweep.grid import apply
 from impact_sim_ros.sweep.metrics import HEATMAP_METRICS
 from impact_sim_ros.sweep.table import read_table

@@ -19,7 +19,7 @@ import time
 import dask
 from distributed import Client, LocalCluster
 from impact_sim_ros.cli.main import main
-from impact_sim_ros.core.scenario import preset
+from impact_sim_ros.model.scenario import preset
 from impact_sim_ros.sweep import cluster as cluster_module
 from impact_sim_ros.sweep.grid import Grid, parse_axis
 from impact_sim_ros.sweep.points import evaluate_batch, Settings, SweepSpec

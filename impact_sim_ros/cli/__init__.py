@@ -24,7 +24,7 @@ import sys
 import time
 from typing import Optional
 
-from impact_sim_ros.core.scenario import CASES, load_scenario, preset
+from impact_sim_ros.model.scenario import CASES, load_scenario, preset
 
 # argparse's exit code for a usage error; file and value errors use it too.
 USAGE_ERROR = 2
@@ -184,7 +184,7 @@ def read_log_file(path: str, read):
 
     A malformed file must end in one line, never a traceback.
     """
-    from impact_sim_ros.core.log_reader import LogError
+    from impact_sim_ros.bag.reader import LogError
     if not os.path.exists(path):
         raise CommandError(f'{path}: no such file')
     if os.path.isdir(path):

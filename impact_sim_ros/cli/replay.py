@@ -8,7 +8,7 @@ from the installed message packages). So a recorded ``/plant/state`` stream can 
 controller, or a recording be watched again with ``ros2 topic echo`` or rviz.
 
 Reading. The log is read by the log reader's record walker
-(``impact_sim_ros.core.log_reader.scan_log``): a truncated log (killed recorder) is replayed
+(``impact_sim_ros.bag.reader.scan_log``): a truncated log (killed recorder) is replayed
 up to its last complete record, with a warning; chunks that are corrupt are skipped with a
 warning. The messages are replayed in log-time order.
 
@@ -58,14 +58,14 @@ from impact_sim_ros.cli import read_log_file
 import numpy as np
 
 if TYPE_CHECKING:  # imported when a log is read: mcap and yaml are not needed for --help
-    from impact_sim_ros.core.log_reader import LogRecords
+    from impact_sim_ros.bag.reader import LogRecords
 
 NAME = 'replay'
 NODE_NAME = 'impact_sim_replay'
 STATE_TOPIC = '/plant/state'
 # Never replayed unless named with --topics: the nodes' own parameter and log traffic.
 EXCLUDED_TOPICS = ('/parameter_events', '/rosout')
-# The loop's depth (impact_sim_ros.nodes.interface.LOOP_QOS, which imports rclpy).
+# The loop's depth (impact_sim_ros.ros.messages.LOOP_QOS, which imports rclpy).
 QUEUE_DEPTH = 1000
 ACK_TIMEOUT = 5.0
 ANSWER_TIMEOUT = 2.0
@@ -291,7 +291,7 @@ def message_class(type_name: str):
 
 
 def _read(path: str) -> 'LogRecords':
-    from impact_sim_ros.core.log_reader import scan_log
+    from impact_sim_ros.bag.reader import scan_log
     return read_log_file(path, lambda: scan_log(path))
 
 

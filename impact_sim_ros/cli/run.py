@@ -22,7 +22,7 @@ Start sequence (``_start`` and ``_wait_until_ready``):
    plant, ``/plant/pause`` is served, and no second plant or controller is in the domain. The
    recorder creates its ``/diagnostics`` publisher only once it has stored the plant's and the
    controller's parameters and its subscriptions have matched their publishers (see
-   ``impact_sim_ros.nodes.recorder``); the plant's and the controller's ``/diagnostics``
+   ``impact_sim_ros.ros.recorder_node``); the plant's and the controller's ``/diagnostics``
    publishers are listed too, so that one whose node name is not known yet cannot stand in
    for the recorder's.
 5. ``/plant/pause false`` starts the loop. In lockstep the plant then also waits until it has
@@ -43,7 +43,7 @@ terminal reaches only this process, which stops them in that order; on Linux the
 SIGTERM if this process dies without stopping them (PR_SET_PDEATHSIG).
 
 Results: ``states.csv`` (the states this node received) and, after a complete run, the
-analysis of the recording (``impact_sim_ros.core.log_analysis``, as ``impact-sim analyze``):
+analysis of the recording (``impact_sim_ros.analysis.log_analysis``, as ``impact-sim analyze``):
 its summary printed, ``analysis.json`` and ``analysis.png`` beside the log. The verdict does
 not change the exit code (0 for a complete run; ``impact-sim analyze LOG`` exits 1 on a
 violation or a degraded loop): a realtime run's verdict depends on the machine it ran on as
@@ -67,7 +67,7 @@ from impact_sim_ros.cli import analyze as analyze_verb
 from impact_sim_ros.cli import default_run_folder, die_with_parent
 from impact_sim_ros.cli import positive_float, prepare_output, ProgressLine
 from impact_sim_ros.cli import scenario_from_args
-from impact_sim_ros.core.realtime import APPLIED_TOPIC
+from impact_sim_ros.model.loop import APPLIED_TOPIC
 
 NAME = 'run'
 PACKAGE = 'impact_sim_ros'
@@ -83,7 +83,7 @@ ANALYSIS_PLOT = 'analysis.png'
 EXECUTABLES = ('recorder', 'plant', 'controller')
 CSV_HEADER = ('t', 'x1', 'v1', 'x2', 'v2', 'fw')
 NODE_NAME = 'impact_sim_run'
-# Topic and service names (as in impact_sim_ros.nodes.interface, which imports rclpy).
+# Topic and service names (as in impact_sim_ros.ros.messages, which imports rclpy).
 STATE_TOPIC = '/plant/state'
 COMMAND_TOPIC = '/controller/command'
 CLOCK_TOPIC = '/clock'
@@ -487,8 +487,8 @@ class Monitor:
 
     def __init__(self, context, rate: float):
         # rclpy and the message packages load here, not when the CLI starts.
-        from impact_sim_ros.nodes.interface import LOOP_QOS, parse_state
-        from impact_sim_ros.nodes.lifecycle import PolledGroup, take_waiting
+        from impact_sim_ros.ros.messages import LOOP_QOS, parse_state
+        from impact_sim_ros.ros.support import PolledGroup, take_waiting
         from rclpy.executors import SingleThreadedExecutor
         from rclpy.node import Node
         from rclpy.qos import QoSProfile

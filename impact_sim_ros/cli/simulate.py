@@ -2,7 +2,7 @@
 ``impact-sim simulate``: one offline simulation, a summary on stdout, optional CSV and PNG.
 
 The scenario is a Table 1 preset (``--case``) or a ROS 2 parameter file (``--params-file``,
-the format of ``impact_sim_ros.core.scenario``).
+the format of ``impact_sim_ros.model.scenario``).
 """
 
 import os
@@ -10,8 +10,8 @@ import time
 
 from impact_sim_ros.cli import add_scenario_arguments, CommandError, positive_float
 from impact_sim_ros.cli import prepare_output, scenario_from_args
-from impact_sim_ros.core.params import stability_conditions
-from impact_sim_ros.core.simulation import simulate
+from impact_sim_ros.model.params import stability_conditions
+from impact_sim_ros.model.simulation import simulate
 
 NAME = 'simulate'
 CONTROL_MODES = ('continuous', 'sampled')
@@ -133,7 +133,7 @@ def run(args) -> int:
         written.append(args.out)
     if args.plot is not None:
         # matplotlib is imported only when a figure is wanted: it dominates the start-up time.
-        from impact_sim_ros.plotting import plot_result
+        from impact_sim_ros.plotting.figures import plot_result
         try:
             plot_result(result, args.plot)
         except OSError as error:

@@ -15,8 +15,8 @@ from dataclasses import dataclass, field
 import math
 from typing import Dict, Mapping, Sequence, Tuple
 
-from impact_sim_ros.core.params import ControllerGains, PlantParams
-from impact_sim_ros.core.scenario import INITIAL_STATE_NAMES, Scenario
+from impact_sim_ros.model.params import ControllerGains, PlantParams
+from impact_sim_ros.model.scenario import INITIAL_STATE_NAMES, Scenario
 import numpy as np
 
 PLANT, CONTROLLER, INITIAL = 'plant', 'controller', 'initial'

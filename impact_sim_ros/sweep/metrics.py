@@ -40,12 +40,12 @@ from dataclasses import dataclass
 import math
 from typing import Dict, Optional, Tuple
 
-from impact_sim_ros.core.log_analysis import analyze, contact_fraction
-from impact_sim_ros.core.log_reader import (
+from impact_sim_ros.analysis.log_analysis import analyze, contact_fraction
+from impact_sim_ros.bag.reader import (
     CommandSamples, RecordedLog, RecordedParameters, StateSamples)
-from impact_sim_ros.core.lyapunov import check_decrease, dissipation, SETTLE_FRACTION
-from impact_sim_ros.core.lyapunov import settle_time
-from impact_sim_ros.core.params import stability_conditions
+from impact_sim_ros.model.lyapunov import check_decrease, dissipation, SETTLE_FRACTION
+from impact_sim_ros.model.lyapunov import settle_time
+from impact_sim_ros.model.params import stability_conditions
 import numpy as np
 
 # 'degraded' last: the heatmap colours the categories in this order.

@@ -16,8 +16,8 @@ import math
 import time
 from typing import Tuple
 
-from impact_sim_ros.core.scenario import Scenario
-from impact_sim_ros.core.simulation import CONTROL_MODES, simulate
+from impact_sim_ros.model.scenario import Scenario
+from impact_sim_ros.model.simulation import CONTROL_MODES, simulate
 from impact_sim_ros.sweep.grid import apply, Grid
 from impact_sim_ros.sweep.metrics import METRIC_NAMES, trajectory_metrics
 import numpy as np

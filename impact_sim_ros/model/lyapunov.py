@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import math
 from typing import List, Optional, Tuple
 
-from impact_sim_ros.core.params import ControllerGains, PlantParams, require_real
+from impact_sim_ros.model.params import ControllerGains, PlantParams, require_real
 import numpy as np
 from scipy.optimize import brentq
 

@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 import os
 from typing import Dict, Mapping, Tuple
 
-from impact_sim_ros.core.params import (
+from impact_sim_ros.model.params import (
     ControllerGains, InitialState, PlantParams, require_real)
 import yaml
 

@@ -12,7 +12,7 @@ machine precision without any numerical integration.
 
 from typing import Dict, Optional, Sequence, Tuple
 
-from impact_sim_ros.core.contact_stepper import StepConstants
+from impact_sim_ros.model.integrate.contact_stepper import StepConstants
 import numpy as np
 from scipy.linalg import expm
 

@@ -48,21 +48,21 @@ from typing import Dict, Optional
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import Vector3Stamped, WrenchStamped
-from impact_sim_ros.core.integrator import free_flight_problem
-from impact_sim_ros.core.params import InitialState, PlantParams
-from impact_sim_ros.core.plant import Plant
-from impact_sim_ros.core.realtime import (
+from impact_sim_ros.model.integrate.integrator import free_flight_problem
+from impact_sim_ros.model.loop import (
     Applied, APPLIED_FRESH, APPLIED_NONE, APPLIED_STALE, APPLIED_TOPIC, Command,
     CommandFreshness, DEFAULT_MAX_COMMAND_DELAY, DelayWindow, max_delay_ns)
-from impact_sim_ros.core.scenario import INITIAL_STATE_NAMES
-from impact_sim_ros.nodes.interface import (
+from impact_sim_ros.model.params import InitialState, PlantParams
+from impact_sim_ros.model.plant import Plant
+from impact_sim_ros.model.scenario import INITIAL_STATE_NAMES
+from impact_sim_ros.ros.messages import (
     CLOCK_QOS, CLOCK_TOPIC, COMMAND_TOPIC, DIAGNOSTICS_TOPIC, LOOP_QOS, ns_from_stamp,
     parse_command, stamp_from_ns, STATE_FRAME, state_message, STATE_TOPIC, ThrottledWarning)
-from impact_sim_ros.nodes.lifecycle import (
+from impact_sim_ros.ros.parameters import (
+    declare, DeclaredTypes, ParameterSpec, validate_change)
+from impact_sim_ros.ros.support import (
     diagnostics, LoopThread, PolledGroup, prepare_realtime, spin_node, SubscriptionWaiter,
     take_waiting)
-from impact_sim_ros.nodes.parameters import (
-    declare, DeclaredTypes, ParameterSpec, validate_change)
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from rosgraph_msgs.msg import Clock as ClockMessage
@@ -293,7 +293,7 @@ def _warm_up(plant: Plant) -> None:
 
 
 class PlantNode(DeclaredTypes, Node):
-    """Thin ROS wrapper around ``impact_sim_ros.core.plant.Plant``."""
+    """Thin ROS wrapper around ``impact_sim_ros.model.plant.Plant``."""
 
     parameter_specs = SPECS
 

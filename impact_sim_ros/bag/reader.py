@@ -50,7 +50,7 @@ import struct
 from typing import Callable, Dict, List, NamedTuple, Optional, Sequence, Tuple
 import zlib
 
-from impact_sim_ros.core.realtime import (
+from impact_sim_ros.model.loop import (
     APPLIED_CODES, APPLIED_FRESH, APPLIED_NONE, APPLIED_STALE, APPLIED_TOPIC, APPLIED_TYPE)
 from mcap.data_stream import ReadDataStream
 from mcap.records import Channel, Header, Metadata, Schema
@@ -1174,7 +1174,7 @@ def _parameter_events(records: LogRecords, selected: np.ndarray,
     """Decode the (few) parameter events with mcap_ros2's dynamic decoder."""
     from mcap_ros2.decoder import DecoderFactory
 
-    from impact_sim_ros.core.msgdefs import full_definition
+    from impact_sim_ros.bag.msgdefs import full_definition
 
     factory = DecoderFactory()
     decoders = {}

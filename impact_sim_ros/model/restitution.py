@@ -28,7 +28,7 @@ used; its truncation error, of order ``V0^4``, is about 1e-20 there, far below a
 
 import math
 
-from impact_sim_ros.core.params import require_real
+from impact_sim_ros.model.params import require_real
 import numpy as np
 from scipy.optimize import brentq
 

@@ -17,7 +17,7 @@ import time
 from typing import Callable, Dict, List, Optional
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from impact_sim_ros.nodes.entry import stop_requested
+from impact_sim_ros.ros.entry import stop_requested
 import rclpy
 from rclpy.callback_groups import CallbackGroup
 from rclpy.exceptions import InvalidHandle

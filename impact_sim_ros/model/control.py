@@ -2,7 +2,7 @@
 
 from typing import List, Optional
 
-from impact_sim_ros.core.params import ControllerGains, PlantParams, violated_conditions
+from impact_sim_ros.model.params import ControllerGains, PlantParams, violated_conditions
 
 
 def control_force(x1: float, v1: float, fw: float, gains: ControllerGains) -> float:

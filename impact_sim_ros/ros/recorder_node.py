@@ -3,7 +3,7 @@ The recorder node: the loop's topics into one MCAP file that ``ros2 bag`` and Fo
 
 Subscribes, serialized (``raw=True``: no message is deserialized), to ``topics`` (default
 /plant/state, /controller/command, /plant/applied, /clock, /diagnostics, /parameter_events)
-and writes ``output`` as rosbag2_storage_mcap does (``impact_sim_ros.core.mcap_writer``), plus
+and writes ``output`` as rosbag2_storage_mcap does (``impact_sim_ros.bag.writer``), plus
 rosbag2's ``metadata.yaml`` beside it (``metadata_yaml``), which makes the folder a rosbag2 bag.
 
 Self-describing. At the start the full parameter sets of ``plant_node`` and
@@ -56,14 +56,14 @@ import traceback
 from typing import Dict, List, Optional
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
-from impact_sim_ros.core.mcap_writer import (
+from impact_sim_ros.bag.writer import (
     BAG_METADATA_FILE, COMPRESSIONS, McapRecording, qos_profile)
-from impact_sim_ros.core.realtime import APPLIED_TOPIC, APPLIED_TYPE
-from impact_sim_ros.nodes.entry import stop_requested
-from impact_sim_ros.nodes.interface import (
+from impact_sim_ros.model.loop import APPLIED_TOPIC, APPLIED_TYPE
+from impact_sim_ros.ros.entry import stop_requested
+from impact_sim_ros.ros.messages import (
     CLOCK_TOPIC, COMMAND_TOPIC, DIAGNOSTICS_TOPIC, STATE_TOPIC)
-from impact_sim_ros.nodes.lifecycle import diagnostics, PolledGroup
-from impact_sim_ros.nodes.parameters import declare, ParameterSpec, validate_change
+from impact_sim_ros.ros.parameters import declare, ParameterSpec, validate_change
+from impact_sim_ros.ros.support import diagnostics, PolledGroup
 import rclpy
 from rclpy.clock import Clock, ClockType
 from rclpy.exceptions import InvalidHandle
@@ -264,7 +264,7 @@ class _ParameterFetch:
 
 
 class RecorderNode(Node):
-    """Record serialized messages into an MCAP file (``impact_sim_ros.core.mcap_writer``)."""
+    """Record serialized messages into an MCAP file (``impact_sim_ros.bag.writer``)."""
 
     def __init__(self, **kwargs):
         super().__init__('recorder', **kwargs)

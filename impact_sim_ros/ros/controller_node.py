@@ -21,16 +21,16 @@ import time
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import WrenchStamped
-from impact_sim_ros.core.control import control_force, gain_problems
-from impact_sim_ros.core.params import ControllerGains
-from impact_sim_ros.core.realtime import newest_valid
-from impact_sim_ros.nodes.interface import (
+from impact_sim_ros.model.control import control_force, gain_problems
+from impact_sim_ros.model.loop import newest_valid
+from impact_sim_ros.model.params import ControllerGains
+from impact_sim_ros.ros.messages import (
     command_message, COMMAND_TOPIC, DIAGNOSTICS_TOPIC, LOOP_QOS, parse_state, STATE_TOPIC,
     ThrottledWarning)
-from impact_sim_ros.nodes.lifecycle import (
-    diagnostics, PolledGroup, prepare_realtime, spin_node, SubscriptionWaiter)
-from impact_sim_ros.nodes.parameters import (
+from impact_sim_ros.ros.parameters import (
     declare, DeclaredTypes, ParameterSpec, validate_change)
+from impact_sim_ros.ros.support import (
+    diagnostics, PolledGroup, prepare_realtime, spin_node, SubscriptionWaiter)
 from rcl_interfaces.msg import ParameterEvent
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
@@ -100,7 +100,7 @@ def _check(values) -> str:
 
 
 class ControllerNode(DeclaredTypes, Node):
-    """Thin ROS wrapper around ``impact_sim_ros.core.control.control_force``."""
+    """Thin ROS wrapper around ``impact_sim_ros.model.control.control_force``."""
 
     parameter_specs = SPECS
 

@@ -20,11 +20,11 @@ from dataclasses import dataclass
 import math
 from typing import List, Optional, Sequence, Tuple
 
-from impact_sim_ros.core.contact_stepper import (
+from impact_sim_ros.model.integrate.contact_stepper import (
     dense, dense_w, derivative, derivative_w, step, step_w, StepConstants)
-from impact_sim_ros.core.free_flight import (
+from impact_sim_ros.model.integrate.free_flight import (
     first_contact, FreeFlight, INTERVAL_PHASE, linear_key)
-from impact_sim_ros.core.params import ControllerGains, PlantParams
+from impact_sim_ros.model.params import ControllerGains, PlantParams
 import numpy as np
 
 State = Tuple[float, float, float, float]

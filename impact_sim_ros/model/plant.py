@@ -8,9 +8,9 @@ node both call ``Plant.step``, so a lockstep ROS run reproduces the offline resu
 import math
 from typing import List, Optional, Sequence, Tuple
 
-from impact_sim_ros.core.integrator import (
+from impact_sim_ros.model.integrate.integrator import (
     ContactEvent, in_contact, Integrator, OutputSink, sampled_constants)
-from impact_sim_ros.core.params import InitialState, PlantParams
+from impact_sim_ros.model.params import InitialState, PlantParams
 
 State = Tuple[float, float, float, float]
 

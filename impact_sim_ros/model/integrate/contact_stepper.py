@@ -32,7 +32,7 @@ Two steppers:
 import math
 from typing import NamedTuple
 
-from impact_sim_ros.core import dop853_tables as tables
+from impact_sim_ros.model.integrate import tables
 
 
 class StepConstants(NamedTuple):

@@ -11,12 +11,12 @@ import math
 import os
 from typing import List, Optional, Tuple
 
-from impact_sim_ros.core.control import control_force
-from impact_sim_ros.core.integrator import (
+from impact_sim_ros.model.control import control_force
+from impact_sim_ros.model.integrate.integrator import (
     ContactEvent, continuous_constants, in_contact, Integrator, IntegratorStats, OutputSink)
-from impact_sim_ros.core.lyapunov import contact_force, lyapunov
-from impact_sim_ros.core.plant import Plant
-from impact_sim_ros.core.scenario import Scenario
+from impact_sim_ros.model.lyapunov import contact_force, lyapunov
+from impact_sim_ros.model.plant import Plant
+from impact_sim_ros.model.scenario import Scenario
 import numpy as np
 
 CONTROL_MODES = ('continuous', 'sampled')

@@ -165,15 +165,15 @@ import inspect
 import math
 from typing import Dict, List, Optional, Sequence, Tuple
 
-from impact_sim_ros.core.lyapunov import (
+from impact_sim_ros.model.loop import (
+    APPLIED_FRESH, APPLIED_NONE, APPLIED_STALE, APPLIED_TOPIC)
+from impact_sim_ros.model.lyapunov import (
     contact_force, contact_state, dissipation, equilibrium, lyapunov, SETTLE_FRACTION,
     settle_time)
-from impact_sim_ros.core.params import (
+from impact_sim_ros.model.params import (
     ControllerGains, PlantParams, stability_conditions)
-from impact_sim_ros.core.plant import Plant
-from impact_sim_ros.core.realtime import (
-    APPLIED_FRESH, APPLIED_NONE, APPLIED_STALE, APPLIED_TOPIC)
-from impact_sim_ros.core.restitution import restitution_coefficient
+from impact_sim_ros.model.plant import Plant
+from impact_sim_ros.model.restitution import restitution_coefficient
 import numpy as np
 
 EPS = float(np.finfo(float).eps)
@@ -1406,7 +1406,7 @@ def applied_outages(states, applied, timeout: float) -> List[Dict[str, object]]:
     held again, or the last one: ``ongoing``), ``duration``, ``wall_s`` (the recorder's receive
     times of the states at both ends), ``ticks`` and ``command_timeout``.
     """
-    from impact_sim_ros.core.realtime import APPLIED_FRESH
+    from impact_sim_ros.model.loop import APPLIED_FRESH
     held = applied.code != APPLIED_FRESH
     outages: List[Dict[str, object]] = []
     log_time = dict(zip(states.stamp_ns.tolist(), states.log_time_ns.tolist()))

@@ -39,17 +39,17 @@ def _run(module: str) -> int:
 
 def plant() -> int:
     """Run the plant node."""
-    return _run('impact_sim_ros.nodes.plant')
+    return _run('impact_sim_ros.ros.plant_node')
 
 
 def controller() -> int:
     """Run the controller node."""
-    return _run('impact_sim_ros.nodes.controller')
+    return _run('impact_sim_ros.ros.controller_node')
 
 
 def recorder() -> int:
     """Run the recorder node."""
-    return _run('impact_sim_ros.nodes.recorder')
+    return _run('impact_sim_ros.ros.recorder_node')
 
 
 if __name__ == '__main__':

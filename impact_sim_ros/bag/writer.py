@@ -1,7 +1,7 @@
 """
 Write serialized ROS 2 messages into an MCAP file laid out as ``ros2 bag record`` lays it out.
 
-No ROS is needed here: the recorder node (``impact_sim_ros.nodes.recorder``) hands over the
+No ROS is needed here: the recorder node (``impact_sim_ros.ros.recorder_node``) hands over the
 CDR bytes it received, and this module turns them into the file that rosbag2_storage_mcap
 writes, so that ``ros2 bag info|play``, Foxglove, ``rosbags`` and ``mcap_ros2`` open it:
 
@@ -36,7 +36,7 @@ import os
 import struct
 from typing import Dict, Iterable, List, Mapping, NamedTuple, Optional, Sequence, Tuple
 
-from impact_sim_ros.core.msgdefs import full_definition
+from impact_sim_ros.bag.msgdefs import full_definition
 import mcap
 from mcap.writer import CompressionType, Writer
 import yaml
