@@ -37,6 +37,7 @@ from typing import Dict
 
 from impact_sim_ros.analysis.log_analysis import analyze
 from impact_sim_ros.bag.reader import read_log
+from impact_sim_ros.contract import CLOCK_TOPIC, COMMAND_TOPIC, STATE_TOPIC
 from impact_sim_ros.model.plant import tick_stamp_ns
 from mcap.writer import CompressionType
 import numpy as np
@@ -54,9 +55,8 @@ SMALL_DURATION = 60.0
 # Chunks of about 1 s of the 1 kHz loop (266 bytes of records per tick before compression), as
 # the recorder writes them (its chunk_duration, 1 s by default), zstd-compressed.
 CHUNK_SIZE = 266_000
-STATE_TOPIC = '/plant/state'
-TOPIC_FIGURES = {'/plant/state': 'plant_state', '/controller/command': 'controller_command',
-                 '/clock': 'clock'}
+TOPIC_FIGURES = {STATE_TOPIC: 'plant_state', COMMAND_TOPIC: 'controller_command',
+                 CLOCK_TOPIC: 'clock'}
 
 
 def fixtures():

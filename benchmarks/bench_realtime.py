@@ -78,9 +78,10 @@ def _impact_sim() -> str:
 
 
 def _plant_diagnostics(path: str) -> Dict[str, str]:
+    from impact_sim_ros.contract import DIAGNOSTICS_TOPIC
     from mcap_ros2.reader import read_ros2_messages
     values: Dict[str, str] = {}
-    for message in read_ros2_messages(path, topics=['/diagnostics']):
+    for message in read_ros2_messages(path, topics=[DIAGNOSTICS_TOPIC]):
         for status in message.ros_msg.status:
             if status.name == PLANT_STATUS:
                 values = {item.key: item.value for item in status.values}
@@ -91,7 +92,7 @@ def scenario(folder: str, name: str) -> Dict[str, float]:
     """Run one ``impact-sim run`` scenario and return its figures."""
     from impact_sim_ros.analysis.log_analysis import analyze
     from impact_sim_ros.bag.reader import read_log
-    from impact_sim_ros.model.loop import APPLIED_FRESH
+    from impact_sim_ros.contract import APPLIED_FRESH
 
     mode, priority, busy = SCENARIOS[name]
     out = os.path.join(folder, name)
@@ -148,8 +149,9 @@ def controller_capacity(folder: str) -> Dict[str, float]:
     from rclpy.signals import SignalHandlerOptions
     from sensor_msgs.msg import JointState
 
-    from impact_sim_ros.ros.messages import (
-        COMMAND_TOPIC, LOOP_QOS, state_message, STATE_TOPIC)
+    from impact_sim_ros.contract import COMMAND_TOPIC, STATE_TOPIC
+
+    from impact_sim_ros.ros.messages import LOOP_QOS, state_message
 
     executable = os.path.join(sys.prefix, 'lib', 'impact_sim_ros', 'controller')
     log_path = os.path.join(folder, 'controller.log')

@@ -36,6 +36,7 @@ from bench_ros import (
     BenchError, Children, executable, isolated_dds, Probe, READY_TIMEOUT,
     SPIN_PERIOD, STATE_TOPIC)
 from impact_sim_ros.bag.reader import read_log
+from impact_sim_ros.contract import DIAGNOSTICS_TOPIC
 import numpy as np
 from pingpong import cpu_seconds
 
@@ -58,7 +59,7 @@ class _Diagnostics:
 
         self.latest: Dict[str, dict] = {}
         self.subscription = probe.node.create_subscription(
-            DiagnosticArray, '/diagnostics', self._on_message, 10)
+            DiagnosticArray, DIAGNOSTICS_TOPIC, self._on_message, 10)
 
     def _on_message(self, message) -> None:
         for status in message.status:

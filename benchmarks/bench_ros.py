@@ -49,6 +49,7 @@ import time
 from typing import Callable, Dict, List, Optional, Sequence
 
 from impact_sim_ros.cli import die_with_parent
+from impact_sim_ros.contract import COMMAND_TOPIC, DIAGNOSTICS_TOPIC, PAUSE_SERVICE, STATE_TOPIC
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(HERE)
@@ -73,10 +74,6 @@ DOMAIN_ID_RANGE = (1, 101)
 READY_TIMEOUT = 30.0
 STOP_TIMEOUT = 5.0
 SPIN_PERIOD = 0.02
-STATE_TOPIC = '/plant/state'
-COMMAND_TOPIC = '/controller/command'
-DIAGNOSTICS_TOPIC = '/diagnostics'
-PAUSE_SERVICE = '/plant/pause'
 PLANT_STATUS = 'plant: loop'
 DIAGNOSTICS_PERIOD = 1.0  # the plant's
 # This process's receive queue for /plant/state: 2 s at 5 kHz, should it stall.

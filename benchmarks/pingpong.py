@@ -28,6 +28,7 @@ from typing import Optional, Tuple
 
 from builtin_interfaces.msg import Time
 from geometry_msgs.msg import WrenchStamped
+from impact_sim_ros.contract import JOINT_NAMES
 from impact_sim_ros.ros.messages import LOOP_QOS
 import rclpy
 from rclpy.executors import ExternalShutdownException
@@ -36,7 +37,6 @@ from sensor_msgs.msg import JointState
 
 PING_TOPIC = '/bench_pingpong/state'
 PONG_TOPIC = '/bench_pingpong/command'
-NAMES = ('manipulator', 'wall')
 FRAME = 'world'
 PERIOD_NS = 1_000_000  # the stamps of a 1 kHz plant
 RESEND_PERIOD = 0.2
@@ -95,7 +95,7 @@ class Ping(Node):
         message.header.stamp = Time(sec=stamp_ns // 1_000_000_000,
                                     nanosec=stamp_ns % 1_000_000_000)
         message.header.frame_id = FRAME
-        message.name = list(NAMES)
+        message.name = list(JOINT_NAMES)
         x = 1e-3 * (self.sequence % 1000)
         message.position = [x - 0.1, 0.5 * x]
         message.velocity = [x, -x]

@@ -16,10 +16,10 @@ import threading
 import time
 
 from geometry_msgs.msg import WrenchStamped
+from impact_sim_ros.contract import COMMAND_TOPIC, STATE_TOPIC
 from impact_sim_ros.model.control import control_force
 from impact_sim_ros.model.params import ControllerGains
-from impact_sim_ros.ros.messages import (
-    command_message, COMMAND_TOPIC, LOOP_QOS, parse_state, STATE_TOPIC)
+from impact_sim_ros.ros.messages import command_message, LOOP_QOS, parse_state
 import rclpy
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node

@@ -28,10 +28,11 @@ import os
 from typing import Dict, List, Optional, Sequence, Tuple
 
 from impact_sim_ros.bag.msgdefs import full_definition
+from impact_sim_ros.contract import (
+    APPLIED_FRESH, APPLIED_TOPIC, APPLIED_TYPE, COMMAND_TYPE, DEFAULT_MAX_COMMAND_DELAY,
+    PARAMETER_EVENT_TYPE, STATE_TYPE)
 from impact_sim_ros.model.control import control_force
-from impact_sim_ros.model.loop import (
-    APPLIED_FRESH, APPLIED_TOPIC, APPLIED_TYPE, Command, CommandFreshness,
-    DEFAULT_MAX_COMMAND_DELAY, max_delay_ns)
+from impact_sim_ros.model.loop import Command, CommandFreshness, max_delay_ns
 from impact_sim_ros.model.plant import Plant, tick_stamp_ns
 from impact_sim_ros.model.scenario import preset
 from impact_sim_ros.model.simulation import simulate
@@ -40,11 +41,8 @@ from mcap_ros2._dynamic import serialize_dynamic
 import numpy as np
 import yaml
 
-STATE_TYPE = 'sensor_msgs/msg/JointState'
-COMMAND_TYPE = 'geometry_msgs/msg/WrenchStamped'
 CLOCK_TYPE = 'rosgraph_msgs/msg/Clock'
 DIAGNOSTICS_TYPE = 'diagnostic_msgs/msg/DiagnosticArray'
-PARAMETER_EVENT_TYPE = 'rcl_interfaces/msg/ParameterEvent'
 TOPICS = {
     '/plant/state': STATE_TYPE,
     '/controller/command': COMMAND_TYPE,

@@ -418,7 +418,7 @@ def start_closed_loop(harness: Harness, params_file: str, *, mode: str = 'lockst
     controller has answered a service call.
     """
     from geometry_msgs.msg import WrenchStamped
-    from impact_sim_ros.ros.messages import COMMAND_TOPIC, STATE_TOPIC
+    from impact_sim_ros.contract import COMMAND_TOPIC, STATE_TOPIC
     from rcl_interfaces.srv import GetParameters
     from sensor_msgs.msg import JointState
     from std_srvs.srv import SetBool

@@ -15,12 +15,12 @@ import time
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import WrenchStamped
+from impact_sim_ros.contract import COMMAND_TOPIC, DIAGNOSTICS_TOPIC, STATE_TOPIC
 from impact_sim_ros.model.control import control_force
 from impact_sim_ros.model.params import InitialState
 from impact_sim_ros.model.plant import Plant
 from impact_sim_ros.model.scenario import load_scenario
-from impact_sim_ros.ros.messages import (
-    command_message, COMMAND_TOPIC, DIAGNOSTICS_TOPIC, LOOP_QOS, state_message, STATE_TOPIC)
+from impact_sim_ros.ros.messages import command_message, LOOP_QOS, state_message
 import pytest
 from rclpy.parameter import Parameter
 from ros_helpers import (

@@ -23,12 +23,11 @@ from typing import Dict, List, NamedTuple, Optional, Tuple
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from hypothesis import example, given, HealthCheck, settings, strategies as st
+from impact_sim_ros.contract import DIAGNOSTICS_TOPIC
 from impact_sim_ros.model.control import control_force
 from impact_sim_ros.model.integrate.integrator import body_rate
 from impact_sim_ros.model.params import ControllerGains
-from impact_sim_ros.ros import controller_node
-from impact_sim_ros.ros import plant_node
-from impact_sim_ros.ros.messages import DIAGNOSTICS_TOPIC
+from impact_sim_ros.ros import controller_node, plant_node
 import pytest
 from rclpy.parameter import Parameter
 from ros_helpers import (

@@ -18,6 +18,7 @@ from impact_sim_ros.bag.msgdefs import full_definition
 from impact_sim_ros.bag.reader import read_log
 from impact_sim_ros.cli import replay
 from impact_sim_ros.cli.main import main
+from impact_sim_ros.contract import COMMAND_TOPIC, STATE_TOPIC
 from mcap.writer import CompressionType, Writer
 from mcap_fixtures import case_run, log_bytes, write_log
 import pytest
@@ -25,8 +26,6 @@ import ros_helpers
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 ERROR_PREFIX = 'impact-sim replay: error: '
-STATE_TOPIC = '/plant/state'
-COMMAND_TOPIC = '/controller/command'
 DURATION = 1.0
 STATES = 1001
 # Wall-time bounds [s]: generous, the machine is shared.

@@ -20,7 +20,7 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import WrenchStamped
 from impact_sim_ros.analysis.log_analysis import analyze
 from impact_sim_ros.bag.reader import read_log
-from impact_sim_ros.ros.messages import COMMAND_TOPIC, DIAGNOSTICS_TOPIC, STATE_TOPIC
+from impact_sim_ros.contract import COMMAND_TOPIC, DIAGNOSTICS_TOPIC, STATE_TOPIC
 import pytest
 from ros_helpers import (
     commands_of, config_file, cpu_seconds, diagnostics_of, loop_closed, offline_simulation,

@@ -8,7 +8,7 @@ from impact_sim_ros.bag import reader as log_reader
 from impact_sim_ros.bag.msgdefs import (
     DefinitionNotFoundError, DELIMITER, field_dependencies, full_definition)
 from impact_sim_ros.bag.reader import LogError, read_log, scan_log
-from impact_sim_ros.model.loop import (
+from impact_sim_ros.contract import (
     APPLIED_FRESH, APPLIED_NONE, APPLIED_STALE, APPLIED_TOPIC, APPLIED_TYPE)
 from impact_sim_ros.model.scenario import preset
 from mcap.records import Schema

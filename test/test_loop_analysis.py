@@ -24,8 +24,7 @@ import math
 from impact_sim_ros.analysis import log_analysis
 from impact_sim_ros.analysis.log_analysis import analyze, DEGRADED_SHARE, HEALTHY_SHARE
 from impact_sim_ros.bag.reader import read_log
-from impact_sim_ros.model.loop import (
-    APPLIED_FRESH, APPLIED_NONE, APPLIED_STALE, APPLIED_TOPIC)
+from impact_sim_ros.contract import APPLIED_FRESH, APPLIED_NONE, APPLIED_STALE, APPLIED_TOPIC
 from impact_sim_ros.model.scenario import preset
 from mcap_fixtures import case_run, delayed_run, LEGACY_TOPICS, with_applied, write_log
 import numpy as np

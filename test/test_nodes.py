@@ -11,12 +11,12 @@ import subprocess
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import WrenchStamped
+from impact_sim_ros.contract import COMMAND_TOPIC, DIAGNOSTICS_TOPIC, STATE_TOPIC
 from impact_sim_ros.model.control import control_force
 from impact_sim_ros.model.params import ControllerGains, InitialState
 from impact_sim_ros.model.plant import Plant
 from impact_sim_ros.model.scenario import load_scenario
-from impact_sim_ros.ros.messages import (
-    command_message, COMMAND_TOPIC, DIAGNOSTICS_TOPIC, LOOP_QOS, STATE_TOPIC)
+from impact_sim_ros.ros.messages import command_message, LOOP_QOS
 import pytest
 from rclpy.parameter import Parameter
 from ros_helpers import (

@@ -2,9 +2,10 @@
 
 import math
 
+from impact_sim_ros.contract import APPLIED_FRESH, APPLIED_NONE, APPLIED_STALE
+
 from impact_sim_ros.model.loop import (
-    Applied, APPLIED_FRESH, APPLIED_NONE, APPLIED_STALE, Command, CommandFreshness, DelayWindow,
-    max_delay_ns, newest_valid)
+    Applied, Command, CommandFreshness, DelayWindow, max_delay_ns, newest_valid)
 import pytest
 
 TICK = 1_000_000  # 1 kHz [ns]

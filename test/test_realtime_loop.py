@@ -23,8 +23,8 @@ import sys
 from diagnostic_msgs.msg import DiagnosticArray
 from impact_sim_ros.analysis.log_analysis import analyze
 from impact_sim_ros.bag.reader import read_log
-from impact_sim_ros.model.loop import APPLIED_FRESH, APPLIED_NONE, APPLIED_STALE
-from impact_sim_ros.ros.messages import DIAGNOSTICS_TOPIC, STATE_TOPIC
+from impact_sim_ros.contract import (
+    APPLIED_FRESH, APPLIED_NONE, APPLIED_STALE, DIAGNOSTICS_TOPIC, STATE_TOPIC)
 import numpy as np
 import pytest
 from ros_helpers import config_file, diagnostics_of, node_environment
@@ -174,7 +174,8 @@ def test_a_late_controller_makes_a_degraded_loop(ros, tmp_path, delay, plant_arg
 @pytest.mark.parametrize('every', [False, True], ids=['newest', 'answer_every_state'])
 def test_the_controller_answers_the_newest_state_of_a_backlog(ros, every):
     from geometry_msgs.msg import WrenchStamped
-    from impact_sim_ros.ros.messages import COMMAND_TOPIC, LOOP_QOS, state_message
+    from impact_sim_ros.contract import COMMAND_TOPIC
+    from impact_sim_ros.ros.messages import LOOP_QOS, state_message
     from ros_helpers import commands_of, tick_ns
     from sensor_msgs.msg import JointState
 

@@ -17,8 +17,9 @@ import json
 import os
 
 from impact_sim_ros.analysis.log_analysis import analyze
-from impact_sim_ros.bag.reader import COMMAND_TOPIC, read_log, STATE_TOPIC
+from impact_sim_ros.bag.reader import read_log
 from impact_sim_ros.cli.main import main
+from impact_sim_ros.contract import COMMAND_TOPIC, STATE_TOPIC
 from impact_sim_ros.model.restitution import restitution_coefficient
 from impact_sim_ros.model.scenario import preset
 from impact_sim_ros.model.simulation import simulate

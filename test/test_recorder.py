@@ -16,10 +16,9 @@ import time
 
 from impact_sim_ros.bag.msgdefs import full_definition
 from impact_sim_ros.bag.reader import read_log
-from impact_sim_ros.bag.writer import (
-    COUNTS_METADATA, LIBRARY, McapRecording, qos_profile, qos_yaml, stamped)
+from impact_sim_ros.bag.writer import LIBRARY, McapRecording, qos_profile, qos_yaml, stamped
+from impact_sim_ros.contract import APPLIED_TOPIC, COUNTS_METADATA
 from impact_sim_ros.model.control import control_force
-from impact_sim_ros.model.loop import APPLIED_TOPIC
 from impact_sim_ros.model.scenario import preset
 from mcap.exceptions import McapError
 from mcap.reader import make_reader

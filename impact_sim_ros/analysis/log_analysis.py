@@ -165,13 +165,11 @@ import inspect
 import math
 from typing import Dict, List, Optional, Sequence, Tuple
 
-from impact_sim_ros.model.loop import (
-    APPLIED_FRESH, APPLIED_NONE, APPLIED_STALE, APPLIED_TOPIC)
+from impact_sim_ros.contract import (
+    APPLIED_FRESH, APPLIED_NONE, APPLIED_STALE, APPLIED_TOPIC, DEFAULT_COMMAND_TIMEOUT)
 from impact_sim_ros.model.lyapunov import (
-    contact_force, contact_state, dissipation, equilibrium, lyapunov, SETTLE_FRACTION,
-    settle_time)
-from impact_sim_ros.model.params import (
-    ControllerGains, PlantParams, stability_conditions)
+    contact_force, contact_state, dissipation, equilibrium, lyapunov, SETTLE_FRACTION, settle_time)
+from impact_sim_ros.model.params import ControllerGains, PlantParams, stability_conditions
 from impact_sim_ros.model.plant import Plant
 from impact_sim_ros.model.restitution import restitution_coefficient
 import numpy as np
@@ -198,7 +196,6 @@ DEFAULT_ATOL = float(_PLANT_DEFAULTS['atol'].default)
 RECEIPT_MARGIN = 0.005
 MAX_LISTED_OUTAGES = 10
 # The plant's command_timeout when the log does not say [s] (the node's default).
-DEFAULT_COMMAND_TIMEOUT = 0.05
 # Realtime check: commands tried one by one before the rest of a tick's candidates at once, and
 # the newest candidates tried for the force reported.
 _SCAN_AHEAD = 32
@@ -1406,7 +1403,7 @@ def applied_outages(states, applied, timeout: float) -> List[Dict[str, object]]:
     held again, or the last one: ``ongoing``), ``duration``, ``wall_s`` (the recorder's receive
     times of the states at both ends), ``ticks`` and ``command_timeout``.
     """
-    from impact_sim_ros.model.loop import APPLIED_FRESH
+    from impact_sim_ros.contract import APPLIED_FRESH
     held = applied.code != APPLIED_FRESH
     outages: List[Dict[str, object]] = []
     log_time = dict(zip(states.stamp_ns.tolist(), states.log_time_ns.tolist()))

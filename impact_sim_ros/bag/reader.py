@@ -50,22 +50,16 @@ import struct
 from typing import Callable, Dict, List, NamedTuple, Optional, Sequence, Tuple
 import zlib
 
-from impact_sim_ros.model.loop import (
-    APPLIED_CODES, APPLIED_FRESH, APPLIED_NONE, APPLIED_STALE, APPLIED_TOPIC, APPLIED_TYPE)
+from impact_sim_ros.contract import (
+    APPLIED_CODES, APPLIED_FRESH, APPLIED_NONE, APPLIED_STALE, APPLIED_TOPIC, APPLIED_TYPE,
+    COMMAND_TOPIC, COMMAND_TYPE, JOINT_NAMES, PARAMETER_EVENT_TYPE, PARAMETER_EVENTS_TOPIC,
+    PARAMETERS_METADATA, STATE_TOPIC, STATE_TYPE)
 from mcap.data_stream import ReadDataStream
 from mcap.records import Channel, Header, Metadata, Schema
 import numpy as np
 import yaml
 
-STATE_TOPIC = '/plant/state'
-COMMAND_TOPIC = '/controller/command'
-PARAMETER_EVENTS_TOPIC = '/parameter_events'
-STATE_TYPE = 'sensor_msgs/msg/JointState'
-COMMAND_TYPE = 'geometry_msgs/msg/WrenchStamped'
-PARAMETER_EVENT_TYPE = 'rcl_interfaces/msg/ParameterEvent'
-PARAMETERS_METADATA = 'impact_sim_ros.parameters'
 ROSBAG2_METADATA = 'rosbag2'
-JOINT_NAMES = ('manipulator', 'wall')
 MAGIC = b'\x89MCAP0\r\n'
 
 _OP_HEADER = 0x01

@@ -53,8 +53,8 @@ import sys
 import time
 from typing import Callable, Dict, List, Optional, Sequence, TYPE_CHECKING
 
-from impact_sim_ros.cli import check_domain_id, CommandError, one_line, ProgressLine
-from impact_sim_ros.cli import read_log_file
+from impact_sim_ros.cli import check_domain_id, CommandError, one_line, ProgressLine, read_log_file
+from impact_sim_ros.contract import LOOP_QOS, PARAMETER_EVENTS_TOPIC, ROSOUT_TOPIC, STATE_TOPIC
 import numpy as np
 
 if TYPE_CHECKING:  # imported when a log is read: mcap and yaml are not needed for --help
@@ -62,11 +62,10 @@ if TYPE_CHECKING:  # imported when a log is read: mcap and yaml are not needed f
 
 NAME = 'replay'
 NODE_NAME = 'impact_sim_replay'
-STATE_TOPIC = '/plant/state'
 # Never replayed unless named with --topics: the nodes' own parameter and log traffic.
-EXCLUDED_TOPICS = ('/parameter_events', '/rosout')
-# The loop's depth (impact_sim_ros.ros.messages.LOOP_QOS, which imports rclpy).
-QUEUE_DEPTH = 1000
+EXCLUDED_TOPICS = (PARAMETER_EVENTS_TOPIC, ROSOUT_TOPIC)
+# The loop's depth.
+QUEUE_DEPTH = LOOP_QOS.depth
 ACK_TIMEOUT = 5.0
 ANSWER_TIMEOUT = 2.0
 DEFAULT_WINDOW = 500

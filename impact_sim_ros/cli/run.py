@@ -62,12 +62,13 @@ import threading
 import time
 from typing import Dict, List, NamedTuple, Optional, Tuple
 
-from impact_sim_ros.cli import add_scenario_arguments, check_domain_id, CommandError, one_line
-from impact_sim_ros.cli import analyze as analyze_verb
-from impact_sim_ros.cli import default_run_folder, die_with_parent
-from impact_sim_ros.cli import positive_float, prepare_output, ProgressLine
-from impact_sim_ros.cli import scenario_from_args
-from impact_sim_ros.model.loop import APPLIED_TOPIC
+from impact_sim_ros.cli import (
+    add_scenario_arguments, analyze as analyze_verb, check_domain_id, CommandError,
+    default_run_folder, die_with_parent, one_line, positive_float, prepare_output, ProgressLine,
+    scenario_from_args)
+from impact_sim_ros.contract import (
+    APPLIED_TOPIC, CLOCK_TOPIC, COMMAND_TOPIC, DIAGNOSTICS_TOPIC, PARAMETER_EVENTS_TOPIC,
+    PAUSE_SERVICE, STATE_TOPIC)
 
 NAME = 'run'
 PACKAGE = 'impact_sim_ros'
@@ -83,13 +84,6 @@ ANALYSIS_PLOT = 'analysis.png'
 EXECUTABLES = ('recorder', 'plant', 'controller')
 CSV_HEADER = ('t', 'x1', 'v1', 'x2', 'v2', 'fw')
 NODE_NAME = 'impact_sim_run'
-# Topic and service names (as in impact_sim_ros.ros.messages, which imports rclpy).
-STATE_TOPIC = '/plant/state'
-COMMAND_TOPIC = '/controller/command'
-CLOCK_TOPIC = '/clock'
-DIAGNOSTICS_TOPIC = '/diagnostics'
-PARAMETER_EVENTS_TOPIC = '/parameter_events'
-PAUSE_SERVICE = '/plant/pause'
 # The graph's name for the node of an endpoint whose node is not known yet (rmw_dds_common).
 UNKNOWN_NODE = '_NODE_NAME_UNKNOWN_'
 # Wall-clock limits [s].

@@ -13,9 +13,8 @@ realtime plant decides at every tick which command it holds, by two rules:
   stale: the plant holds f = 0 instead and counts it (``CommandFreshness``). Commands answering
   a state from before the start or the last reset never count.
 
-Every tick's decision goes on ``/plant/applied`` (``APPLIED_TOPIC``,
-``geometry_msgs/msg/Vector3Stamped``), one message per tick, published before the state it
-leads to:
+Every tick's decision goes on ``/plant/applied`` (``geometry_msgs/msg/Vector3Stamped``, in
+``impact_sim_ros.contract``), one message per tick, published before the state it leads to:
 
 - ``header.stamp`` = t_k, the stamp of the state the tick starts from (the force is held over
   ``[t_k, t_k+1)``); ``header.frame_id`` = ``world``;
@@ -34,14 +33,7 @@ from dataclasses import dataclass
 import math
 from typing import Callable, List, NamedTuple, Optional, Sequence, Tuple, TypeVar
 
-APPLIED_TOPIC = '/plant/applied'
-APPLIED_TYPE = 'geometry_msgs/msg/Vector3Stamped'
-APPLIED_FRESH = 0
-APPLIED_NONE = 1
-APPLIED_STALE = 2
-APPLIED_CODES = {APPLIED_FRESH: 'fresh', APPLIED_NONE: 'none', APPLIED_STALE: 'stale'}
-# The plant's default bound on a command's delay [s of simulation time]: 5 ticks at 1 kHz.
-DEFAULT_MAX_COMMAND_DELAY = 0.005
+from impact_sim_ros.contract import APPLIED_FRESH, APPLIED_NONE, APPLIED_STALE
 
 Message = TypeVar('Message')
 Parsed = TypeVar('Parsed')

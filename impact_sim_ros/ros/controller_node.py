@@ -21,14 +21,13 @@ import time
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import WrenchStamped
+from impact_sim_ros.contract import (
+    COMMAND_TOPIC, DIAGNOSTICS_TOPIC, PARAMETER_EVENTS_TOPIC, STATE_TOPIC)
 from impact_sim_ros.model.control import control_force, gain_problems
 from impact_sim_ros.model.loop import newest_valid
 from impact_sim_ros.model.params import ControllerGains
-from impact_sim_ros.ros.messages import (
-    command_message, COMMAND_TOPIC, DIAGNOSTICS_TOPIC, LOOP_QOS, parse_state, STATE_TOPIC,
-    ThrottledWarning)
-from impact_sim_ros.ros.parameters import (
-    declare, DeclaredTypes, ParameterSpec, validate_change)
+from impact_sim_ros.ros.messages import command_message, LOOP_QOS, parse_state, ThrottledWarning
+from impact_sim_ros.ros.parameters import declare, DeclaredTypes, ParameterSpec, validate_change
 from impact_sim_ros.ros.support import (
     diagnostics, PolledGroup, prepare_realtime, spin_node, SubscriptionWaiter)
 from rcl_interfaces.msg import ParameterEvent
@@ -72,7 +71,6 @@ DIAGNOSTICS_PERIOD = 1.0
 # for them until it has answered once [s].
 PLANT_VALUES = ('k1', 'c1')
 PLANT_POLL_PERIOD = 0.5
-PARAMETER_EVENTS_TOPIC = '/parameter_events'
 
 
 def _known(value: float):

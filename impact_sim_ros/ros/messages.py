@@ -1,14 +1,7 @@
 """
-The topic contract between the plant, the controller and the recorder.
+The loop's messages in rclpy: building and checking them, and the QoS profiles.
 
-- ``/plant/state`` (sensor_msgs/JointState), one message per plant tick: ``name`` =
-  [manipulator, wall], ``position`` = [x1, x2] [m], ``velocity`` = [x1', x2'] [m/s],
-  ``effort`` = [-fw, fw] [N] (the contact force on each body), ``header.stamp`` = the
-  simulation time of that state.
-- ``/controller/command`` (geometry_msgs/WrenchStamped): ``wrench.force.x`` = f [N],
-  ``header.stamp`` = the stamp of the state it was computed from.
-
-Every name can be remapped (``--ros-args -r /plant/state:=...``).
+The names, types and fields are the contract of ``impact_sim_ros.contract``.
 
 A message that breaks the contract is dropped by its receiver, counted, and reported by a
 ``ThrottledWarning``: at most one log line a second however many come.
@@ -20,24 +13,24 @@ from typing import NamedTuple, Optional
 
 from builtin_interfaces.msg import Time
 from geometry_msgs.msg import WrenchStamped
+from impact_sim_ros.contract import (
+    CLOCK_QOS as CLOCK_QOS_SPEC, FRAME, JOINT_NAMES, LOOP_QOS as LOOP_QOS_SPEC, QosSpec)
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 
-STATE_TOPIC = '/plant/state'
-COMMAND_TOPIC = '/controller/command'
-CLOCK_TOPIC = '/clock'
-DIAGNOSTICS_TOPIC = '/diagnostics'
-JOINT_NAMES = ('manipulator', 'wall')
-STATE_FRAME = 'world'
 
-# Reliable and deep enough for 0.2 s at 5 kHz: a subscriber that stalls for the 80 ms that an
-# rclpy timer occasionally does loses nothing.
-LOOP_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000,
-                      reliability=ReliabilityPolicy.RELIABLE,
-                      durability=DurabilityPolicy.VOLATILE)
-CLOCK_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000,
-                       reliability=ReliabilityPolicy.RELIABLE,
-                       durability=DurabilityPolicy.VOLATILE)
+def qos_profile(spec: QosSpec) -> QoSProfile:
+    """Return the rclpy profile of a contract's QoS."""
+    return QoSProfile(
+        history=HistoryPolicy.KEEP_LAST, depth=spec.depth,
+        reliability=(ReliabilityPolicy.RELIABLE if spec.reliable
+                     else ReliabilityPolicy.BEST_EFFORT),
+        durability=(DurabilityPolicy.TRANSIENT_LOCAL if spec.transient_local
+                    else DurabilityPolicy.VOLATILE))
+
+
+LOOP_QOS = qos_profile(LOOP_QOS_SPEC)
+CLOCK_QOS = qos_profile(CLOCK_QOS_SPEC)
 
 
 def stamp_from_ns(ns: int) -> Time:
@@ -55,7 +48,7 @@ def state_message(stamp_ns: int, x, fw: float) -> JointState:
     """Return the JointState of one plant state ``x`` = (x1, x1', x2, x2')."""
     message = JointState()
     message.header.stamp = stamp_from_ns(stamp_ns)
-    message.header.frame_id = STATE_FRAME
+    message.header.frame_id = FRAME
     message.name = list(JOINT_NAMES)
     message.position = [x[0], x[2]]
     message.velocity = [x[1], x[3]]
@@ -99,7 +92,7 @@ def command_message(stamp_ns: int, force: float) -> WrenchStamped:
     """Return the command answering the state stamped ``stamp_ns``."""
     message = WrenchStamped()
     message.header.stamp = stamp_from_ns(stamp_ns)
-    message.header.frame_id = STATE_FRAME
+    message.header.frame_id = FRAME
     message.wrench.force.x = force
     return message
 

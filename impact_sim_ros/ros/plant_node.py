@@ -48,18 +48,19 @@ from typing import Dict, Optional
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import Vector3Stamped, WrenchStamped
+from impact_sim_ros.contract import (
+    APPLIED_FRESH, APPLIED_NONE, APPLIED_STALE, APPLIED_TOPIC, CLOCK_TOPIC, COMMAND_TOPIC,
+    DEFAULT_COMMAND_TIMEOUT, DEFAULT_MAX_COMMAND_DELAY, DEFAULT_RATE_HZ, DIAGNOSTICS_TOPIC, FRAME,
+    STATE_TOPIC)
 from impact_sim_ros.model.integrate.integrator import free_flight_problem
-from impact_sim_ros.model.loop import (
-    Applied, APPLIED_FRESH, APPLIED_NONE, APPLIED_STALE, APPLIED_TOPIC, Command,
-    CommandFreshness, DEFAULT_MAX_COMMAND_DELAY, DelayWindow, max_delay_ns)
+from impact_sim_ros.model.loop import Applied, Command, CommandFreshness, DelayWindow, max_delay_ns
 from impact_sim_ros.model.params import InitialState, PlantParams
 from impact_sim_ros.model.plant import Plant
 from impact_sim_ros.model.scenario import INITIAL_STATE_NAMES
 from impact_sim_ros.ros.messages import (
-    CLOCK_QOS, CLOCK_TOPIC, COMMAND_TOPIC, DIAGNOSTICS_TOPIC, LOOP_QOS, ns_from_stamp,
-    parse_command, stamp_from_ns, STATE_FRAME, state_message, STATE_TOPIC, ThrottledWarning)
-from impact_sim_ros.ros.parameters import (
-    declare, DeclaredTypes, ParameterSpec, validate_change)
+    CLOCK_QOS, LOOP_QOS, ns_from_stamp, parse_command, stamp_from_ns, state_message,
+    ThrottledWarning)
+from impact_sim_ros.ros.parameters import declare, DeclaredTypes, ParameterSpec, validate_change
 from impact_sim_ros.ros.support import (
     diagnostics, LoopThread, PolledGroup, prepare_realtime, spin_node, SubscriptionWaiter,
     take_waiting)
@@ -90,14 +91,14 @@ INITIAL = (
                   "x2'(0)"),
 )
 LOOP = (
-    ParameterSpec('rate_hz', 1000.0, 'plant tick rate', 'Hz', '', '> 0', read_only=True),
+    ParameterSpec('rate_hz', DEFAULT_RATE_HZ, 'plant tick rate', 'Hz', '', '> 0', read_only=True),
     ParameterSpec('mode', 'realtime', 'loop mode', '', '', None, read_only=True,
                   choices=('realtime', 'lockstep')),
     ParameterSpec('max_command_delay', DEFAULT_MAX_COMMAND_DELAY,
                   'realtime: a command is applied only while the state it answers is at most '
                   'this old (simulation time); an older one is stale and f = 0 is held', 's',
                   '', '> 0'),
-    ParameterSpec('command_timeout', 0.05,
+    ParameterSpec('command_timeout', DEFAULT_COMMAND_TIMEOUT,
                   'realtime: no command for this long after a state (wall time) is reported '
                   'as the controller gone silent', 's', '', '> 0'),
     ParameterSpec('max_force', 1.0e6, 'commands with |f| above this are rejected', 'N', '',
@@ -323,7 +324,7 @@ class PlantNode(DeclaredTypes, Node):
         self.clock_publisher = self.create_publisher(ClockMessage, CLOCK_TOPIC, CLOCK_QOS)
         self.applied_publisher = self.create_publisher(Vector3Stamped, APPLIED_TOPIC, LOOP_QOS)
         self.applied_message = Vector3Stamped()
-        self.applied_message.header.frame_id = STATE_FRAME
+        self.applied_message.header.frame_id = FRAME
         self.diagnostics_publisher = self.create_publisher(
             DiagnosticArray, DIAGNOSTICS_TOPIC, 10)
         self.lock = threading.RLock()

@@ -56,12 +56,11 @@ import traceback
 from typing import Dict, List, Optional
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
-from impact_sim_ros.bag.writer import (
-    BAG_METADATA_FILE, COMPRESSIONS, McapRecording, qos_profile)
-from impact_sim_ros.model.loop import APPLIED_TOPIC, APPLIED_TYPE
+from impact_sim_ros.bag.writer import BAG_METADATA_FILE, COMPRESSIONS, McapRecording, qos_profile
+from impact_sim_ros.contract import (
+    APPLIED_TOPIC, CLOCK_TOPIC, COMMAND_TOPIC, DIAGNOSTICS_TOPIC,
+    PARAMETER_EVENTS_TOPIC, PARAMETERS_METADATA, STATE_TOPIC, TOPIC_TYPES)
 from impact_sim_ros.ros.entry import stop_requested
-from impact_sim_ros.ros.messages import (
-    CLOCK_TOPIC, COMMAND_TOPIC, DIAGNOSTICS_TOPIC, STATE_TOPIC)
 from impact_sim_ros.ros.parameters import declare, ParameterSpec, validate_change
 from impact_sim_ros.ros.support import diagnostics, PolledGroup
 import rclpy
@@ -74,19 +73,10 @@ from rclpy.qos import (
     DurabilityPolicy, HistoryPolicy, LivelinessPolicy, QoSProfile, ReliabilityPolicy)
 from rclpy.signals import SignalHandlerOptions
 
-PARAMETER_EVENTS_TOPIC = '/parameter_events'
 DEFAULT_TOPICS = (STATE_TOPIC, COMMAND_TOPIC, APPLIED_TOPIC, CLOCK_TOPIC, DIAGNOSTICS_TOPIC,
                   PARAMETER_EVENTS_TOPIC)
 # Types of the loop's topics, so that they are subscribed before any publisher exists.
-KNOWN_TYPES = {
-    STATE_TOPIC: 'sensor_msgs/msg/JointState',
-    COMMAND_TOPIC: 'geometry_msgs/msg/WrenchStamped',
-    APPLIED_TOPIC: APPLIED_TYPE,
-    CLOCK_TOPIC: 'rosgraph_msgs/msg/Clock',
-    DIAGNOSTICS_TOPIC: 'diagnostic_msgs/msg/DiagnosticArray',
-    PARAMETER_EVENTS_TOPIC: 'rcl_interfaces/msg/ParameterEvent',
-}
-PARAMETERS_METADATA = 'impact_sim_ros.parameters'
+KNOWN_TYPES = TOPIC_TYPES
 # What the plant and the controller publish for the loop, by the prefix of their parameters:
 # the recorder is ready only once it has matched a publisher of each that it records.
 LOOP_PUBLISHED_TYPES = {
