@@ -150,7 +150,6 @@ def controller_capacity(folder: str) -> Dict[str, float]:
     from sensor_msgs.msg import JointState
 
     from impact_sim_ros.contract import COMMAND_TOPIC, STATE_TOPIC
-
     from impact_sim_ros.ros.messages import LOOP_QOS, state_message
 
     executable = os.path.join(sys.prefix, 'lib', 'impact_sim_ros', 'controller')

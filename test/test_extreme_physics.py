@@ -13,8 +13,8 @@ import signal
 
 from hypothesis import given, settings, strategies as st
 from impact_sim_ros.cli.main import main
-from impact_sim_ros.model.integrate.integrator import (
-    IntegrationError, Integrator, sampled_constants)
+from impact_sim_ros.errors import IntegrationError
+from impact_sim_ros.model.integrate.integrator import Integrator, sampled_constants
 from impact_sim_ros.model.lyapunov import check_decrease, HERTZ_WEIGHT
 from impact_sim_ros.model.params import InitialState
 from impact_sim_ros.model.plant import Plant

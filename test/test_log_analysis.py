@@ -17,8 +17,9 @@ Tolerances used here, and why:
 
 import json
 
-from impact_sim_ros.analysis.log_analysis import AnalysisError, analyze
+from impact_sim_ros.analysis.log_analysis import analyze
 from impact_sim_ros.bag.reader import read_log
+from impact_sim_ros.errors import AnalysisError
 from impact_sim_ros.model.control import control_force
 from impact_sim_ros.model.lyapunov import check_decrease
 from impact_sim_ros.model.params import ControllerGains

@@ -5,11 +5,11 @@ import re
 import struct
 
 from impact_sim_ros.bag import reader as log_reader
-from impact_sim_ros.bag.msgdefs import (
-    DefinitionNotFoundError, DELIMITER, field_dependencies, full_definition)
-from impact_sim_ros.bag.reader import LogError, read_log, scan_log
+from impact_sim_ros.bag.msgdefs import DELIMITER, field_dependencies, full_definition
+from impact_sim_ros.bag.reader import read_log, scan_log
 from impact_sim_ros.contract import (
     APPLIED_FRESH, APPLIED_NONE, APPLIED_STALE, APPLIED_TOPIC, APPLIED_TYPE)
+from impact_sim_ros.errors import DefinitionNotFoundError, LogError
 from impact_sim_ros.model.scenario import preset
 from mcap.records import Schema
 from mcap.writer import CompressionType, IndexType

@@ -3,7 +3,6 @@
 import math
 
 from impact_sim_ros.contract import APPLIED_FRESH, APPLIED_NONE, APPLIED_STALE
-
 from impact_sim_ros.model.loop import (
     Applied, Command, CommandFreshness, DelayWindow, max_delay_ns, newest_valid)
 import pytest

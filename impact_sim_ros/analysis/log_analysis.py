@@ -167,6 +167,7 @@ from typing import Dict, List, Optional, Sequence, Tuple
 
 from impact_sim_ros.contract import (
     APPLIED_FRESH, APPLIED_NONE, APPLIED_STALE, APPLIED_TOPIC, DEFAULT_COMMAND_TIMEOUT)
+from impact_sim_ros.errors import AnalysisError
 from impact_sim_ros.model.lyapunov import (
     contact_force, contact_state, dissipation, equilibrium, lyapunov, SETTLE_FRACTION, settle_time)
 from impact_sim_ros.model.params import ControllerGains, PlantParams, stability_conditions
@@ -201,10 +202,6 @@ MAX_LISTED_OUTAGES = 10
 _SCAN_AHEAD = 32
 _REPORT_DEPTH = 8
 _CONTROLLER_DEFAULTS = {'Kf': 0.0, 'xd': 0.0}
-
-
-class AnalysisError(ValueError):
-    """The log cannot be analysed (no usable parameters); the message is one line."""
 
 
 @dataclass(frozen=True)

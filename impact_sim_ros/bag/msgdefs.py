@@ -37,6 +37,8 @@ import re
 import sys
 from typing import Dict, Iterable, List, Optional, Sequence, Set, Tuple
 
+from impact_sim_ros.errors import DefinitionNotFoundError
+
 DELIMITER = '=' * 80 + '\n'
 PRIMITIVE_TYPES = frozenset({
     'bool', 'byte', 'char', 'float32', 'float64', 'int8', 'uint8', 'int16', 'uint16', 'int32',
@@ -47,10 +49,6 @@ MAX_RECURSION_DEPTH = 50
 _FIELD_TYPE = re.compile(r'(?:^|\n)\s*([a-zA-Z0-9_/]+)(?:\[[^\]]*\])?\s+', re.ASCII)
 _TYPE_NAME = re.compile(
     r'^([a-zA-Z0-9_]+)(?:/[a-zA-Z0-9_]+)*/(?:msg/|srv/)?([a-zA-Z0-9_]+)$', re.ASCII)
-
-
-class DefinitionNotFoundError(LookupError):
-    """A message type whose ``.msg`` file is not in any search path."""
 
 
 def default_search_paths() -> List[str]:

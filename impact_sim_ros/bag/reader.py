@@ -54,6 +54,7 @@ from impact_sim_ros.contract import (
     APPLIED_CODES, APPLIED_FRESH, APPLIED_NONE, APPLIED_STALE, APPLIED_TOPIC, APPLIED_TYPE,
     COMMAND_TOPIC, COMMAND_TYPE, JOINT_NAMES, PARAMETER_EVENT_TYPE, PARAMETER_EVENTS_TOPIC,
     PARAMETERS_METADATA, STATE_TOPIC, STATE_TYPE)
+from impact_sim_ros.errors import LogError
 from mcap.data_stream import ReadDataStream
 from mcap.records import Channel, Header, Metadata, Schema
 import numpy as np
@@ -92,10 +93,6 @@ _ZSTD_MAX_RATIO = (128 * 1024) // 4
 _PARAMETER_FIELDS = {1: 'bool_value', 2: 'integer_value', 3: 'double_value', 4: 'string_value',
                      5: 'byte_array_value', 6: 'bool_array_value', 7: 'integer_array_value',
                      8: 'double_array_value', 9: 'string_array_value'}
-
-
-class LogError(ValueError):
-    """The file is no usable log (not MCAP, empty, no /plant/state ...); one-line message."""
 
 
 @dataclass(frozen=True)

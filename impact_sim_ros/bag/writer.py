@@ -38,6 +38,7 @@ from typing import Dict, Iterable, List, Mapping, NamedTuple, Optional, Sequence
 
 from impact_sim_ros.bag.msgdefs import full_definition
 from impact_sim_ros.contract import COUNTS_METADATA
+from impact_sim_ros.errors import ParameterError
 import mcap
 from mcap.writer import CompressionType, Writer
 import yaml
@@ -170,8 +171,8 @@ class McapRecording:
 
     def __init__(self, path: str, compression: str = 'zstd', library: str = LIBRARY):
         if compression not in COMPRESSIONS:
-            raise ValueError(f'compression {compression!r} must be one of '
-                             f'{", ".join(COMPRESSIONS)}')
+            raise ParameterError(f'compression {compression!r} must be one of '
+                                 f'{", ".join(COMPRESSIONS)}')
         self.path = os.path.abspath(path)
         self.compression = compression
         self.stream = open(self.path, 'xb')
@@ -201,7 +202,7 @@ class McapRecording:
         ``full_definition(type_name)`` (which raises if the .msg files are not installed).
         """
         if key in self._channels:
-            raise ValueError(f'topic key {key} is registered already')
+            raise ParameterError(f'topic key {key} is registered already')
         if definition is None:
             definition = full_definition(type_name)
         schema = self._schemas.get(type_name)

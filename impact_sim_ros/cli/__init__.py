@@ -24,23 +24,11 @@ import sys
 import time
 from typing import Optional
 
+from impact_sim_ros.errors import CommandError, UsageError
 from impact_sim_ros.model.scenario import CASES, load_scenario, preset
 
 # argparse's exit code for a usage error; file and value errors use it too.
 USAGE_ERROR = 2
-
-
-class CommandError(Exception):
-    """A bad argument value or input/output file, reported as one line and exit code 2."""
-
-
-class UsageError(Exception):
-    """An argparse error, raised instead of printing usage and exiting (see ``ArgumentParser``)."""
-
-    def __init__(self, prog: str, message: str):
-        super().__init__(message)
-        self.prog = prog
-        self.message = message
 
 
 class ArgumentParser(argparse.ArgumentParser):
@@ -184,7 +172,7 @@ def read_log_file(path: str, read):
 
     A malformed file must end in one line, never a traceback.
     """
-    from impact_sim_ros.bag.reader import LogError
+    from impact_sim_ros.errors import LogError
     if not os.path.exists(path):
         raise CommandError(f'{path}: no such file')
     if os.path.isdir(path):

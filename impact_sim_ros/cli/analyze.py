@@ -13,8 +13,8 @@ import json
 import os
 import sys
 
-from impact_sim_ros.cli import CommandError, load_scenario_file, one_line, prepare_output
-from impact_sim_ros.cli import read_log_file
+from impact_sim_ros.cli import load_scenario_file, one_line, prepare_output, read_log_file
+from impact_sim_ros.errors import CommandError
 
 NAME = 'analyze'
 VIOLATED = 1

@@ -12,9 +12,9 @@ import os
 import sys
 from typing import List, Optional
 
-from impact_sim_ros.cli import analyze
-from impact_sim_ros.cli import ArgumentParser, CommandError, one_line, USAGE_ERROR, UsageError
-from impact_sim_ros.cli import replay, run, simulate, sweep
+from impact_sim_ros.cli import (
+    analyze, ArgumentParser, one_line, replay, run, simulate, sweep, USAGE_ERROR)
+from impact_sim_ros.errors import ImpactSimError, UsageError
 
 PROG = 'impact-sim'
 # One module per verb (see impact_sim_ros.cli); `impact-sim --help` lists them in this order.
@@ -123,7 +123,8 @@ def main(argv: Optional[List[str]] = None) -> int:
         return stop.code if isinstance(stop.code, int) else 0
     try:
         return args.handler(args)
-    except CommandError as error:
+    except ImpactSimError as error:
+        # Bad input of any layer (a parameter, a log, a cluster): one line, exit 2.
         return _fail(args.handler_prog, error)
     except KeyboardInterrupt:
         print(f'{args.handler_prog}: interrupted', file=sys.stderr)

@@ -53,8 +53,9 @@ import sys
 import time
 from typing import Callable, Dict, List, Optional, Sequence, TYPE_CHECKING
 
-from impact_sim_ros.cli import check_domain_id, CommandError, one_line, ProgressLine, read_log_file
+from impact_sim_ros.cli import check_domain_id, one_line, ProgressLine, read_log_file
 from impact_sim_ros.contract import LOOP_QOS, PARAMETER_EVENTS_TOPIC, ROSOUT_TOPIC, STATE_TOPIC
+from impact_sim_ros.errors import CommandError, ReplayError
 import numpy as np
 
 if TYPE_CHECKING:  # imported when a log is read: mcap and yaml are not needed for --help
@@ -94,10 +95,6 @@ examples:
   impact-sim replay recording.mcap --rate-scale 0.5 --topics /plant/state /controller/command
   impact-sim replay recording.mcap --topics /plant/state --fast \\
       --pace-topic /controller/command"""
-
-
-class ReplayError(Exception):
-    """The replay failed after it started: a wait timed out, the pacing stalled."""
 
 
 class Stopped(Exception):

@@ -63,12 +63,12 @@ import time
 from typing import Dict, List, NamedTuple, Optional, Tuple
 
 from impact_sim_ros.cli import (
-    add_scenario_arguments, analyze as analyze_verb, check_domain_id, CommandError,
-    default_run_folder, die_with_parent, one_line, positive_float, prepare_output, ProgressLine,
-    scenario_from_args)
+    add_scenario_arguments, analyze as analyze_verb, check_domain_id, default_run_folder,
+    die_with_parent, one_line, positive_float, prepare_output, ProgressLine, scenario_from_args)
 from impact_sim_ros.contract import (
     APPLIED_TOPIC, CLOCK_TOPIC, COMMAND_TOPIC, DIAGNOSTICS_TOPIC, PARAMETER_EVENTS_TOPIC,
     PAUSE_SERVICE, STATE_TOPIC)
+from impact_sim_ros.errors import CommandError, RunError
 
 NAME = 'run'
 PACKAGE = 'impact_sim_ros'
@@ -108,10 +108,6 @@ the loop, a ROS 2 bag with metadata.yaml beside it), the analysis of the recordi
 'impact-sim analyze' makes it (printed, analysis.json, analysis.png) and the nodes' output
 (recorder.log, plant.log, controller.log). Needs AMENT_PREFIX_PATH to name the prefix the
 package is installed into; ROS_DOMAIN_ID and the other ROS variables apply as usual."""
-
-
-class RunError(Exception):
-    """The run failed after its processes started: a process died, a wait timed out."""
 
 
 class Endpoint(NamedTuple):

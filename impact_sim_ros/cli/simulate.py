@@ -8,8 +8,9 @@ the format of ``impact_sim_ros.model.scenario``).
 import os
 import time
 
-from impact_sim_ros.cli import add_scenario_arguments, CommandError, positive_float
-from impact_sim_ros.cli import prepare_output, scenario_from_args
+from impact_sim_ros.cli import (
+    add_scenario_arguments, positive_float, prepare_output, scenario_from_args)
+from impact_sim_ros.errors import CommandError
 from impact_sim_ros.model.params import stability_conditions
 from impact_sim_ros.model.simulation import simulate
 

@@ -20,16 +20,16 @@ import threading
 import time
 from typing import Iterator, List
 
-from impact_sim_ros.cli import add_scenario_arguments, CommandError, default_run_folder
-from impact_sim_ros.cli import positive_float
-from impact_sim_ros.cli import prepare_output, scenario_from_args
+from impact_sim_ros.cli import (
+    add_scenario_arguments, default_run_folder, positive_float, prepare_output, scenario_from_args)
+from impact_sim_ros.errors import ClusterError, CommandError, SweepError
 from impact_sim_ros.model.simulation import CONTROL_MODES
 from impact_sim_ros.plotting.heatmap import HeatmapCollector, slice_indices, write_heatmaps
-from impact_sim_ros.sweep.cluster import ClusterError, connect, default_workers
+from impact_sim_ros.sweep.cluster import connect, default_workers
 from impact_sim_ros.sweep.grid import Grid, PARAMETERS, parse_axis
 from impact_sim_ros.sweep.metrics import HEATMAP_METRICS, METRICS
 from impact_sim_ros.sweep.points import DEFAULT_DURATION, DEFAULT_RATE, Settings, SweepSpec
-from impact_sim_ros.sweep.runner import BatchRunner, SweepError
+from impact_sim_ros.sweep.runner import BatchRunner
 from impact_sim_ros.sweep.summary import best_lines, SummaryCollector, write_summary
 from impact_sim_ros.sweep.table import TableWriter
 

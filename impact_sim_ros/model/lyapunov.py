@@ -19,6 +19,7 @@ from dataclasses import dataclass
 import math
 from typing import List, Optional, Tuple
 
+from impact_sim_ros.errors import ParameterError
 from impact_sim_ros.model.params import ControllerGains, PlantParams, require_real
 import numpy as np
 from scipy.optimize import brentq
@@ -133,7 +134,7 @@ class DecreaseCheck:
 def _stiffness(plant: PlantParams, gains: ControllerGains) -> float:
     stiffness = plant.k1 + gains.Kp
     if not stiffness > 0.0:
-        raise ValueError(
+        raise ParameterError(
             f'k1 + Kp = {stiffness!r} must be > 0 (condition (13)): otherwise V is not '
             'positive definite and there is no Lyapunov function')
     return stiffness
@@ -221,7 +222,7 @@ def contact_state(x1, v1, x2, v2, p: float):
     """
     p = require_real('p', p)
     if p < 0.0:
-        raise ValueError(f'p = {p!r} must be >= 0')
+        raise ParameterError(f'p = {p!r} must be >= 0')
     u = np.asarray(x1, dtype=float) - np.asarray(x2, dtype=float)
     du = np.asarray(v1, dtype=float) - np.asarray(v2, dtype=float)
     return _output((u >= 0.0) & (1.0 + p * du >= 0.0))
@@ -376,27 +377,27 @@ def _samples(name: str, values, length: Optional[int] = None) -> np.ndarray:
     try:
         array = np.asarray(values, dtype=float)
     except (TypeError, ValueError):
-        raise ValueError(f'{name} must be a 1-D array of real numbers') from None
+        raise ParameterError(f'{name} must be a 1-D array of real numbers') from None
     if array.ndim != 1:
-        raise ValueError(f'{name} must be 1-D, got shape {array.shape}')
+        raise ParameterError(f'{name} must be 1-D, got shape {array.shape}')
     if length is None and array.size < 2:
-        raise ValueError(f'{name} must have at least 2 samples, got {array.size}')
+        raise ParameterError(f'{name} must have at least 2 samples, got {array.size}')
     if length is not None and array.size != length:
-        raise ValueError(f'{name} must have the same length as t ({length}), got {array.size}')
+        raise ParameterError(f'{name} must have the same length as t ({length}), got {array.size}')
     if not np.all(np.isfinite(array)):
         bad = int(np.flatnonzero(~np.isfinite(array))[0])
-        raise ValueError(f'{name} must be finite, got {array[bad]!r} at index {bad}')
+        raise ParameterError(f'{name} must be finite, got {array[bad]!r} at index {bad}')
     return array
 
 
 def _flags(name: str, values, length: int) -> np.ndarray:
     array = np.asarray(values)
     if array.ndim != 1 or array.size != length:
-        raise ValueError(
+        raise ParameterError(
             f'{name} must be 1-D with the same length as t ({length}), got shape {array.shape}')
     if array.dtype != bool:
         if not np.all((array == 0) | (array == 1)):
-            raise ValueError(f'{name} must hold booleans (or 0/1)')
+            raise ParameterError(f'{name} must hold booleans (or 0/1)')
         array = array.astype(bool)
     return array
 
@@ -444,17 +445,17 @@ def check_decrease(t, V, *, rtol: float = 1e-9, atol: Optional[float] = None,
     V = _samples('V', V, length=t.size)
     if np.any(np.diff(t) < 0.0):
         bad = int(np.flatnonzero(np.diff(t) < 0.0)[0])
-        raise ValueError(f't must be non-decreasing: t[{bad + 1}] = {t[bad + 1]!r} < '
-                         f't[{bad}] = {t[bad]!r}')
+        raise ParameterError(f't must be non-decreasing: t[{bad + 1}] = {t[bad + 1]!r} < '
+                             f't[{bad}] = {t[bad]!r}')
     rtol = require_real('rtol', rtol)
     if rtol < 0.0:
-        raise ValueError(f'rtol = {rtol!r} must be >= 0')
+        raise ParameterError(f'rtol = {rtol!r} must be >= 0')
     if atol is None:
         atol = _ROUNDING_ULPS * _EPS * float(np.max(np.abs(V)))
     else:
         atol = require_real('atol', atol)
         if atol < 0.0:
-            raise ValueError(f'atol = {atol!r} must be >= 0')
+            raise ParameterError(f'atol = {atol!r} must be >= 0')
     tolerance = atol + rtol * abs(float(V[0]))
 
     increase = np.diff(V)
@@ -465,7 +466,7 @@ def check_decrease(t, V, *, rtol: float = 1e-9, atol: Optional[float] = None,
 
     if (contact is None) != (u is None):
         missing = 'u' if u is None else 'contact'
-        raise ValueError(f'{missing} must be given too: the jump report needs contact and u')
+        raise ParameterError(f'{missing} must be given too: the jump report needs contact and u')
     jumps_down: List[float] = []
     jumps_up: List[float] = []
     if contact is not None:

@@ -9,23 +9,25 @@ from dataclasses import asdict, dataclass, fields, replace
 import math
 from typing import Dict, List, Mapping
 
+from impact_sim_ros.errors import ParameterError
+
 
 def require_real(name: str, value) -> float:
     """Return ``value`` as a finite float or raise ``ValueError`` naming ``name``."""
     # bool is an int subclass; True as a spring constant is a typo, not a number.
     if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise ValueError(
+        raise ParameterError(
             f'{name} = {value!r} must be a real number, got {type(value).__name__}')
     result = float(value)
     if not math.isfinite(result):
-        raise ValueError(f'{name} = {value!r} must be finite')
+        raise ParameterError(f'{name} = {value!r} must be finite')
     return result
 
 
 def _check(name: str, value: float, rule: str) -> None:
     ok = {'> 0': value > 0.0, '>= 0': value >= 0.0, 'finite': True}[rule]
     if not ok:
-        raise ValueError(f'{name} = {value!r} must be {rule}')
+        raise ParameterError(f'{name} = {value!r} must be {rule}')
 
 
 class _Validated:
@@ -53,16 +55,16 @@ class _Validated:
         prefix = f'{where}: ' if where else ''
         unknown = sorted(set(values) - set(cls.names()))
         if unknown:
-            raise ValueError(
+            raise ParameterError(
                 f'{prefix}unknown parameter(s) {", ".join(unknown)}; '
                 f'expected {", ".join(cls.names())}')
         missing = [name for name in cls.names() if name not in values]
         if missing:
-            raise ValueError(f'{prefix}missing parameter(s) {", ".join(missing)}')
+            raise ParameterError(f'{prefix}missing parameter(s) {", ".join(missing)}')
         try:
             return cls(**{name: values[name] for name in cls.names()})
         except ValueError as error:
-            raise ValueError(f'{prefix}{error}') from None
+            raise ParameterError(f'{prefix}{error}') from None
 
     def to_dict(self) -> Dict[str, float]:
         return asdict(self)

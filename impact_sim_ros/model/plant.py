@@ -8,6 +8,7 @@ node both call ``Plant.step``, so a lockstep ROS run reproduces the offline resu
 import math
 from typing import List, Optional, Sequence, Tuple
 
+from impact_sim_ros.errors import ParameterError
 from impact_sim_ros.model.integrate.integrator import (
     ContactEvent, in_contact, Integrator, OutputSink, sampled_constants)
 from impact_sim_ros.model.params import InitialState, PlantParams
@@ -49,7 +50,7 @@ class Plant:
                  rtol: float = 1e-10, atol: float = 1e-13):
         if isinstance(rate_hz, bool) or not (isinstance(rate_hz, (int, float))
                                              and math.isfinite(rate_hz) and rate_hz > 0.0):
-            raise ValueError(f'rate_hz = {rate_hz!r} must be finite and > 0')
+            raise ParameterError(f'rate_hz = {rate_hz!r} must be finite and > 0')
         self.rate_hz = float(rate_hz)
         self.period = 1.0 / self.rate_hz
         self.params = params
@@ -98,7 +99,7 @@ class Plant:
         whole number of ticks).
         """
         if not math.isfinite(force):
-            raise ValueError(f'force = {force!r} must be finite')
+            raise ParameterError(f'force = {force!r} must be finite')
         t0 = self.tick / self.rate_hz
         t1 = (self.tick + 1) / self.rate_hz
         if end_time is not None:

@@ -28,6 +28,7 @@ used; its truncation error, of order ``V0^4``, is about 1e-20 there, far below a
 
 import math
 
+from impact_sim_ros.errors import ParameterError
 from impact_sim_ros.model.params import require_real
 import numpy as np
 from scipy.optimize import brentq
@@ -49,7 +50,7 @@ _SPLIT_TERMS = 60
 def _nonnegative(name: str, value) -> float:
     result = require_real(name, value)
     if result < 0.0:
-        raise ValueError(f'{name} = {value!r} must be >= 0')
+        raise ParameterError(f'{name} = {value!r} must be >= 0')
     return result
 
 
@@ -194,17 +195,17 @@ def loss_parameter(e: float, v0: float) -> float:
     """
     e = require_real('e', e)
     if not 0.0 < e <= 1.0:
-        raise ValueError(f'e = {e!r} must be in (0, 1]')
+        raise ParameterError(f'e = {e!r} must be in (0, 1]')
     v0 = _nonnegative('v0', v0)
     if e == 1.0:
         return 0.0
     if v0 == 0.0:
-        raise ValueError(f'v0 = {v0!r} must be > 0 when e < 1 (e = {e!r}): no finite p')
+        raise ParameterError(f'v0 = {v0!r} must be > 0 when e < 1 (e = {e!r}): no finite p')
     if math.isinf(1.0 / e):
-        raise ValueError(f'e = {e!r} is too small: p v0 ~ 1/e overflows')
+        raise ParameterError(f'e = {e!r} is too small: p v0 ~ 1/e overflows')
     p = _loss_product(e) / v0
     if math.isinf(p):
-        raise ValueError(f'v0 = {v0!r} is too small: p = (p v0) / v0 overflows for e = {e!r}')
+        raise ParameterError(f'v0 = {v0!r} is too small: p = (p v0) / v0 overflows for e = {e!r}')
     return p
 
 

@@ -18,8 +18,8 @@ from dataclasses import dataclass, field
 import os
 from typing import Dict, Mapping, Tuple
 
-from impact_sim_ros.model.params import (
-    ControllerGains, InitialState, PlantParams, require_real)
+from impact_sim_ros.errors import ParameterError
+from impact_sim_ros.model.params import ControllerGains, InitialState, PlantParams, require_real
 import yaml
 
 PLANT_SECTION = 'plant'
@@ -75,7 +75,7 @@ PRESET_INITIAL_STATE = InitialState(x1=-0.1, v1=0.0, x2=0.0, v2=0.0)
 def preset(case: int) -> Scenario:
     """Table 1's case ``case`` (1..5) with the initial state of MODEL.md."""
     if isinstance(case, bool) or case not in _TABLE1_ROWS:
-        raise ValueError(f'case = {case!r} must be one of {", ".join(map(str, CASES))}')
+        raise ParameterError(f'case = {case!r} must be one of {", ".join(map(str, CASES))}')
     c1, c2, Kp, Kv, p, xd = _TABLE1_ROWS[case]
     return Scenario(
         plant=PlantParams(c1=c1, c2=c2, p=p, **_TABLE1_COMMON),
@@ -92,9 +92,9 @@ def _section(document: Mapping, name: str, path: str) -> Dict[str, object]:
             node = document[key]
             break
     else:
-        raise ValueError(f'{path}: missing section {name!r} (with ros__parameters)')
+        raise ParameterError(f'{path}: missing section {name!r} (with ros__parameters)')
     if not isinstance(node, Mapping) or not isinstance(node.get('ros__parameters'), Mapping):
-        raise ValueError(f'{path}: section {name!r} must hold a ros__parameters mapping')
+        raise ParameterError(f'{path}: section {name!r} must hold a ros__parameters mapping')
     values = dict(node['ros__parameters'])
     shared = document.get('/**', {})
     if isinstance(shared, Mapping) and isinstance(shared.get('ros__parameters'), Mapping):
@@ -107,17 +107,17 @@ def _section(document: Mapping, name: str, path: str) -> Dict[str, object]:
 def scenario_from_mapping(document: Mapping, *, path: str = '<mapping>') -> Scenario:
     """Build a scenario from a parsed ROS 2 parameter file; errors name ``path`` and the field."""
     if not isinstance(document, Mapping):
-        raise ValueError(f'{path}: a parameter file must be a mapping of node sections')
+        raise ParameterError(f'{path}: a parameter file must be a mapping of node sections')
     plant_values = _section(document, PLANT_SECTION, path)
     where = f'{path}: {PLANT_SECTION}'
     initial_values = {}
     for file_name, field_name in INITIAL_STATE_NAMES.items():
         if file_name not in plant_values:
-            raise ValueError(f'{where}: missing parameter {file_name}')
+            raise ParameterError(f'{where}: missing parameter {file_name}')
         try:
             initial_values[field_name] = require_real(file_name, plant_values.pop(file_name))
         except ValueError as error:
-            raise ValueError(f'{where}: {error}') from None
+            raise ParameterError(f'{where}: {error}') from None
     plant = PlantParams.from_mapping(plant_values, where=where)
     initial = InitialState(**initial_values)
     controller_values = _section(document, CONTROLLER_SECTION, path)
@@ -135,7 +135,7 @@ def load_scenario(path: str) -> Scenario:
         with open(path, encoding='utf-8') as stream:
             document = yaml.safe_load(stream)
     except OSError as error:
-        raise ValueError(f'{path}: cannot read: {error.strerror}') from None
+        raise ParameterError(f'{path}: cannot read: {error.strerror}') from None
     except yaml.YAMLError as error:
-        raise ValueError(f'{path}: not valid YAML: {error}'.splitlines()[0]) from None
+        raise ParameterError(f'{path}: not valid YAML: {error}'.splitlines()[0]) from None
     return scenario_from_mapping(document, path=path)

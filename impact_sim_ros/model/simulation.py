@@ -11,6 +11,7 @@ import math
 import os
 from typing import List, Optional, Tuple
 
+from impact_sim_ros.errors import ParameterError
 from impact_sim_ros.model.control import control_force
 from impact_sim_ros.model.integrate.integrator import (
     ContactEvent, continuous_constants, in_contact, Integrator, IntegratorStats, OutputSink)
@@ -102,9 +103,9 @@ def _positive(name: str, value, *, allow_none: bool = False) -> Optional[float]:
     if value is None and allow_none:
         return None
     if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise ValueError(f'{name} = {value!r} must be a number')
+        raise ParameterError(f'{name} = {value!r} must be a number')
     if not (math.isfinite(value) and value > 0.0):
-        raise ValueError(f'{name} = {value!r} must be finite and > 0')
+        raise ParameterError(f'{name} = {value!r} must be finite and > 0')
     return float(value)
 
 
@@ -154,7 +155,7 @@ def simulate(scenario: Scenario, duration: float = 20.0, control: str = 'continu
     """
     duration = _positive('duration', duration)
     if control not in CONTROL_MODES:
-        raise ValueError(f'control = {control!r} must be one of {", ".join(CONTROL_MODES)}')
+        raise ParameterError(f'control = {control!r} must be one of {", ".join(CONTROL_MODES)}')
     sample_rate = _positive('sample_rate', sample_rate)
     output_rate = _positive('output_rate', output_rate, allow_none=True)
     plant, gains = scenario.plant, scenario.gains

@@ -23,6 +23,7 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import WrenchStamped
 from impact_sim_ros.contract import (
     COMMAND_TOPIC, DIAGNOSTICS_TOPIC, PARAMETER_EVENTS_TOPIC, STATE_TOPIC)
+from impact_sim_ros.errors import MessageError, ParameterError
 from impact_sim_ros.model.control import control_force, gain_problems
 from impact_sim_ros.model.loop import newest_valid
 from impact_sim_ros.model.params import ControllerGains
@@ -81,7 +82,7 @@ def _check(values) -> str:
     """Why a full set of controller values is unacceptable, or ''."""
     try:
         gains = ControllerGains(**{spec.name: values[spec.name] for spec in GAINS})
-    except ValueError as error:
+    except ParameterError as error:
         return str(error)
     for name in ('k1', 'c1'):
         value = values[name]
@@ -107,7 +108,7 @@ class ControllerNode(DeclaredTypes, Node):
         values = declare(self, GAINS + OPTIONS)
         reason = _check(values)
         if reason:
-            raise ValueError(reason)
+            raise ParameterError(reason)
         self.gains = ControllerGains(**{spec.name: values[spec.name] for spec in GAINS})
         self.warn_ignored = ThrottledWarning(self.get_logger(), 'ignored state')
         self.add_on_set_parameters_callback(self._validate_parameters)
@@ -223,7 +224,7 @@ class ControllerNode(DeclaredTypes, Node):
         """Answer one state, or ignore it (counted, warned) if it breaks the topic contract."""
         try:
             sample = parse_state(message)
-        except ValueError as error:
+        except MessageError as error:
             self._ignore(error)
             return
         self._answer(sample)

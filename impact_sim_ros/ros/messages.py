@@ -15,6 +15,7 @@ from builtin_interfaces.msg import Time
 from geometry_msgs.msg import WrenchStamped
 from impact_sim_ros.contract import (
     CLOCK_QOS as CLOCK_QOS_SPEC, FRAME, JOINT_NAMES, LOOP_QOS as LOOP_QOS_SPEC, QosSpec)
+from impact_sim_ros.errors import MessageError
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 
@@ -75,13 +76,13 @@ def parse_state(message: JointState) -> PlantSample:
     """
     names = tuple(message.name)
     if names != JOINT_NAMES:
-        raise ValueError(f'name = {list(names)} must be {list(JOINT_NAMES)}')
+        raise MessageError(f'name = {list(names)} must be {list(JOINT_NAMES)}')
     for field in ('position', 'velocity', 'effort'):
         values = getattr(message, field)
         if len(values) != 2:
-            raise ValueError(f'{field} has {len(values)} entries, must have 2')
+            raise MessageError(f'{field} has {len(values)} entries, must have 2')
         if not all(math.isfinite(value) for value in values):
-            raise ValueError(f'{field} = {list(values)} must be finite')
+            raise MessageError(f'{field} = {list(values)} must be finite')
     return PlantSample(stamp_ns=ns_from_stamp(message.header.stamp),
                        x1=message.position[0], v1=message.velocity[0],
                        x2=message.position[1], v2=message.velocity[1],
@@ -106,14 +107,14 @@ def parse_command(message: WrenchStamped, max_force: Optional[float] = None) -> 
     """
     force = message.wrench.force.x
     if not math.isfinite(force):
-        raise ValueError(f'wrench.force.x = {force!r} must be finite')
+        raise MessageError(f'wrench.force.x = {force!r} must be finite')
     if max_force is not None and abs(force) > max_force:
-        raise ValueError(f'|wrench.force.x| = {abs(force)!r} exceeds max_force = {max_force!r}')
+        raise MessageError(f'|wrench.force.x| = {abs(force)!r} exceeds max_force = {max_force!r}')
     wrench = message.wrench
     others = (wrench.force.y, wrench.force.z, wrench.torque.x, wrench.torque.y,
               wrench.torque.z)
     if any(value != 0.0 for value in others):
-        raise ValueError('wrench components other than force.x must be 0')
+        raise MessageError('wrench components other than force.x must be 0')
     return force
 
 

@@ -21,6 +21,7 @@ import re
 import sys
 from typing import Callable, Dict, Iterable, List, NamedTuple, Optional
 
+from impact_sim_ros.errors import ParameterError
 from rcl_interfaces.msg import (
     FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult)
 from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
@@ -95,24 +96,24 @@ def declare(node: Node, specs: Iterable[ParameterSpec]) -> Dict[str, object]:
         try:
             parameter = node.declare_parameter(spec.name, spec.default, descriptor(spec))
         except InvalidParameterTypeException as error:
-            raise ValueError(f'parameter {spec.name}: {error}'.splitlines()[0]) from None
+            raise ParameterError(f'parameter {spec.name}: {error}'.splitlines()[0]) from None
         except InvalidParameterValueException as error:
             # rclpy's range check: restate it as the rule, with the value it quotes.
             quoted = re.search(r'value \(([^)]*)\)', str(error))
             if quoted and spec.rule in ('> 0', '>= 0', '0..99'):
                 rule = 'in 0..99' if spec.rule == '0..99' else spec.rule
-                raise ValueError(f'{spec.name} = {quoted.group(1)} must be {rule}') from None
-            raise ValueError(f'parameter {spec.name}: {error}'.splitlines()[0]) from None
+                raise ParameterError(f'{spec.name} = {quoted.group(1)} must be {rule}') from None
+            raise ParameterError(f'parameter {spec.name}: {error}'.splitlines()[0]) from None
         expected = _parameter_type(spec.default)
         if parameter.type_ != expected:
             hint = ' (write 1.0, not 1)' if expected == Parameter.Type.DOUBLE else ''
-            raise ValueError(f'parameter {spec.name}: must be of type '
-                             f'{type(spec.default).__name__}{hint}, got '
-                             f'{_type_name(parameter.type_)} {parameter.value!r}')
+            raise ParameterError(f'parameter {spec.name}: must be of type '
+                                 f'{type(spec.default).__name__}{hint}, got '
+                                 f'{_type_name(parameter.type_)} {parameter.value!r}')
         values[spec.name] = parameter.value
         reason = check_value(spec, parameter.value)
         if reason:
-            raise ValueError(reason)
+            raise ParameterError(reason)
     return values
 
 

@@ -52,6 +52,7 @@ from impact_sim_ros.contract import (
     APPLIED_FRESH, APPLIED_NONE, APPLIED_STALE, APPLIED_TOPIC, CLOCK_TOPIC, COMMAND_TOPIC,
     DEFAULT_COMMAND_TIMEOUT, DEFAULT_MAX_COMMAND_DELAY, DEFAULT_RATE_HZ, DIAGNOSTICS_TOPIC, FRAME,
     STATE_TOPIC)
+from impact_sim_ros.errors import IntegrationError, MessageError, ParameterError
 from impact_sim_ros.model.integrate.integrator import free_flight_problem
 from impact_sim_ros.model.loop import Applied, Command, CommandFreshness, DelayWindow, max_delay_ns
 from impact_sim_ros.model.params import InitialState, PlantParams
@@ -154,7 +155,7 @@ def _plant_problem(values: Dict[str, object]) -> Optional[str]:
     try:
         plant = _plant_from(values)
         _initial_from(values)
-    except ValueError as error:
+    except (ParameterError, IntegrationError) as error:
         return str(error)
     return free_flight_problem(plant, 1.0 / values['rate_hz'], MAX_FREE_STEPS_PER_TICK)
 
@@ -303,7 +304,7 @@ class PlantNode(DeclaredTypes, Node):
         values = declare(self, PHYSICS + INITIAL + LOOP)
         problem = _plant_problem(values)
         if problem:
-            raise ValueError(problem)
+            raise ParameterError(problem)
         self.mode = values['mode']
         self.rate_hz = values['rate_hz']
         self.plant = Plant(_plant_from(values), _initial_from(values), self.rate_hz)
@@ -481,7 +482,7 @@ class PlantNode(DeclaredTypes, Node):
         """Take one command; ``received_at``: when it arrived (monotonic), default now."""
         try:
             force = parse_command(message, self.max_force)
-        except ValueError as error:
+        except MessageError as error:
             self.stats.rejected_commands += 1
             self.warn_rejected(error)
             return

@@ -58,8 +58,9 @@ from typing import Dict, List, Optional
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from impact_sim_ros.bag.writer import BAG_METADATA_FILE, COMPRESSIONS, McapRecording, qos_profile
 from impact_sim_ros.contract import (
-    APPLIED_TOPIC, CLOCK_TOPIC, COMMAND_TOPIC, DIAGNOSTICS_TOPIC,
-    PARAMETER_EVENTS_TOPIC, PARAMETERS_METADATA, STATE_TOPIC, TOPIC_TYPES)
+    APPLIED_TOPIC, CLOCK_TOPIC, COMMAND_TOPIC, DIAGNOSTICS_TOPIC, PARAMETER_EVENTS_TOPIC,
+    PARAMETERS_METADATA, STATE_TOPIC, TOPIC_TYPES)
+from impact_sim_ros.errors import ImpactSimError, ParameterError, RecorderError
 from impact_sim_ros.ros.entry import stop_requested
 from impact_sim_ros.ros.parameters import declare, ParameterSpec, validate_change
 from impact_sim_ros.ros.support import diagnostics, PolledGroup
@@ -124,10 +125,6 @@ DRAIN_IDLE = 0.1
 DRAIN_LIMIT = 3.0
 # A topic is still active at the stop if it delivered a message this recently [s].
 DRAIN_ACTIVE = 1.0
-
-
-class RecorderError(Exception):
-    """The recording cannot go on: the file cannot be created or written."""
 
 
 def _qos_of(info) -> Dict[str, object]:
@@ -265,8 +262,8 @@ class RecorderNode(Node):
             try:
                 names.append(self.resolve_topic_name(topic))
             except Exception as error:
-                raise ValueError(f'topics: {topic!r} is not a valid topic name: '
-                                 f'{str(error).splitlines()[0]}') from None
+                raise ParameterError(f'topics: {topic!r} is not a valid topic name: '
+                                     f'{str(error).splitlines()[0]}') from None
         self.output = os.path.abspath(values['output'] or 'recording.mcap')
         self.recording = self._open(self.output, values['compression'])
         try:
@@ -661,7 +658,7 @@ def main(args=None):
             executor.spin_once(timeout_sec=SPIN_PERIOD)
         if node.failed is None:
             node.take_remaining(executor, stop.first_ns, stop)
-    except (ValueError, RecorderError) as error:
+    except ImpactSimError as error:
         print(f'recorder: error: {error}', file=sys.stderr)
         code = 1
     except (KeyboardInterrupt, ExternalShutdownException):

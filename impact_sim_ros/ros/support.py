@@ -1,8 +1,9 @@
 """
 What every node of the package does the same way: its entry point, diagnostics, polled topics.
 
-``spin_node`` is the Jazzy idiom around ``rclpy.spin``: a ``ValueError`` raised while the node
-is built (a parameter that breaks its rule) ends the process with one line and exit code 1;
+``spin_node`` is the Jazzy idiom around ``rclpy.spin``: an ``ImpactSimError`` raised while the
+node is built (a parameter that breaks its rule) ends the process with one line and exit code 1
+(any other exception is a bug, and stays a traceback);
 Ctrl-C and an external shutdown end it quietly, also when they cut a callback short (its
 publisher's context is gone); the node is destroyed and rclpy shut down in every case.
 """
@@ -17,6 +18,7 @@ import time
 from typing import Callable, Dict, List, Optional
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from impact_sim_ros.errors import ImpactSimError
 from impact_sim_ros.ros.entry import stop_requested
 import rclpy
 from rclpy.callback_groups import CallbackGroup
@@ -49,7 +51,7 @@ def spin_node(factory: Callable[[], Node], name: str, args=None) -> int:
             # (rclpy.spin's executor, built on a context shut down already, fails in
             # __init__ and then again in __del__, on stderr.)
             rclpy.spin(node)
-    except ValueError as error:
+    except ImpactSimError as error:
         print(f'{name}: error: {error}', file=sys.stderr)
         return 1
     except (KeyboardInterrupt, ExternalShutdownException):

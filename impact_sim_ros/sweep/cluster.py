@@ -24,6 +24,8 @@ import signal
 import threading
 from typing import Iterator, Optional
 
+from impact_sim_ros.errors import ClusterError
+
 CONNECT_TIMEOUT = 10.0
 WORKER_TIMEOUT = 30.0
 CLOSE_TIMEOUT = 20.0
@@ -43,10 +45,6 @@ LOCAL_CONFIG = {
     'distributed.nanny.pre-spawn-environ': {
         'OMP_NUM_THREADS': 1, 'MKL_NUM_THREADS': 1, 'OPENBLAS_NUM_THREADS': 1},
 }
-
-
-class ClusterError(Exception):
-    """The cluster could not be started or reached; the message is one line."""
 
 
 @dataclass

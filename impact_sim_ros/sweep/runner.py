@@ -31,6 +31,7 @@ import math
 from typing import Callable, Dict, Iterator, Optional, Tuple
 import uuid
 
+from impact_sim_ros.errors import SweepError
 from impact_sim_ros.sweep.points import Batch, evaluate_batch, SweepSpec
 
 TARGET_SECONDS = 1.0
@@ -40,10 +41,6 @@ AHEAD_PER_THREAD = 8
 MAX_ATTEMPTS = 3
 # Weight of the newest batch in the running estimate of the seconds per point.
 ESTIMATE_WEIGHT = 0.3
-
-
-class SweepError(Exception):
-    """A batch failed for a reason other than its points (one line)."""
 
 
 class BatchSizer:

@@ -20,6 +20,7 @@ from dataclasses import dataclass
 import math
 from typing import List, Optional, Sequence, Tuple
 
+from impact_sim_ros.errors import IntegrationError, ParameterError
 from impact_sim_ros.model.integrate.contact_stepper import (
     dense, dense_w, derivative, derivative_w, step, step_w, StepConstants)
 from impact_sim_ros.model.integrate.free_flight import (
@@ -41,17 +42,6 @@ _MAX_SWITCHES_IN_PLACE = 16
 _MAX_HALVINGS = 200
 # The w stepper crosses the part of a contact with u below this fraction of its peak.
 LAYER_FRACTION = 0.1
-
-
-class IntegrationError(ValueError):
-    """
-    The integration cannot go on: too many steps for one call, or a non-finite state.
-
-    A ``ValueError``: the values given (parameters, state) are beyond what the integrator can
-    handle, so a caller that reports bad values (``impact-sim simulate``) reports this too.
-    Raised before anything is returned, so a caller keeping the state it passed in (as
-    ``Plant.step`` does) still holds the last good state.
-    """
 
 
 def body_rate(inv_m: float, k: float, c: float) -> float:
@@ -242,11 +232,11 @@ class Integrator:
     def __init__(self, rtol: float = 1e-10, atol: float = 1e-13,
                  max_steps: int = MAX_STEPS_PER_CALL):
         if not (math.isfinite(rtol) and rtol > 0.0):
-            raise ValueError(f'rtol = {rtol!r} must be finite and > 0')
+            raise ParameterError(f'rtol = {rtol!r} must be finite and > 0')
         if not (math.isfinite(atol) and atol > 0.0):
-            raise ValueError(f'atol = {atol!r} must be finite and > 0')
+            raise ParameterError(f'atol = {atol!r} must be finite and > 0')
         if isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 1:
-            raise ValueError(f'max_steps = {max_steps!r} must be an integer >= 1')
+            raise ParameterError(f'max_steps = {max_steps!r} must be an integer >= 1')
         self.rtol = rtol
         self.atol = atol
         self.max_steps = max_steps
