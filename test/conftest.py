@@ -6,11 +6,15 @@ At configure time, before any test module imports rclpy, this session gets a ran
 every node subprocess gets them too (``ros_helpers.node_environment``).
 """
 
+import json
 import os
+import subprocess
+import sys
 
 from hypothesis import settings
 import pytest
 import ros_helpers
+from ros_helpers import node_environment, REPO, VENV_PREFIX
 
 # The property tests draw the same examples on every run, so a CI run is reproducible; the
 # examples they once found stay pinned with @example. HYPOTHESIS_PROFILE=explore draws new
@@ -47,3 +51,35 @@ def ros(ros_context, tmp_path):
         yield harness
     finally:
         harness.close()
+
+
+@pytest.fixture(scope='module')
+def workspace(tmp_path_factory):
+    """Build the package with colcon; return the workspace directory."""
+    root = tmp_path_factory.mktemp('colcon_ws')
+    env = node_environment({'AMENT_PREFIX_PATH': VENV_PREFIX})
+    env.pop('COLCON_PREFIX_PATH', None)
+    result = subprocess.run(
+        [sys.executable, '-m', 'colcon', '--log-base', str(root / 'log'), 'build',
+         '--base-paths', REPO, '--build-base', str(root / 'build'),
+         '--install-base', str(root / 'install')],
+        cwd=root, env=env, capture_output=True, text=True, timeout=300, check=False)
+    assert result.returncode == 0, f'colcon build failed:\n{result.stdout}\n{result.stderr}'
+    return root
+
+
+@pytest.fixture(scope='module')
+def installed_env(workspace):
+    """Return the environment after ``source install/setup.bash`` on top of the venv."""
+    base = node_environment({'AMENT_PREFIX_PATH': VENV_PREFIX})
+    base.pop('PYTHONPATH', None)
+    base.pop('COLCON_PREFIX_PATH', None)
+    setup = workspace / 'install' / 'setup.bash'
+    assert setup.is_file()
+    result = subprocess.run(
+        ['bash', '-c', f'source "{setup}" && "{sys.executable}" -c '
+         '"import json, os; print(json.dumps(dict(os.environ)))"'],
+        env=base, capture_output=True, text=True, timeout=60, check=True)
+    env = json.loads(result.stdout.strip().splitlines()[-1])
+    # The session's DDS isolation must survive the setup script.
+    return node_environment(env)

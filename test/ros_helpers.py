@@ -84,6 +84,15 @@ def config_file(case: int) -> str:
     return os.path.join(REPO, 'config', f'case{case}.yaml')
 
 
+def install_layout(workspace) -> str:
+    return (workspace / 'install' / '.colcon_install_layout').read_text().strip()
+
+
+def package_prefix(workspace) -> str:
+    install = workspace / 'install'
+    return str(install / PACKAGE) if install_layout(workspace) == 'isolated' else str(install)
+
+
 # -- processes ------------------------------------------------------------------------------
 
 

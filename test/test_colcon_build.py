@@ -13,8 +13,7 @@ import sys
 
 import pytest
 from ros_helpers import (
-    check_lockstep_run, config_file, node_environment, PACKAGE, REPO, run_lockstep,
-    VENV_PREFIX)
+    check_lockstep_run, config_file, PACKAGE, package_prefix, run_lockstep, VENV_PREFIX)
 
 pytestmark = pytest.mark.ros
 
@@ -32,49 +31,8 @@ print(json.dumps({
 """
 
 
-@pytest.fixture(scope='module')
-def workspace(tmp_path_factory):
-    """Build the package with colcon; return the workspace directory."""
-    root = tmp_path_factory.mktemp('colcon_ws')
-    env = node_environment({'AMENT_PREFIX_PATH': VENV_PREFIX})
-    env.pop('COLCON_PREFIX_PATH', None)
-    result = subprocess.run(
-        [sys.executable, '-m', 'colcon', '--log-base', str(root / 'log'), 'build',
-         '--base-paths', REPO, '--build-base', str(root / 'build'),
-         '--install-base', str(root / 'install')],
-        cwd=root, env=env, capture_output=True, text=True, timeout=300, check=False)
-    assert result.returncode == 0, f'colcon build failed:\n{result.stdout}\n{result.stderr}'
-    return root
-
-
-@pytest.fixture(scope='module')
-def installed_env(workspace):
-    """Return the environment after ``source install/setup.bash`` on top of the venv."""
-    base = node_environment({'AMENT_PREFIX_PATH': VENV_PREFIX})
-    base.pop('PYTHONPATH', None)
-    base.pop('COLCON_PREFIX_PATH', None)
-    setup = workspace / 'install' / 'setup.bash'
-    assert setup.is_file()
-    result = subprocess.run(
-        ['bash', '-c', f'source "{setup}" && "{sys.executable}" -c '
-         '"import json, os; print(json.dumps(dict(os.environ)))"'],
-        env=base, capture_output=True, text=True, timeout=60, check=True)
-    env = json.loads(result.stdout.strip().splitlines()[-1])
-    # The session's DDS isolation must survive the setup script.
-    return node_environment(env)
-
-
-def _layout(workspace):
-    return (workspace / 'install' / '.colcon_install_layout').read_text().strip()
-
-
-def _package_prefix(workspace):
-    install = workspace / 'install'
-    return str(install / PACKAGE) if _layout(workspace) == 'isolated' else str(install)
-
-
 def test_install_layout_and_ament_index(workspace, installed_env):
-    prefix = _package_prefix(workspace)
+    prefix = package_prefix(workspace)
     paths = installed_env['AMENT_PREFIX_PATH'].split(os.pathsep)
     assert paths[0] == prefix and VENV_PREFIX in paths, paths
     # Not from the repository: `python -c` puts the working directory first on sys.path.
@@ -97,7 +55,7 @@ def test_install_layout_and_ament_index(workspace, installed_env):
 
 def test_installed_executable_imports_installed_package(workspace, installed_env):
     """Run the installed ``plant`` with ``python -v``: its modules come from the install."""
-    prefix = _package_prefix(workspace)
+    prefix = package_prefix(workspace)
     plant = os.path.join(prefix, 'lib', PACKAGE, 'plant')
     env = dict(installed_env, PYTHONVERBOSE='1', PYTHONDONTWRITEBYTECODE='1')
     result = subprocess.run([plant, '--ros-args', '-p', 'm1:=-1.0'], env=env,
@@ -115,7 +73,7 @@ def test_installed_executable_imports_installed_package(workspace, installed_env
 
 def test_installed_nodes_close_the_lockstep_loop(ros, workspace, installed_env):
     duration = 0.5
-    prefix = _package_prefix(workspace)
+    prefix = package_prefix(workspace)
     params_file = os.path.join(prefix, 'share', PACKAGE, 'config', 'case3.yaml')
     loop = run_lockstep(ros, params_file, duration, prefix=prefix, env=installed_env)
     check_lockstep_run(loop, config_file(3), duration)
