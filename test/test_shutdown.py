@@ -55,3 +55,32 @@ def test_every_node_stops_cleanly_on_a_signal_at_any_moment(ros, tmp_path, mode)
                                 + process.log(last=3000))
         ros.processes.clear()
     assert not failures, f'{len(failures)} failed stops of {3 * ROUNDS}:\n' + '\n'.join(failures)
+
+
+def test_signals_repeated_until_the_end_still_exit_0(ros, tmp_path):
+    """
+    An impatient Ctrl-C: SIGINT after SIGINT until each node is gone, still exit 0.
+
+    A signal that came during the interpreter's last teardown, once the node had finished,
+    once killed it by its default action (exit -2, which ``ros2 run`` prints as "Interrupt").
+    """
+    processes = [
+        ros.start('recorder', ['--ros-args', '-p', f'output:={tmp_path / "recording.mcap"}']),
+        ros.start('plant', ['--ros-args', '--params-file', config_file(3),
+                            '-p', 'mode:=lockstep']),
+        ros.start('controller', ['--ros-args', '--params-file', config_file(3)]),
+    ]
+    ros.wait_until(lambda: all('ready' in process.log() for process in processes), 30.0,
+                   'every node ready')
+    for process in processes:
+        process.expected_running = False
+    deadline = time.monotonic() + STOP_TIMEOUT
+    while any(process.alive() for process in processes) and time.monotonic() < deadline:
+        for process in processes:
+            if process.alive():
+                process.process.send_signal(signal.SIGINT)
+        time.sleep(0.005)
+    codes = {process.name: process.stop() for process in processes}
+    assert codes == {process.name: 0 for process in processes}, ros.logs()
+    for process in processes:
+        assert not BAD_LINE.search(process.log(last=10 ** 6)), process.describe()

@@ -8,7 +8,8 @@ both signals only noted (``stop_requested``), imports the node's module and retu
 came. Raising from the handler instead surfaced inside the import machinery (an "Exception
 ignored" on stderr, or an ImportError of a C extension). The node looks again at the moments
 that matter: ``spin_node`` before and after ``rclpy.init`` (whose handlers, once installed,
-shut the context down), the recorder once its own handlers are installed.
+shut the context down), the recorder once its own handlers are installed. Once the node has
+ended, both signals are ignored until the process is gone.
 """
 
 import importlib
@@ -31,10 +32,18 @@ def stop_requested() -> bool:
 def _run(module: str) -> int:
     for number in _SIGNALS:
         signal.signal(number, _note)
-    main = importlib.import_module(module).main
-    if _stopping:
-        return 0
-    return main()
+    try:
+        main = importlib.import_module(module).main
+        if _stopping:
+            return 0
+        return main()
+    finally:
+        # The node has ended: a signal has nothing left to stop. The interpreter's teardown
+        # puts back the default action for a signal with a Python handler (not for one that
+        # is ignored), so a second Ctrl-C in that last moment would end the process by the
+        # signal, after a clean stop.
+        for number in _SIGNALS:
+            signal.signal(number, signal.SIG_IGN)
 
 
 def plant() -> int:
