@@ -8,13 +8,14 @@ every node subprocess gets them too (``ros_helpers.node_environment``).
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 
 from hypothesis import settings
 import pytest
 import ros_helpers
-from ros_helpers import node_environment, REPO, VENV_PREFIX
+from ros_helpers import node_environment, REPO, ROS2_MISSING, VENV_PREFIX
 
 # The property tests draw the same examples on every run, so a CI run is reproducible; the
 # examples they once found stay pinned with @example. HYPOTHESIS_PROFILE=explore draws new
@@ -53,7 +54,7 @@ def ros(ros_context, tmp_path):
         harness.close()
 
 
-@pytest.fixture(scope='module')
+@pytest.fixture(scope='session')
 def workspace(tmp_path_factory):
     """Build the package with colcon; return the workspace directory."""
     root = tmp_path_factory.mktemp('colcon_ws')
@@ -68,18 +69,43 @@ def workspace(tmp_path_factory):
     return root
 
 
-@pytest.fixture(scope='module')
+@pytest.fixture(scope='session')
 def installed_env(workspace):
     """Return the environment after ``source install/setup.bash`` on top of the venv."""
+    return _sourced_environment([workspace / 'install' / 'setup.bash'])
+
+
+@pytest.fixture(scope='session')
+def ros2_env(workspace):
+    """
+    Return a ROS user's shell: the ROS 2 tools' setup script, then ``install/setup.bash``.
+
+    The tools' script is the one beside ``ros2``'s ``bin/`` folder: ``setup.bash`` of a Jazzy
+    installation, ``env.sh`` of ``../shared/ros2-tools/``. Skips without ``ros2`` on PATH.
+    """
+    ros2 = shutil.which('ros2')
+    if ros2 is None:
+        pytest.skip(ROS2_MISSING)
+    root = os.path.dirname(os.path.dirname(os.path.realpath(ros2)))
+    scripts = [os.path.join(root, name) for name in ('setup.bash', 'env.sh')
+               if os.path.isfile(os.path.join(root, name))]
+    env = _sourced_environment([*scripts[:1], workspace / 'install' / 'setup.bash'])
+    assert shutil.which('ros2', path=env['PATH']), env['PATH']
+    return env
+
+
+def _sourced_environment(scripts):
+    """Return the environment after sourcing ``scripts`` in bash, on top of the venv."""
     base = node_environment({'AMENT_PREFIX_PATH': VENV_PREFIX})
     base.pop('PYTHONPATH', None)
     base.pop('COLCON_PREFIX_PATH', None)
-    setup = workspace / 'install' / 'setup.bash'
-    assert setup.is_file()
+    for script in scripts:
+        assert os.path.isfile(script), script
+    sources = ' && '.join(f'source "{script}"' for script in scripts)
     result = subprocess.run(
-        ['bash', '-c', f'source "{setup}" && "{sys.executable}" -c '
+        ['bash', '-c', f'{sources} && "{sys.executable}" -c '
          '"import json, os; print(json.dumps(dict(os.environ)))"'],
         env=base, capture_output=True, text=True, timeout=60, check=True)
     env = json.loads(result.stdout.strip().splitlines()[-1])
-    # The session's DDS isolation must survive the setup script.
+    # The session's DDS isolation must survive the setup scripts.
     return node_environment(env)

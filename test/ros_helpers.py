@@ -20,6 +20,7 @@ Design
 import math
 import os
 import random
+import shutil
 import signal
 import subprocess
 import sys
@@ -32,6 +33,8 @@ PACKAGE = 'impact_sim_ros'
 VENV_PREFIX = sys.prefix
 DOMAIN_ID_RANGE = (1, 101)
 STOP_TIMEOUT = 5.0
+ROS2_MISSING = ('the ROS 2 command-line tools are not on PATH (source a Jazzy installation, or '
+                '../shared/ros2-tools/install.sh DIR && source DIR/env.sh)')
 RESEND_AFTER = 2.0
 
 
@@ -73,6 +76,15 @@ def executable(name: str, prefix: Optional[str] = None) -> str:
     return path
 
 
+def ros2_run(name: str, env: Optional[Dict[str, str]] = None) -> List[str]:
+    """Return ``ros2 run impact_sim_ros <name>``, with ``ros2`` as found on ``env``'s PATH."""
+    path = (env or os.environ).get('PATH')
+    ros2 = shutil.which('ros2', path=path)
+    if ros2 is None:
+        raise FileNotFoundError(f'no ros2 on PATH={path}')
+    return [ros2, 'run', PACKAGE, name]
+
+
 def cpu_seconds(pid: int) -> float:
     """Return the CPU time (user + system, all threads) process ``pid`` used so far [s]."""
     with open(f'/proc/{pid}/stat') as stream:
@@ -99,15 +111,21 @@ def package_prefix(workspace) -> str:
 class NodeProcess:
     """A node started as a subprocess, its output in a log file."""
 
-    def __init__(self, name: str, argv: Sequence[str], env: Dict[str, str], log_dir: str):
+    def __init__(self, name: str, argv: Sequence[str], env: Dict[str, str], log_dir: str,
+                 new_session: bool = False):
         self.name = name
         self.argv = list(argv)
         self.log_path = os.path.join(log_dir, f'{name}.log')
         self.expected_running = True
+        self.interrupted = False
+        # A launcher such as `ros2 run` does not pass a signal on to the node it started: like
+        # a terminal's Ctrl-C, the signals then go to the process group it leads.
+        self.new_session = new_session
         with open(self.log_path, 'wb') as log:
             self.process = subprocess.Popen(self.argv, env=env, stdout=log,
                                             stderr=subprocess.STDOUT,
-                                            stdin=subprocess.DEVNULL)
+                                            stdin=subprocess.DEVNULL,
+                                            start_new_session=new_session)
 
     @property
     def pid(self) -> int:
@@ -128,15 +146,29 @@ class NodeProcess:
         """Send SIGINT (the node's clean shutdown) if it is still running."""
         self.expected_running = False
         if self.alive():
-            self.process.send_signal(signal.SIGINT)
+            self.signal(signal.SIGINT)
+            self.interrupted = True
+
+    def signal(self, number: int) -> None:
+        """Send ``number`` to the process, or to its process group if it leads one."""
+        if self.new_session:
+            try:
+                os.killpg(self.pid, number)
+            except ProcessLookupError:
+                pass  # the group is gone: the process has exited
+        else:
+            self.process.send_signal(number)
 
     def stop(self, timeout: float = STOP_TIMEOUT) -> Optional[int]:
-        """SIGINT, wait, then SIGKILL; return the exit code."""
-        self.interrupt()
+        """SIGINT (unless sent already), wait, then SIGKILL; return the exit code."""
+        # Once only: a second SIGINT means "no waiting" to the recorder, which then drops
+        # what DDS still holds for it.
+        if not self.interrupted:
+            self.interrupt()
         try:
             return self.process.wait(timeout)
         except subprocess.TimeoutExpired:
-            self.process.kill()
+            self.signal(signal.SIGKILL)
             return self.process.wait(timeout)
 
     def describe(self) -> str:
@@ -185,12 +217,20 @@ class Harness:
 
     # -- processes --
 
-    def start(self, name: str, arguments: Sequence[str] = (), *, program: Optional[str] = None,
-              env: Optional[Dict[str, str]] = None) -> NodeProcess:
-        """Start ``program`` (default: the executable ``name`` from the ament index)."""
-        argv = [program or executable(name), *arguments]
-        process = NodeProcess(f'{name}-{len(self.processes)}', argv,
-                              env if env is not None else node_environment(), self.log_dir)
+    def start(self, name: str, arguments: Sequence[str] = (), *, program=None,
+              env: Optional[Dict[str, str]] = None, new_session: bool = False) -> NodeProcess:
+        """
+        Start ``program`` (default: the executable ``name`` from the ament index).
+
+        ``program`` is a path, or the start of a command line (``ros2_run(name)``);
+        ``new_session`` makes the process lead a process group, which gets the signals.
+        """
+        if program is None:
+            program = executable(name)
+        prefix = [program] if isinstance(program, str) else list(program)
+        process = NodeProcess(f'{name}-{len(self.processes)}', [*prefix, *arguments],
+                              env if env is not None else node_environment(), self.log_dir,
+                              new_session)
         self.processes.append(process)
         return process
 
@@ -212,6 +252,40 @@ class Harness:
             self.executor.remove_node(self.node)
             self.node.destroy_node()
             self.executor.shutdown()
+
+    def run(self, argv: Sequence[str], env: Dict[str, str], timeout: float = 60.0):
+        """
+        Run a command to its end while the probe spins; return a ``CompletedProcess``.
+
+        A command of the ROS 2 tools takes seconds, far longer than the probe's queues hold at
+        the loop's rate: the probe must go on taking its messages meanwhile.
+        """
+        return self.run_together([argv], env, timeout)[0]
+
+    def run_together(self, commands: Sequence[Sequence[str]], env: Dict[str, str],
+                     timeout: float = 60.0) -> list:
+        """Run ``commands`` at the same time, as ``run`` does; return their results in order."""
+        started = []
+        for argv in commands:
+            name = f'command-{len(self.processes)}-{len(started)}'
+            paths = [os.path.join(self.log_dir, f'{name}.{kind}') for kind in ('out', 'err')]
+            with open(paths[0], 'wb') as out, open(paths[1], 'wb') as err:
+                started.append((list(argv), paths, subprocess.Popen(
+                    list(argv), env=env, stdout=out, stderr=err, stdin=subprocess.DEVNULL,
+                    start_new_session=True)))
+        try:
+            self.wait_until(lambda: all(process.poll() is not None for _, _, process in started),
+                            timeout, f'{len(started)} command(s) to finish: {commands}')
+        finally:
+            for _, _, process in started:
+                if process.poll() is None:
+                    os.killpg(process.pid, signal.SIGKILL)
+                    process.wait()
+        results = []
+        for argv, paths, process in started:
+            out, err = (open(path, encoding='utf-8', errors='replace').read() for path in paths)
+            results.append(subprocess.CompletedProcess(argv, process.returncode, out, err))
+        return results
 
     def logs(self) -> str:
         return '\n'.join(process.describe() for process in self.processes)
@@ -417,14 +491,19 @@ def start_closed_loop(harness: Harness, params_file: str, *, mode: str = 'lockst
                       controller_arguments: Sequence[str] = (),
                       prefix: Optional[str] = None, env: Optional[Dict[str, str]] = None,
                       timeout: float = 20.0,
-                      programs: Optional[Dict[str, str]] = None) -> ClosedLoop:
+                      programs: Optional[Dict[str, object]] = None, new_session: bool = False,
+                      ready: Optional[Callable[[], object]] = None,
+                      argv: Optional[Dict[str, Sequence[str]]] = None) -> ClosedLoop:
     """
     Start the plant and the controller and let the loop run once everything is discovered.
 
     The probe records /plant/state and /controller/command from before the first state: the
     plant starts paused and with ``min_subscribers`` 2 (the controller and the probe); the
-    probe resumes it by ``~/pause`` once the graph shows every endpoint of the loop and the
-    controller has answered a service call.
+    probe resumes it by ``~/pause`` once the graph shows every endpoint of the loop, the
+    controller has answered a service call and ``ready()`` (if given: another node ready) is
+    true. ``programs`` and ``new_session`` are ``Harness.start``'s, per node. ``argv``
+    replaces a node's arguments (params file and settings) as a whole: they must still start
+    the plant paused and waiting for 2 subscribers.
     """
     from geometry_msgs.msg import WrenchStamped
     from impact_sim_ros.nodes.interface import COMMAND_TOPIC, STATE_TOPIC
@@ -436,14 +515,17 @@ def start_closed_loop(harness: Harness, params_file: str, *, mode: str = 'lockst
     commands = harness.record(WrenchStamped, COMMAND_TOPIC)
     programs = programs or {name: executable(name, prefix) if prefix else None
                             for name in ('plant', 'controller')}
-    controller = harness.start('controller', ['--ros-args', '--params-file', params_file,
-                                              *controller_arguments],
-                               program=programs['controller'], env=env)
-    plant = harness.start('plant', [
-        '--ros-args', '--params-file', params_file, '-p', f'mode:={mode}',
-        '-p', f'rate_hz:={float(rate_hz)!r}', '-p', f'duration:={float(duration)!r}',
-        '-p', 'min_subscribers:=2', '-p', 'start_paused:=true', *plant_arguments],
-        program=programs['plant'], env=env)
+    arguments = {
+        'controller': ['--ros-args', '--params-file', params_file, *controller_arguments],
+        'plant': ['--ros-args', '--params-file', params_file, '-p', f'mode:={mode}',
+                  '-p', f'rate_hz:={float(rate_hz)!r}', '-p', f'duration:={float(duration)!r}',
+                  '-p', 'min_subscribers:=2', '-p', 'start_paused:=true', *plant_arguments],
+        **(argv or {})}
+    controller = harness.start('controller', arguments['controller'],
+                               program=programs['controller'], env=env,
+                               new_session=new_session)
+    plant = harness.start('plant', arguments['plant'], program=programs['plant'], env=env,
+                          new_session=new_session)
     # The probe's own subscriptions count in the graph: controller + probe on both topics.
     harness.wait_until(lambda: states.publisher_count() >= 1 and commands.publisher_count() >= 1,
                        timeout, 'the plant and the controller publishing (matched by the probe)')
@@ -456,6 +538,8 @@ def start_closed_loop(harness: Harness, params_file: str, *, mode: str = 'lockst
     # ordered discovery data).
     harness.call(GetParameters, '/controller/get_parameters', GetParameters.Request(names=['Kp']),
                  timeout)
+    if ready is not None:
+        harness.wait_until(ready, timeout, 'the other nodes of the run ready')
     response = harness.call(SetBool, '/plant/pause', SetBool.Request(data=False), timeout)
     assert response.success, response.message
     return ClosedLoop(states, commands, plant, controller)
