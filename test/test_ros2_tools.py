@@ -113,8 +113,8 @@ def test_ros2_param_describe_shows_unit_symbol_and_range(ros):
 
 
 def test_ros2_param_set_takes_effect_from_the_next_state(ros):
-    from impact_sim_ros.core.control import control_force
-    from impact_sim_ros.core.scenario import load_scenario
+    from impact_sim_ros.model.control import control_force
+    from impact_sim_ros.model.scenario import load_scenario
 
     gains = load_scenario(config_file(3)).gains
     new_gains = gains.replace(Kp=20.0)
@@ -142,7 +142,7 @@ def test_ros2_param_set_takes_effect_from_the_next_state(ros):
 
 
 def test_ros2_service_call_resets_the_plant_to_the_initial_state(ros):
-    from impact_sim_ros.core.scenario import load_scenario
+    from impact_sim_ros.model.scenario import load_scenario
     from ros_helpers import offline_simulation
 
     initial = load_scenario(config_file(3)).initial

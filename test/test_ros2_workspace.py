@@ -70,7 +70,7 @@ def _recorded_states(diagnostics):
 def test_ros2_run_records_a_lockstep_run_that_is_the_offline_simulation(
         ros, workspace, ros2_env, tmp_path):
     from diagnostic_msgs.msg import DiagnosticArray
-    from impact_sim_ros.core.log_reader import read_log
+    from impact_sim_ros.bag.reader import read_log
 
     preset = _preset(ros, ros2_env, workspace)
     output = tmp_path / 'recording.mcap'
@@ -156,9 +156,9 @@ def _echo_once(result):
 
 
 def test_topic_hz_and_echo_of_the_realtime_loop(ros, workspace, ros2_env):
-    from impact_sim_ros.core.control import control_force
-    from impact_sim_ros.core.lyapunov import contact_force
-    from impact_sim_ros.core.scenario import load_scenario
+    from impact_sim_ros.model.control import control_force
+    from impact_sim_ros.model.lyapunov import contact_force
+    from impact_sim_ros.model.scenario import load_scenario
     from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
     from sensor_msgs.msg import JointState
 
