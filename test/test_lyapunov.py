@@ -4,9 +4,9 @@ import math
 
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
+from impact_sim_ros.model.dynamics import contact_force, contact_state
 from impact_sim_ros.model.lyapunov import (
-    check_decrease, contact_force, contact_state, dissipation, Equilibrium, equilibrium,
-    lyapunov)
+    check_decrease, dissipation, Equilibrium, equilibrium, lyapunov)
 from impact_sim_ros.model.params import ControllerGains, PlantParams
 import numpy as np
 import pytest

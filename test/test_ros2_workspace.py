@@ -157,7 +157,7 @@ def _echo_once(result):
 
 def test_topic_hz_and_echo_of_the_realtime_loop(ros, workspace, ros2_env):
     from impact_sim_ros.model.control import control_force
-    from impact_sim_ros.model.lyapunov import contact_force
+    from impact_sim_ros.model.dynamics import contact_force
     from impact_sim_ros.model.scenario import load_scenario
     from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
     from sensor_msgs.msg import JointState

@@ -168,8 +168,9 @@ from typing import Dict, List, Optional, Sequence, Tuple
 from impact_sim_ros.contract import (
     APPLIED_FRESH, APPLIED_NONE, APPLIED_STALE, APPLIED_TOPIC, DEFAULT_COMMAND_TIMEOUT)
 from impact_sim_ros.errors import AnalysisError
+from impact_sim_ros.model.dynamics import contact_force, contact_state
 from impact_sim_ros.model.lyapunov import (
-    contact_force, contact_state, dissipation, equilibrium, lyapunov, SETTLE_FRACTION, settle_time)
+    dissipation, equilibrium, lyapunov, SETTLE_FRACTION, settle_time)
 from impact_sim_ros.model.params import ControllerGains, PlantParams, stability_conditions
 from impact_sim_ros.model.plant import Plant
 from impact_sim_ros.model.restitution import restitution_coefficient

@@ -12,7 +12,7 @@ for ``xd != 0`` it is the shifted V of MODEL.md. Both satisfy ``V' = -total`` of
 contact ends by the velocity condition (Appendix 2).
 
 The functions here are numpy-vectorised and meant for analysis of logged or computed
-trajectories; the integrator has its own scalar contact law.
+trajectories; the contact law (4), (7) is ``impact_sim_ros.model.dynamics``.
 """
 
 from dataclasses import dataclass
@@ -198,58 +198,6 @@ def equilibrium(plant: PlantParams, gains: ControllerGains) -> Equilibrium:
     x1 = x2 + root
     # u is stored as the rounded x1 - x2 so that V vanishes exactly at the equilibrium state.
     return Equilibrium(x1=x1, x2=x2, fw=fw, u=x1 - x2)
-
-
-def contact_state(x1, v1, x2, v2, p: float):
-    """
-    Contact condition (7): ``u >= 0`` and ``u' >= -1/p`` (for ``p = 0``: ``u >= 0``).
-
-    The velocity condition is evaluated as ``1 + p u' >= 0``, the sign of the force factor,
-    which needs no division and is void for ``p = 0``.
-
-    Parameters
-    ----------
-    x1, v1, x2, v2 : array_like
-        States (broadcast together) [m, m/s, m, m/s].
-    p : float
-        Energy-loss parameter [s/m], >= 0.
-
-    Returns
-    -------
-    numpy.ndarray of bool or bool
-        True in contact.
-
-    """
-    p = require_real('p', p)
-    if p < 0.0:
-        raise ParameterError(f'p = {p!r} must be >= 0')
-    u = np.asarray(x1, dtype=float) - np.asarray(x2, dtype=float)
-    du = np.asarray(v1, dtype=float) - np.asarray(v2, dtype=float)
-    return _output((u >= 0.0) & (1.0 + p * du >= 0.0))
-
-
-def contact_force(x1, v1, x2, v2, plant: PlantParams):
-    """
-    Contact force (4): ``H u^(3/2) (1 + p u')`` in contact (7), else 0 [N].
-
-    Parameters
-    ----------
-    x1, v1, x2, v2 : array_like
-        States (broadcast together) [m, m/s, m, m/s].
-    plant : PlantParams
-        Supplies H and p.
-
-    Returns
-    -------
-    numpy.ndarray or float
-        fw >= 0.
-
-    """
-    u = np.asarray(x1, dtype=float) - np.asarray(x2, dtype=float)
-    du = np.asarray(v1, dtype=float) - np.asarray(v2, dtype=float)
-    contact = np.asarray(contact_state(x1, v1, x2, v2, plant.p))
-    force = plant.H * np.maximum(u, 0.0) ** 1.5 * (1.0 + plant.p * du)
-    return _output(np.where(contact, force, 0.0))
 
 
 def _hertz_bracket(u: np.ndarray, contact: np.ndarray, hertz: float, rest: float) -> np.ndarray:

@@ -13,9 +13,10 @@ from typing import List, Optional, Tuple
 
 from impact_sim_ros.errors import ParameterError
 from impact_sim_ros.model.control import control_force
+from impact_sim_ros.model.dynamics import contact_force
 from impact_sim_ros.model.integrate.integrator import (
     ContactEvent, continuous_constants, in_contact, Integrator, IntegratorStats, OutputSink)
-from impact_sim_ros.model.lyapunov import contact_force, lyapunov
+from impact_sim_ros.model.lyapunov import lyapunov
 from impact_sim_ros.model.plant import Plant
 from impact_sim_ros.model.scenario import Scenario
 import numpy as np
