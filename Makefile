@@ -25,8 +25,9 @@ PYTEST_ARGS ?=
 # A prefix already named (a ROS installation, the ROS tools of .ci/run) stays behind it.
 VENV_ENV := AMENT_PREFIX_PATH=$(CURDIR)/$(VENV)$${AMENT_PREFIX_PATH:+:$$AMENT_PREFIX_PATH}
 
-# Re-install when a dependency list or the packaging changes (config/ and launch/ are linked
-# whole into the venv, so editing their files needs no re-install; creating them does).
+# Re-install when a dependency list or the packaging changes (the files of config/ and launch/
+# are linked into the venv, so editing them needs no re-install; creating or removing one does:
+# that changes the directory's time).
 INSTALL_INPUTS := requirements/ros-jazzy.txt requirements/dev.txt setup.py setup.cfg package.xml \
 	resource/impact_sim_ros $(wildcard config) $(wildcard launch)
 
@@ -53,8 +54,14 @@ $(STAMP): $(INSTALL_INPUTS)
 	@# The executables where `ros2 run` and `impact-sim run` look: <prefix>/lib/<package>/.
 	@mkdir -p $(VENV)/lib/impact_sim_ros
 	@for exe in $(EXECUTABLES); do ln -sfn ../../bin/$$exe $(VENV)/lib/impact_sim_ros/$$exe; done
+	@# A real directory of links to the files, as colcon lays it out: `ros2 launch PACKAGE FILE`
+	@# looks for FILE with os.walk, which does not enter a linked directory.
 	@for dir in config launch; do \
-	  if [ -d $$dir ]; then ln -sfn $(CURDIR)/$$dir $(SHARE)/$$dir; else rm -f $(SHARE)/$$dir; fi; \
+	  rm -rf $(SHARE)/$$dir; \
+	  if [ -d $$dir ]; then \
+	    mkdir $(SHARE)/$$dir; \
+	    for file in $$dir/*; do test ! -f $$file || ln -s $(CURDIR)/$$file $(SHARE)/$$file; done; \
+	  fi; \
 	done
 	@touch $@
 
