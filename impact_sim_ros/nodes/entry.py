@@ -8,7 +8,10 @@ both signals only noted (``stop_requested``), imports the node's module and retu
 came. Raising from the handler instead surfaced inside the import machinery (an "Exception
 ignored" on stderr, or an ImportError of a C extension). The node looks again at the moments
 that matter: ``spin_node`` before and after ``rclpy.init`` (whose handlers, once installed,
-shut the context down), the recorder once its own handlers are installed.
+shut the context down), the recorder once its own handlers are installed. Once the node's
+``main`` has returned, both signals are ignored: the interpreter, finalizing, would otherwise
+give them their default action back, and a second Ctrl-C (``ros2 launch`` forwards one after
+the terminal's) would kill a node that was exiting 0.
 """
 
 import importlib
@@ -31,10 +34,17 @@ def stop_requested() -> bool:
 def _run(module: str) -> int:
     for number in _SIGNALS:
         signal.signal(number, _note)
-    main = importlib.import_module(module).main
-    if _stopping:
-        return 0
-    return main()
+    try:
+        main = importlib.import_module(module).main
+        if _stopping:
+            return 0
+        return main()
+    finally:
+        # Python gives a signal it handled its default action back as it finalizes: a second
+        # signal then (Ctrl-C under ros2 launch is two, the terminal's and the one launch
+        # forwards) would kill the interpreter that is exiting 0, with exit code -2.
+        for number in _SIGNALS:
+            signal.signal(number, signal.SIG_IGN)
 
 
 def plant() -> int:
