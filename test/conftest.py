@@ -4,8 +4,12 @@ Shared fixtures, the DDS isolation of the node tests (ros_helpers.py), the hypot
 At configure time, before any test module imports rclpy, this session gets a random
 ``ROS_DOMAIN_ID`` (1..101) and ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` in ``os.environ``;
 every node subprocess gets them too (``ros_helpers.node_environment``).
+
+``launch/`` holds launch_testing tests: ``launch_test`` runs them (test_ros2_launch.py); pytest
+collects them only where launch_testing's pytest plugin is, as in a ROS workspace.
 """
 
+import importlib.util
 import os
 
 from hypothesis import settings
@@ -18,6 +22,9 @@ import ros_helpers
 settings.register_profile('ci', derandomize=True)
 settings.register_profile('explore', derandomize=False)
 settings.load_profile(os.environ.get('HYPOTHESIS_PROFILE', 'ci'))
+
+if importlib.util.find_spec('launch_testing') is None:
+    collect_ignore = ['launch']
 
 
 def pytest_configure(config):
