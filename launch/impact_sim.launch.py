@@ -17,7 +17,8 @@ controller, and the recorder when recording) and, in realtime, for the controlle
 the first state, in lockstep for a command publisher. The recorder's
 start parameters come from the plant's and the controller's parameter services as soon as they
 answer. Stop it with Ctrl-C: the recorder, stopped with the others, first takes what it has
-received and then finishes its file.
+received and then finishes its file. (SIGINT to ``ros2 launch`` alone does the same; SIGTERM
+does not: launch then dies at once and leaves the nodes running, ros2/launch#666.)
 """
 
 import os
