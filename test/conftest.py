@@ -4,8 +4,12 @@ Shared fixtures, the DDS isolation of the node tests (ros_helpers.py), the hypot
 At configure time, before any test module imports rclpy, this session gets a random
 ``ROS_DOMAIN_ID`` (1..101) and ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` in ``os.environ``;
 every node subprocess gets them too (``ros_helpers.node_environment``).
+
+``launch/`` holds launch_testing tests: ``launch_test`` runs them (test_ros2_launch.py); pytest
+collects them only where launch_testing's pytest plugin is, as in a ROS workspace.
 """
 
+import importlib.util
 import json
 import os
 import shutil
@@ -23,6 +27,9 @@ from ros_helpers import node_environment, REPO, ROS2_MISSING, VENV_PREFIX
 settings.register_profile('ci', derandomize=True)
 settings.register_profile('explore', derandomize=False)
 settings.load_profile(os.environ.get('HYPOTHESIS_PROFILE', 'ci'))
+
+if importlib.util.find_spec('launch_testing') is None:
+    collect_ignore = ['launch']
 
 
 def pytest_configure(config):

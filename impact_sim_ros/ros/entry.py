@@ -8,8 +8,10 @@ both signals only noted (``stop_requested``), imports the node's module and retu
 came. Raising from the handler instead surfaced inside the import machinery (an "Exception
 ignored" on stderr, or an ImportError of a C extension). The node looks again at the moments
 that matter: ``spin_node`` before and after ``rclpy.init`` (whose handlers, once installed,
-shut the context down), the recorder once its own handlers are installed. Once the node has
-ended, both signals are ignored until the process is gone.
+shut the context down), the recorder once its own handlers are installed. Once the node's
+``main`` has returned, both signals are ignored: the interpreter, finalizing, would otherwise
+give them their default action back, and a second Ctrl-C (``ros2 launch`` forwards one after
+the terminal's) would kill a node that was exiting 0.
 """
 
 import importlib
@@ -38,10 +40,9 @@ def _run(module: str) -> int:
             return 0
         return main()
     finally:
-        # The node has ended: a signal has nothing left to stop. The interpreter's teardown
-        # puts back the default action for a signal with a Python handler (not for one that
-        # is ignored), so a second Ctrl-C in that last moment would end the process by the
-        # signal, after a clean stop.
+        # Python gives a signal it handled its default action back as it finalizes: a second
+        # signal then (Ctrl-C under ros2 launch is two, the terminal's and the one launch
+        # forwards) would kill the interpreter that is exiting 0, with exit code -2.
         for number in _SIGNALS:
             signal.signal(number, signal.SIG_IGN)
 
