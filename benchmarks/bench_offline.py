@@ -20,6 +20,7 @@ import sys
 import time
 from typing import Callable, Dict, List, Tuple
 
+from impact_sim_ros.model.dynamics import contact_force_at
 from impact_sim_ros.model.integrate.integrator import in_contact, Integrator, sampled_constants
 from impact_sim_ros.model.scenario import CASES, preset, Scenario
 from impact_sim_ros.model.simulation import control_force, simulate
@@ -153,13 +154,6 @@ def _at_equal_accuracy(scenario: Scenario, reference, error: float):
     return None
 
 
-def _contact_force(x, plant) -> float:
-    u = x[0] - x[2]
-    if u <= 0.0:
-        return 0.0
-    return max(0.0, plant.H * u * math.sqrt(u) * (1.0 + plant.p * (x[1] - x[3])))
-
-
 def _ticks(scenario: Scenario, duration: float) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
     """
     Run sampled control tick by tick, timing each tick's plant update alone.
@@ -180,7 +174,7 @@ def _ticks(scenario: Scenario, duration: float) -> Tuple[np.ndarray, np.ndarray,
     stats = integrator.stats
     for k in range(ticks):
         # The controller's side, which the plant node does not run: outside the timing.
-        force = control_force(x[0], x[1], _contact_force(x, plant) if contact else 0.0, gains)
+        force = control_force(x[0], x[1], contact_force_at(x, plant, contact), gains)
         was_in_contact = contact
         events_before = stats.events
         begin = clock()

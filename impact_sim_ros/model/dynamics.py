@@ -6,9 +6,37 @@ One home for the law that the plant's tick, the offline simulation and the analy
 inline: it is the hot path, evaluated thirteen times per DOP853 step.)
 """
 
+import math
+from typing import Sequence
+
 from impact_sim_ros.errors import ParameterError
 from impact_sim_ros.model.params import PlantParams, require_real
 import numpy as np
+
+
+def hertz_force(u, du, H: float, p: float):
+    """
+    Return the force law (4), ``H u^(3/2) (1 + p u')`` [N], for penetrations ``u >= 0``.
+
+    Written as ``u sqrt(u)``, as the integrator's right-hand side has it, so that the force the
+    plant publishes, the simulation's and the analysis's agree to the bit. A float gives a
+    float (``math.sqrt``: Python's ``u ** 0.5`` is not correctly rounded), an array an array.
+    """
+    sqrt = np.sqrt if isinstance(u, np.ndarray) else math.sqrt
+    return H * u * sqrt(u) * (1.0 + p * du)
+
+
+def contact_force_at(x: Sequence[float], plant: PlantParams, contact: bool) -> float:
+    """
+    Return the contact force at one state ``x`` = (x1, x1', x2, x2') [N], 0 outside contact.
+
+    ``contact`` is the integrator's contact state (7), which carries the phase across a tick;
+    the scalar path of the plant's tick, without NumPy's per-call cost.
+    """
+    u = x[0] - x[2]
+    if not contact or u <= 0.0:
+        return 0.0
+    return max(0.0, hertz_force(u, x[1] - x[3], plant.H, plant.p))
 
 
 def _output(value: np.ndarray):
@@ -64,5 +92,5 @@ def contact_force(x1, v1, x2, v2, plant: PlantParams):
     u = np.asarray(x1, dtype=float) - np.asarray(x2, dtype=float)
     du = np.asarray(v1, dtype=float) - np.asarray(v2, dtype=float)
     contact = np.asarray(contact_state(x1, v1, x2, v2, plant.p))
-    force = plant.H * np.maximum(u, 0.0) ** 1.5 * (1.0 + plant.p * du)
+    force = hertz_force(np.maximum(u, 0.0), du, plant.H, plant.p)
     return _output(np.where(contact, force, 0.0))

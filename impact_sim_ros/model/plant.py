@@ -6,24 +6,15 @@ node both call ``Plant.step``, so a lockstep ROS run reproduces the offline resu
 """
 
 import math
-from typing import List, Optional, Sequence, Tuple
+from typing import List, Optional, Tuple
 
 from impact_sim_ros.errors import ParameterError
+from impact_sim_ros.model.dynamics import contact_force_at
 from impact_sim_ros.model.integrate.integrator import (
     ContactEvent, in_contact, Integrator, OutputSink, sampled_constants)
 from impact_sim_ros.model.params import InitialState, PlantParams
 
 State = Tuple[float, float, float, float]
-
-
-def contact_force(x: Sequence[float], plant: PlantParams, contact: bool) -> float:
-    """Return the contact force (4) at a state, 0 outside contact (7)."""
-    if not contact:
-        return 0.0
-    u = x[0] - x[2]
-    if u <= 0.0:
-        return 0.0
-    return max(0.0, plant.H * u * math.sqrt(u) * (1.0 + plant.p * (x[1] - x[3])))
 
 
 def tick_stamp_ns(tick: int, rate_hz: float) -> int:
@@ -73,7 +64,7 @@ class Plant:
     @property
     def fw(self) -> float:
         """Return the contact force at the current state [N]."""
-        return contact_force(self.state, self.params, self.contact)
+        return contact_force_at(self.state, self.params, self.contact)
 
     def set_params(self, params: PlantParams) -> None:
         """Use ``params`` from the next tick on; the state is kept."""
