@@ -568,13 +568,14 @@ def offline_simulation(params_file: str, duration: float, rate_hz: float = 1000.
 
 
 def check_lockstep_run(loop: ClosedLoop, params_file: str, duration: float,
-                       rate_hz: float = 1000.0, tolerance: float = 1e-9) -> List[StateSample]:
+                       rate_hz: float = 1000.0, tolerance: float = 0.0) -> List[StateSample]:
     """
     Check a finished lockstep run against the offline sampled simulation.
 
     Every state 0..N appears exactly once and in order, each matches the simulation within
-    ``tolerance`` in x1, v1, x2, v2, and every command equals the control law (3) of the state
-    it answers (and the force the simulation held). Return the states.
+    ``tolerance`` in x1, v1, x2, v2 (default 0: on one machine, bit for bit), and every command
+    equals the control law (3) of the state it answers (and the force the simulation held).
+    Return the states.
     """
     from impact_sim_ros.model.control import control_force
     from impact_sim_ros.model.scenario import load_scenario
@@ -590,8 +591,8 @@ def check_lockstep_run(loop: ClosedLoop, params_file: str, duration: float,
     assert len(sim.t) == ticks + 1
     worst = 0.0
     for k, state in enumerate(states):
-        reference = (sim.x1[k], sim.v1[k], sim.x2[k], sim.v2[k])
-        error = max(abs(a - b) for a, b in zip(state.x, reference))
+        reference = (sim.x1[k], sim.v1[k], sim.x2[k], sim.v2[k], sim.fw[k])
+        error = max(abs(a - b) for a, b in zip((*state.x, state.fw), reference))
         worst = max(worst, error)
         assert error <= tolerance, (
             f'state {k} ({k / rate_hz:g} s) differs from the offline simulation by {error:g}: '
@@ -605,8 +606,9 @@ def check_lockstep_run(loop: ClosedLoop, params_file: str, duration: float,
         assert stamp in by_stamp, f'a command stamped {stamp} ns answers no state'
         state = by_stamp[stamp]
         law = control_force(state.x1, state.v1, state.fw, scenario.gains)
-        assert abs(force - law) <= 1e-12 * (1.0 + abs(law)), (
-            f'command stamped {stamp} ns: f = {force!r}, the law gives {law!r}')
+        # The controller evaluates the same law on the same doubles.
+        assert force == law, f'command stamped {stamp} ns: f = {force!r}, the law gives {law!r}'
+
         answered.setdefault(stamp, force)
     missing = [stamp for stamp in expected[:-1] if stamp not in answered]
     assert not missing, f'no command recorded for {len(missing)} states, first {missing[:5]}'

@@ -3,8 +3,10 @@
 import math
 
 from hypothesis import example, given, HealthCheck, settings, strategies as st
+from impact_sim_ros.model.control import control_force
 from impact_sim_ros.model.lyapunov import check_decrease, dissipation, equilibrium
 from impact_sim_ros.model.params import ControllerGains, InitialState, PlantParams
+from impact_sim_ros.model.plant import Plant
 from impact_sim_ros.model.scenario import preset, Scenario
 from impact_sim_ros.model.simulation import output_grid, simulate
 import numpy as np
@@ -235,3 +237,17 @@ def test_contact_that_ends_and_is_pushed_back_within_one_free_interval():
     check = check_decrease(result.t, result.V, rtol=1e-8, contact=result.contact,
                            u=result.x1 - result.x2)
     assert check.verdict == 'decrease'
+
+
+@pytest.mark.parametrize('case', [1, 3, 5])
+def test_sampled_output_at_the_loop_rate_is_the_plant_tick_bit_for_bit(case):
+    """What a lockstep ROS run publishes: Plant.step's end states, not the dense output."""
+    scenario = preset(case)
+    result = simulate(scenario, 0.5, control='sampled', sample_rate=1000.0, output_rate=1000.0)
+    plant = Plant(scenario.plant, scenario.initial, 1000.0)
+    states = [plant.state]
+    for _ in range(500):
+        plant.step(control_force(plant.state[0], plant.state[1], plant.fw, scenario.gains))
+        states.append(plant.state)
+    np.testing.assert_array_equal(np.column_stack([result.x1, result.v1, result.x2, result.v2]),
+                                  np.array(states))

@@ -176,12 +176,20 @@ def simulate(scenario: Scenario, duration: float = 20.0, control: str = 'continu
                            sink, events, trace)
         forces = None
     else:
-        stats, forces = _run_sampled(scenario, duration, sample_rate, rtol, atol, sink, events,
-                                     trace)
+        # At the loop's own rate the output is the tick's end states themselves, as the plant
+        # node publishes them: a lockstep run then reproduces this bit for bit (the dense
+        # output at the same times may differ in the last bit).
+        ticks = TickStates() if output_rate == sample_rate else None
+        stats, forces = _run_sampled(scenario, duration, sample_rate, rtol, atol,
+                                     None if ticks else sink, events, trace, ticks)
+        if ticks is not None and len(ticks.states) == len(times) - 1:
+            sink = ticks
+        elif ticks is not None:
+            raise AssertionError(f'{len(ticks.states)} ticks for {len(times) - 1} outputs')
 
     if sink is not None:
-        states = np.vstack([np.asarray(x0)[None, :], sink.states])
-        contact = np.concatenate([[contact0], sink.contact])
+        states = np.vstack([np.asarray(x0)[None, :], np.asarray(sink.states).reshape(-1, 4)])
+        contact = np.concatenate([[contact0], np.asarray(sink.contact, dtype=bool)])
     else:
         times = np.array([0.0] + [entry[0] for entry in trace])
         states = np.array([x0] + [entry[1] for entry in trace])
@@ -209,8 +217,20 @@ def simulate(scenario: Scenario, duration: float = 20.0, control: str = 'continu
         events=tuple(events), stats=stats)
 
 
+class TickStates:
+    """The state and contact flag at the end of every tick, as the plant node publishes them."""
+
+    def __init__(self):
+        self.states: List[Tuple[float, float, float, float]] = []
+        self.contact: List[bool] = []
+
+    def take(self, plant: Plant) -> None:
+        self.states.append(plant.state)
+        self.contact.append(plant.contact)
+
+
 def _run_sampled(scenario: Scenario, duration: float, sample_rate: float, rtol: float,
-                 atol: float, sink, events, trace):
+                 atol: float, sink, events, trace, tick_states: Optional[TickStates] = None):
     """Zero-order-hold loop; returns the stats and the tick times with the force from each."""
     plant = Plant(scenario.plant, scenario.initial, sample_rate, rtol=rtol, atol=atol)
     ticks = int(math.ceil(duration * sample_rate * (1.0 - 1e-12)))
@@ -218,6 +238,8 @@ def _run_sampled(scenario: Scenario, duration: float, sample_rate: float, rtol: 
     for k in range(ticks):
         forces[k] = control_force(plant.state[0], plant.state[1], plant.fw, scenario.gains)
         plant.step(forces[k], end_time=duration, sink=sink, events=events, trace=trace)
+        if tick_states is not None:
+            tick_states.take(plant)
     forces[ticks] = control_force(plant.state[0], plant.state[1], plant.fw, scenario.gains)
     tick_times = np.minimum(np.arange(ticks + 1) / sample_rate, duration)
     return plant.integrator.stats, (tick_times, forces)
