@@ -32,6 +32,8 @@ RATE = 1000.0
 DURATION = 2.5
 STATE_VARIABLES = ('x1', 'v1', 'x2', 'v2', 'fw')
 REGENERATE = 'regenerate the logs with `make test-data`'
+EPS = float(np.finfo(float).eps)
+ULPS_ACROSS_MACHINES = 16
 
 
 def log_path(case: int) -> str:
@@ -92,12 +94,16 @@ def test_every_tick_is_recorded_once(recorded):
 def test_states_are_the_core_sampled_simulation(recorded):
     _, log, _, reference = recorded
     np.testing.assert_allclose(log.states.t, reference.t, rtol=0.0, atol=1e-12)
+    # Recorded on another machine: equal but for the last bits (test/data/README.md).
     for name in STATE_VARIABLES:
-        np.testing.assert_allclose(getattr(log.states, name), getattr(reference, name),
-                                   rtol=0.0, atol=1e-9, err_msg=name)
+        recorded, simulated = getattr(log.states, name), getattr(reference, name)
+        bound = ULPS_ACROSS_MACHINES * EPS * np.max(np.abs(simulated))
+        np.testing.assert_allclose(recorded, simulated, rtol=0.0, atol=bound, err_msg=name)
+        assert np.count_nonzero(recorded != simulated) <= 0.05 * len(simulated), name
     # The command of tick k is the force the core held from t_k on.
     answered = len(log.commands)
-    np.testing.assert_allclose(log.commands.f, reference.f[:answered], rtol=0.0, atol=1e-9)
+    bound = ULPS_ACROSS_MACHINES * EPS * np.max(np.abs(reference.f))
+    np.testing.assert_allclose(log.commands.f, reference.f[:answered], rtol=0.0, atol=bound)
 
 
 def test_verdict_and_convergence_match_the_core(recorded):
