@@ -27,7 +27,7 @@ from impact_sim_ros.contract import DIAGNOSTICS_TOPIC
 from impact_sim_ros.model.control import control_force
 from impact_sim_ros.model.integrate.integrator import body_rate
 from impact_sim_ros.model.params import ControllerGains
-from impact_sim_ros.ros import controller_node, plant_node
+from impact_sim_ros.ros import controller_node, plant_parameters
 import pytest
 from rclpy.parameter import Parameter
 from ros_helpers import (
@@ -37,9 +37,9 @@ from std_srvs.srv import Trigger
 pytestmark = pytest.mark.ros
 
 RATE = 200.0
-NODES = {'/plant': plant_node.SPECS, '/controller': controller_node.SPECS}
+NODES = {'/plant': plant_parameters.SPECS, '/controller': controller_node.SPECS}
 GAIN_NAMES = ('Kp', 'Kv', 'Kf', 'xd')
-PLANT_PHYSICS = {spec.name for spec in plant_node.PHYSICS}
+PLANT_PHYSICS = {spec.name for spec in plant_parameters.PHYSICS}
 PLANT_STATUS = 'plant: loop'
 ERROR = ord(DiagnosticStatus.ERROR)
 UNKNOWN_NAMES = ('bogus', 'M1', 'kp', 'rate', 'x1', 'Kp_', 'plant.m1')
@@ -121,7 +121,7 @@ def parameter_violation(node: str, name: str, value) -> Optional[Violation]:
 def whole_violation(node: str, values: Dict[str, object]) -> Optional[Violation]:
     """Return what is wrong with the node's values taken together, or None."""
     if node == '/plant':
-        limit = plant_node.MAX_FREE_STEPS_PER_TICK * 0.5 * values['rate_hz']
+        limit = plant_parameters.MAX_FREE_STEPS_PER_TICK * 0.5 * values['rate_hz']
         for names in (('m1', 'k1', 'c1'), ('m2', 'k2', 'c2')):
             m, k, c = (values[name] for name in names)
             if body_rate(1.0 / m, k, c) > limit:

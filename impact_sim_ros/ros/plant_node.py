@@ -36,32 +36,29 @@ nothing: the loop stops at the last good state, the diagnostics say why (level E
 reset or a change of the plant's parameters lets it go on.
 """
 
-import bisect
-import collections
 import contextlib
-import itertools
 import math
 import sys
 import threading
 import time
-from typing import Dict, Optional
+from typing import Optional
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import Vector3Stamped, WrenchStamped
 from impact_sim_ros.contract import (
     APPLIED_FRESH, APPLIED_NONE, APPLIED_STALE, APPLIED_TOPIC, CLOCK_TOPIC, COMMAND_TOPIC,
-    DEFAULT_COMMAND_TIMEOUT, DEFAULT_MAX_COMMAND_DELAY, DEFAULT_RATE_HZ, DIAGNOSTICS_TOPIC, FRAME,
-    STATE_TOPIC)
-from impact_sim_ros.errors import IntegrationError, MessageError, ParameterError
-from impact_sim_ros.model.integrate.integrator import free_flight_problem
+    DIAGNOSTICS_TOPIC, FRAME, STATE_TOPIC)
+from impact_sim_ros.errors import MessageError, ParameterError
 from impact_sim_ros.model.loop import Applied, Command, CommandFreshness, DelayWindow, max_delay_ns
-from impact_sim_ros.model.params import InitialState, PlantParams
+from impact_sim_ros.model.params import InitialState
 from impact_sim_ros.model.plant import Plant
-from impact_sim_ros.model.scenario import INITIAL_STATE_NAMES
+from impact_sim_ros.ros.loop_statistics import LoopStatistics
 from impact_sim_ros.ros.messages import (
     CLOCK_QOS, LOOP_QOS, ns_from_stamp, parse_command, stamp_from_ns, state_message,
     ThrottledWarning)
-from impact_sim_ros.ros.parameters import declare, DeclaredTypes, ParameterSpec, validate_change
+from impact_sim_ros.ros.parameters import declare, DeclaredTypes, validate_change
+from impact_sim_ros.ros.plant_parameters import (
+    _initial_from, _plant_from, _plant_problem, INITIAL, LOOP, MAX_STEPS_PER_TICK, PHYSICS, SPECS)
 from impact_sim_ros.ros.support import (
     diagnostics, LoopThread, PolledGroup, prepare_realtime, spin_node, SubscriptionWaiter,
     take_waiting)
@@ -71,52 +68,6 @@ from rosgraph_msgs.msg import Clock as ClockMessage
 from sensor_msgs.msg import JointState
 from std_srvs.srv import SetBool, Trigger
 
-PHYSICS = (
-    ParameterSpec('m1', 1.0, 'manipulator mass', 'kg', 'm1', '> 0'),
-    ParameterSpec('k1', 10.0, 'manipulator spring constant', 'N/m', 'k1', '>= 0'),
-    ParameterSpec('c1', 0.2, 'manipulator damping', 'N s/m', 'c1', '>= 0'),
-    ParameterSpec('m2', 10.0, 'equivalent mass of the wall', 'kg', 'm2', '> 0'),
-    ParameterSpec('k2', 300.0, 'wall spring constant', 'N/m', 'k2', '>= 0'),
-    ParameterSpec('c2', 0.5, 'wall damping', 'N s/m', 'c2', '>= 0'),
-    ParameterSpec('H', 1.0e4, 'Hertz contact coefficient', 'N/m^1.5', 'H', '> 0'),
-    ParameterSpec('p', 0.1, 'contact energy-loss parameter', 's/m', 'p', '>= 0'),
-)
-INITIAL = (
-    ParameterSpec('x1_0', -0.1, 'initial manipulator position, applied at start and reset',
-                  'm', 'x1(0)'),
-    ParameterSpec('v1_0', 0.0, 'initial manipulator velocity, applied at start and reset',
-                  'm/s', "x1'(0)"),
-    ParameterSpec('x2_0', 0.0, 'initial wall position, applied at start and reset', 'm',
-                  'x2(0)'),
-    ParameterSpec('v2_0', 0.0, 'initial wall velocity, applied at start and reset', 'm/s',
-                  "x2'(0)"),
-)
-LOOP = (
-    ParameterSpec('rate_hz', DEFAULT_RATE_HZ, 'plant tick rate', 'Hz', '', '> 0', read_only=True),
-    ParameterSpec('mode', 'realtime', 'loop mode', '', '', None, read_only=True,
-                  choices=('realtime', 'lockstep')),
-    ParameterSpec('max_command_delay', DEFAULT_MAX_COMMAND_DELAY,
-                  'realtime: a command is applied only while the state it answers is at most '
-                  'this old (simulation time); an older one is stale and f = 0 is held', 's',
-                  '', '> 0'),
-    ParameterSpec('command_timeout', DEFAULT_COMMAND_TIMEOUT,
-                  'realtime: no command for this long after a state (wall time) is reported '
-                  'as the controller gone silent', 's', '', '> 0'),
-    ParameterSpec('max_force', 1.0e6, 'commands with |f| above this are rejected', 'N', '',
-                  '> 0'),
-    ParameterSpec('duration', 0.0,
-                  'simulation time after which the loop stops (0: never)', 's', '', '>= 0'),
-    ParameterSpec('start_paused', False, 'start paused (resume with ~/pause false)', '', '',
-                  None, read_only=True),
-    ParameterSpec('min_subscribers', 1,
-                  'state subscribers to wait for before the loop starts', '', '',
-                  '>= 0', read_only=True),
-    ParameterSpec('realtime_priority', 0,
-                  'SCHED_FIFO priority of every thread of the node, the loop and the middleware '
-                  'threads, with memory locked (0: normal scheduling)', '', '', '0..99',
-                  read_only=True),
-)
-SPECS = {spec.name: spec for spec in PHYSICS + INITIAL + LOOP}
 # Lockstep re-sends the pending state this often when no command comes: a controller that
 # joined late (its subscription matched after the state was sent) then still gets it.
 RESEND_PERIOD = 0.5
@@ -128,129 +79,6 @@ EXECUTOR_TURN = 0.0002
 # window, or this far behind the wall clock [s].
 FRESH_SHARE_WARN = 0.9
 BEHIND_WARN = 0.05
-# Exact free-flight steps one tick may need (some 30 ms of work): the plant's fastest rate
-# max(sqrt(k/m), c/m) must stay below INTERVAL_PHASE * MAX_FREE_STEPS_PER_TICK * rate_hz,
-# 5e6 1/s at 1 kHz. A tiny mass or a huge spring beyond that would take minutes to ages a tick.
-MAX_FREE_STEPS_PER_TICK = 10_000
-# All steps (free flight and contact) of one tick: a tick that needs more fails instead of
-# blocking the node's only thread for long (about a second at most).
-MAX_STEPS_PER_TICK = 50_000
-# The run's timer-period histogram (RunPeriods): 1 % wide bins from 1 us to about 22 s.
-PERIOD_BIN_MIN_S = 1e-6
-PERIOD_BIN_RATIO = 1.01
-PERIOD_BINS = 1700
-_LOG_BIN_RATIO = math.log(PERIOD_BIN_RATIO)
-
-
-def _plant_from(values: Dict[str, object]) -> PlantParams:
-    return PlantParams(**{spec.name: values[spec.name] for spec in PHYSICS})
-
-
-def _initial_from(values: Dict[str, object]) -> InitialState:
-    return InitialState(**{field: values[name] for name, field in INITIAL_STATE_NAMES.items()})
-
-
-def _plant_problem(values: Dict[str, object]) -> Optional[str]:
-    """Why the plant's values are unusable (a rule, or a tick too stiff to integrate), or None."""
-    try:
-        plant = _plant_from(values)
-        _initial_from(values)
-    except (ParameterError, IntegrationError) as error:
-        return str(error)
-    return free_flight_problem(plant, 1.0 / values['rate_hz'], MAX_FREE_STEPS_PER_TICK)
-
-
-class RunPeriods:
-    """
-    Every timer period of the run in logarithmic bins, for quantiles over the whole run.
-
-    Bin 0 holds periods up to ``PERIOD_BIN_MIN_S``, bin i > 0 those up to
-    ``PERIOD_BIN_MIN_S * PERIOD_BIN_RATIO ** i`` (the last bin also everything longer); a
-    quantile is reported as its bin's geometric middle, within 0.5 % of the true period.
-    """
-
-    def __init__(self):
-        self.counts = [0] * PERIOD_BINS
-        self.count = 0
-        self.max = 0.0
-
-    def add(self, period: float) -> None:
-        index = 0
-        if period > PERIOD_BIN_MIN_S:
-            index = min(PERIOD_BINS - 1,
-                        int(math.log(period / PERIOD_BIN_MIN_S) / _LOG_BIN_RATIO) + 1)
-        self.counts[index] += 1
-        self.count += 1
-        if period > self.max:
-            self.max = period
-
-    def quantile(self, q: float) -> float:
-        """Return the ``q`` quantile of the periods (the one of rank q * count), 0 if none."""
-        if not self.count:
-            return 0.0
-        rank = min(self.count - 1, int(q * self.count))
-        index = bisect.bisect_right(list(itertools.accumulate(self.counts)), rank)
-        middle = PERIOD_BIN_MIN_S * PERIOD_BIN_RATIO ** (index - 0.5) if index else 0.0
-        return min(middle, self.max)
-
-
-class WindowPeriods(collections.deque):
-    """The timer periods since the last report; once the loop runs, each also goes to ``run``."""
-
-    def __init__(self):
-        super().__init__(maxlen=20000)
-        self.run = RunPeriods()
-        self.counting = False
-
-    def append(self, period: float) -> None:
-        super().append(period)
-        if self.counting:
-            self.run.add(period)
-
-
-class LoopStatistics:
-    """
-    Counters and timing of the loop since the last diagnostics report, and of the whole run.
-
-    The run starts at the first advanced tick: from there on ``first_tick_at`` and
-    ``last_tick_at`` (``time.monotonic()`` of the first and the latest advanced tick) are kept
-    and every timer period also goes into ``periods.run``.
-    """
-
-    def __init__(self):
-        self.periods = WindowPeriods()
-        self.last_callback: Optional[float] = None
-        self._ticks = 0
-        self.first_tick_at: Optional[float] = None
-        self.last_tick_at: Optional[float] = None
-        self.late_ticks = 0
-        self.stale_commands = 0
-        self.no_command_ticks = 0
-        self.rejected_commands = 0
-        self.ignored_commands = 0
-        self.window_ticks = 0
-        self.window_start = time.monotonic()
-
-    @property
-    def ticks(self) -> int:
-        """Return the number of ticks advanced since the start."""
-        return self._ticks
-
-    @ticks.setter
-    def ticks(self, value: int) -> None:
-        now = time.monotonic()
-        if self.first_tick_at is None:
-            self.first_tick_at = now
-            self.periods.counting = True
-        self.last_tick_at = now
-        self._ticks = value
-
-    @property
-    def run_wall_time(self) -> float:
-        """Return the steady time from the first advanced tick to the latest one [s]."""
-        if self.first_tick_at is None:
-            return 0.0
-        return self.last_tick_at - self.first_tick_at
 
 
 class _Ticker(LoopThread):
