@@ -11,16 +11,16 @@ Modes (``mode``, read-only):
 
   The ticks run in a thread of their own (``_Ticker``, sleeping to absolute deadlines), not as
   an rclpy timer, and each tick takes the commands that came since the last one straight from
-  the subscription (in a ``lifecycle.PolledGroup``, which the executor never takes from): an
+  the subscription (in a ``support.PolledGroup``, which the executor never takes from): an
   rclpy executor wake costs about 150 us of Python per entity ready, twice a tick with a timer
   and a subscription, which on a 2-core machine shared with the controller made the timer late
   (p99 period 2-3 ms at 1 kHz). The executor thread serves the services, the parameters and
   the diagnostics; ``lock`` keeps them and the ticks apart.
 - ``lockstep``: deterministic. Publish state k and /clock, wait for the command stamped k, then
   advance. It runs as fast as the loop allows, and waits (without spinning) for a controller.
-  A thread of its own (``_CommandWaiter``) waits on the command subscription alone and steps
-  the plant for each command: the node's executor, with its nine services, timers and QoS
-  event handlers in every wait, cost 2.5 times the CPU of a step (415 us against 166 us a
+  A thread of its own (``support.SubscriptionWaiter``) waits on the command subscription alone
+  and steps the plant for each command: the node's executor, with its nine services, timers and
+  QoS event handlers in every wait, cost 2.5 times the CPU of a step (415 us against 166 us a
   step, 0.63-0.78 of a bare ping-pong's rate against 0.93).
 
 Services: ``~/reset`` (std_srvs/Trigger) returns to the initial state, simulation time going
@@ -58,7 +58,7 @@ from impact_sim_ros.ros.messages import (
     ThrottledWarning)
 from impact_sim_ros.ros.parameters import declare, DeclaredTypes, validate_change
 from impact_sim_ros.ros.plant_parameters import (
-    _initial_from, _plant_from, _plant_problem, INITIAL, LOOP, MAX_STEPS_PER_TICK, PHYSICS, SPECS)
+    INITIAL, initial_from, LOOP, MAX_STEPS_PER_TICK, PHYSICS, plant_from, plant_problem, SPECS)
 from impact_sim_ros.ros.support import (
     diagnostics, LoopThread, PolledGroup, prepare_realtime, spin_node, SubscriptionWaiter,
     take_waiting)
@@ -130,12 +130,12 @@ class PlantNode(DeclaredTypes, Node):
     def __init__(self, **kwargs):
         super().__init__('plant', **kwargs)
         values = declare(self, PHYSICS + INITIAL + LOOP)
-        problem = _plant_problem(values)
+        problem = plant_problem(values)
         if problem:
             raise ParameterError(problem)
         self.mode = values['mode']
         self.rate_hz = values['rate_hz']
-        self.plant = Plant(_plant_from(values), _initial_from(values), self.rate_hz)
+        self.plant = Plant(plant_from(values), initial_from(values), self.rate_hz)
         self.plant.integrator.max_steps = MAX_STEPS_PER_TICK
         self.command_timeout = values['command_timeout']
         self.freshness = CommandFreshness(max_delay_ns(values['max_command_delay']))
@@ -217,7 +217,7 @@ class PlantNode(DeclaredTypes, Node):
     # -- parameters ---------------------------------------------------------------------
 
     def _validate_parameters(self, parameters):
-        return validate_change(parameters, SPECS, _plant_problem,
+        return validate_change(parameters, SPECS, plant_problem,
                                lambda name: self.get_parameter(name).value,
                                self.describe_parameter)
 
@@ -229,9 +229,9 @@ class PlantNode(DeclaredTypes, Node):
         names = {parameter.name for parameter in parameters}
         values = {name: self.get_parameter(name).value for name in SPECS}
         if names & {spec.name for spec in PHYSICS}:
-            self.plant.set_params(_plant_from(values))
+            self.plant.set_params(plant_from(values))
         if names & {spec.name for spec in INITIAL}:
-            self.plant.initial = _initial_from(values)
+            self.plant.initial = initial_from(values)
         self.command_timeout = values['command_timeout']
         self.freshness.max_delay_ns = max_delay_ns(values['max_command_delay'])
         self.max_force = values['max_force']

@@ -65,19 +65,21 @@ MAX_FREE_STEPS_PER_TICK = 10_000
 MAX_STEPS_PER_TICK = 50_000
 
 
-def _plant_from(values: Dict[str, object]) -> PlantParams:
+def plant_from(values: Dict[str, object]) -> PlantParams:
+    """Return the plant of a full set of the node's values."""
     return PlantParams(**{spec.name: values[spec.name] for spec in PHYSICS})
 
 
-def _initial_from(values: Dict[str, object]) -> InitialState:
+def initial_from(values: Dict[str, object]) -> InitialState:
+    """Return the initial state of a full set of the node's values."""
     return InitialState(**{field: values[name] for name, field in INITIAL_STATE_NAMES.items()})
 
 
-def _plant_problem(values: Dict[str, object]) -> Optional[str]:
+def plant_problem(values: Dict[str, object]) -> Optional[str]:
     """Why the plant's values are unusable (a rule, or a tick too stiff to integrate), or None."""
     try:
-        plant = _plant_from(values)
-        _initial_from(values)
+        plant = plant_from(values)
+        initial_from(values)
     except (ParameterError, IntegrationError) as error:
         return str(error)
     return free_flight_problem(plant, 1.0 / values['rate_hz'], MAX_FREE_STEPS_PER_TICK)
