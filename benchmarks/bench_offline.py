@@ -21,7 +21,8 @@ import time
 from typing import Callable, Dict, List, Tuple
 
 from impact_sim_ros.model.dynamics import contact_force_at
-from impact_sim_ros.model.integrate.integrator import in_contact, Integrator, sampled_constants
+from impact_sim_ros.model.integrate.events import in_contact
+from impact_sim_ros.model.integrate.integrator import Integrator, sampled_constants
 from impact_sim_ros.model.scenario import CASES, preset, Scenario
 from impact_sim_ros.model.simulation import control_force, simulate
 import numpy as np

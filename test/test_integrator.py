@@ -2,9 +2,10 @@
 
 import math
 
+from impact_sim_ros.model.integrate.dense_output import OutputSink
+from impact_sim_ros.model.integrate.events import in_contact
 from impact_sim_ros.model.integrate.integrator import (
-    continuous_constants, EVENT_TIME_TOLERANCE, in_contact, Integrator, OutputSink,
-    sampled_constants)
+    continuous_constants, EVENT_TIME_TOLERANCE, Integrator, sampled_constants)
 from impact_sim_ros.model.params import ControllerGains, PlantParams
 from impact_sim_ros.model.restitution import restitution_coefficient
 import numpy as np

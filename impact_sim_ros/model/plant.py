@@ -10,8 +10,9 @@ from typing import List, Optional, Tuple
 
 from impact_sim_ros.errors import ParameterError
 from impact_sim_ros.model.dynamics import contact_force_at
-from impact_sim_ros.model.integrate.integrator import (
-    ContactEvent, in_contact, Integrator, OutputSink, sampled_constants)
+from impact_sim_ros.model.integrate.dense_output import OutputSink
+from impact_sim_ros.model.integrate.events import ContactEvent, in_contact
+from impact_sim_ros.model.integrate.integrator import Integrator, sampled_constants
 from impact_sim_ros.model.params import InitialState, PlantParams
 
 State = Tuple[float, float, float, float]

@@ -14,8 +14,10 @@ from typing import List, Optional, Tuple
 from impact_sim_ros.errors import ParameterError
 from impact_sim_ros.model.control import control_force
 from impact_sim_ros.model.dynamics import contact_force
+from impact_sim_ros.model.integrate.dense_output import OutputSink
+from impact_sim_ros.model.integrate.events import ContactEvent, in_contact
 from impact_sim_ros.model.integrate.integrator import (
-    ContactEvent, continuous_constants, in_contact, Integrator, IntegratorStats, OutputSink)
+    continuous_constants, Integrator, IntegratorStats)
 from impact_sim_ros.model.lyapunov import lyapunov
 from impact_sim_ros.model.plant import Plant
 from impact_sim_ros.model.scenario import Scenario

@@ -22,11 +22,13 @@ from typing import List, Optional, Sequence, Tuple
 
 from impact_sim_ros.errors import IntegrationError, ParameterError
 from impact_sim_ros.model.integrate.contact_stepper import (
-    dense, dense_w, derivative, derivative_w, step, step_w, StepConstants)
+    derivative, derivative_w, step, step_w, StepConstants)
+from impact_sim_ros.model.integrate.dense_output import OutputSink
+from impact_sim_ros.model.integrate.events import (
+    _exit_cause, _exit_function, _exit_slope, _may_touch, ContactEvent)
 from impact_sim_ros.model.integrate.free_flight import (
     first_contact, FreeFlight, INTERVAL_PHASE, linear_key)
 from impact_sim_ros.model.params import ControllerGains, PlantParams
-import numpy as np
 
 State = Tuple[float, float, float, float]
 
@@ -83,16 +85,6 @@ def free_flight_problem(plant: PlantParams, interval: float, max_steps: int) -> 
     return None
 
 
-@dataclass(frozen=True)
-class ContactEvent:
-    """A change of the contact condition, located in time."""
-
-    t: float
-    entering: bool
-    cause: str  # 'penetration' (u = 0) or 'velocity' (u' = -1/p)
-    state: State
-
-
 def sampled_constants(plant: PlantParams, force: float) -> StepConstants:
     """Right-hand-side constants with the input force ``force`` held (what a ROS tick does)."""
     return StepConstants(F0=force, K1=plant.k1, C1=plant.c1, Kf=0.0, inv_m1=1.0 / plant.m1,
@@ -104,104 +96,6 @@ def continuous_constants(plant: PlantParams, gains: ControllerGains) -> StepCons
     return StepConstants(F0=gains.Kp * gains.xd, K1=plant.k1 + gains.Kp, C1=plant.c1 + gains.Kv,
                          Kf=gains.Kf, inv_m1=1.0 / plant.m1, k2=plant.k2, c2=plant.c2,
                          inv_m2=1.0 / plant.m2, H=plant.H, p=plant.p)
-
-
-def in_contact(x: Sequence[float], p: float) -> bool:
-    """
-    Tell whether the contact condition (7) holds at a state.
-
-    On the boundary u = 0 the state counts as in contact when it is entering (u' > 0): that is
-    where the force law takes over.
-    """
-    u = x[0] - x[2]
-    du = x[1] - x[3]
-    if 1.0 + p * du < 0.0:
-        return False
-    return u > 0.0 or (u == 0.0 and du > 0.0)
-
-
-def _exit_function(x: Sequence[float], p: float) -> float:
-    # Positive in contact; the first of u and (1/p + u') to reach zero ends the contact.
-    u = x[0] - x[2]
-    if p > 0.0:
-        return min(u, 1.0 / p + (x[1] - x[3]))
-    return u
-
-
-def _exit_slope(x: Sequence[float], dx: Sequence[float], p: float) -> float:
-    u = x[0] - x[2]
-    if p > 0.0 and 1.0 / p + (x[1] - x[3]) < u:
-        return dx[1] - dx[3]
-    return dx[0] - dx[2]
-
-
-class OutputSink:
-    """Collects states at requested times while the integrator passes them."""
-
-    def __init__(self, times: np.ndarray):
-        self.times = np.asarray(times, dtype=float)
-        self.states = np.empty((len(self.times), 4))
-        self.contact = np.zeros(len(self.times), dtype=bool)
-        self.filled = 0
-
-    def _upto(self, t_end: float) -> int:
-        return int(np.searchsorted(self.times, t_end, side='right'))
-
-    def free(self, flight: FreeFlight, x, F0: float, t_start: float, t_end: float) -> None:
-        end = self._upto(t_end)
-        if end > self.filled:
-            offsets = self.times[self.filled:end] - t_start
-            self.states[self.filled:end] = flight.sample(x, F0, np.maximum(offsets, 0.0))
-            self.filled = end
-
-    def contact_step(self, x, new, stages, t_start: float, h: float, c: StepConstants) -> None:
-        end = self._upto(t_start + h)
-        if end > self.filled:
-            coefficients = np.array(dense(*x, new, stages, h, c))
-            theta = np.clip((self.times[self.filled:end] - t_start) / h, 0.0, 1.0)
-            values, _ = _contd8(coefficients, theta)
-            self.states[self.filled:end] = values + np.asarray(x)
-            self.contact[self.filled:end] = True
-            self.filled = end
-
-    def layer_step(self, y, new, stages, w: float, hw: float, c: StepConstants,
-                   t_base: float) -> None:
-        end = self._upto(t_base + new[4])
-        if end > self.filled:
-            coefficients = np.array(dense_w(*y, new, stages, w, hw, c))
-            target = self.times[self.filled:end] - t_base - y[4]
-            span = new[4] - y[4]
-            theta = np.clip(target / span, 0.0, 1.0) if span > 0.0 else np.ones_like(target)
-            # The time offset is monotonic in w: Newton on the interpolant's time component.
-            for _ in range(8):
-                value, slope = _contd8(coefficients[4:5], theta)
-                correction = np.where(slope[:, 0] != 0.0,
-                                      (value[:, 0] - target) / slope[:, 0], 0.0)
-                theta = np.clip(theta - correction, 0.0, 1.0)
-            values, _ = _contd8(coefficients[:4], theta)
-            self.states[self.filled:end] = values + np.asarray(y[:4])
-            self.contact[self.filled:end] = True
-            self.filled = end
-
-
-def _contd8(coefficients: np.ndarray, theta: np.ndarray):
-    """
-    Evaluate DOP853 interpolants (rows: components) and their theta-derivatives at ``theta``.
-
-    Returns increments from the step's start, shape (len(theta), components), twice.
-    """
-    values = np.zeros((len(theta), len(coefficients)))
-    slopes = np.zeros_like(values)
-    one_minus = 1.0 - theta
-    for i, column in enumerate(coefficients.T[::-1]):
-        values += column
-        if i % 2 == 0:
-            slopes = slopes * theta[:, None] + values
-            values *= theta[:, None]
-        else:
-            slopes = slopes * one_minus[:, None] - values
-            values *= one_minus[:, None]
-    return values, slopes
 
 
 @dataclass
@@ -650,13 +544,6 @@ class Integrator:
         return tau, new, d_new, stages
 
 
-def _exit_cause(x: Sequence[float], p: float) -> str:
-    u = x[0] - x[2]
-    if p > 0.0 and u > 0.0 and 1.0 / p + (x[1] - x[3]) <= u:
-        return 'velocity'
-    return 'penetration'
-
-
 def _layer_depth(x: Sequence[float], d: Sequence[float], c: StepConstants) -> float:
     """
     Depth of the boundary layer that the w stepper crosses, or 0 where it does not apply.
@@ -675,13 +562,3 @@ def _layer_depth(x: Sequence[float], d: Sequence[float], c: StepConstants) -> fl
     if relative_acceleration * depth > 0.25 * du * du:
         return 0.0
     return depth
-
-
-def _may_touch(a: Sequence[float], b: Sequence[float]) -> bool:
-    """Whether contact may start between two free-flight states of one short interval."""
-    ua = a[0] - a[2]
-    ub = b[0] - b[2]
-    if ua >= 0.0 or ub >= 0.0:
-        return True
-    # u has a maximum inside: it may graze zero between the two samples.
-    return a[1] - a[3] > 0.0 and b[1] - b[3] < 0.0

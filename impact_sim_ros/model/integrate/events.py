@@ -1,0 +1,62 @@
+"""The contact condition (7) and its changes: where contact starts, where it ends, and why."""
+
+from dataclasses import dataclass
+from typing import Sequence, Tuple
+
+State = Tuple[float, float, float, float]
+
+
+@dataclass(frozen=True)
+class ContactEvent:
+    """A change of the contact condition, located in time."""
+
+    t: float
+    entering: bool
+    cause: str  # 'penetration' (u = 0) or 'velocity' (u' = -1/p)
+    state: State
+
+
+def in_contact(x: Sequence[float], p: float) -> bool:
+    """
+    Tell whether the contact condition (7) holds at a state.
+
+    On the boundary u = 0 the state counts as in contact when it is entering (u' > 0): that is
+    where the force law takes over.
+    """
+    u = x[0] - x[2]
+    du = x[1] - x[3]
+    if 1.0 + p * du < 0.0:
+        return False
+    return u > 0.0 or (u == 0.0 and du > 0.0)
+
+
+def _exit_function(x: Sequence[float], p: float) -> float:
+    # Positive in contact; the first of u and (1/p + u') to reach zero ends the contact.
+    u = x[0] - x[2]
+    if p > 0.0:
+        return min(u, 1.0 / p + (x[1] - x[3]))
+    return u
+
+
+def _exit_slope(x: Sequence[float], dx: Sequence[float], p: float) -> float:
+    u = x[0] - x[2]
+    if p > 0.0 and 1.0 / p + (x[1] - x[3]) < u:
+        return dx[1] - dx[3]
+    return dx[0] - dx[2]
+
+
+def _exit_cause(x: Sequence[float], p: float) -> str:
+    u = x[0] - x[2]
+    if p > 0.0 and u > 0.0 and 1.0 / p + (x[1] - x[3]) <= u:
+        return 'velocity'
+    return 'penetration'
+
+
+def _may_touch(a: Sequence[float], b: Sequence[float]) -> bool:
+    """Whether contact may start between two free-flight states of one short interval."""
+    ua = a[0] - a[2]
+    ub = b[0] - b[2]
+    if ua >= 0.0 or ub >= 0.0:
+        return True
+    # u has a maximum inside: it may graze zero between the two samples.
+    return a[1] - a[3] > 0.0 and b[1] - b[3] < 0.0
