@@ -30,29 +30,31 @@ def in_contact(x: Sequence[float], p: float) -> bool:
     return u > 0.0 or (u == 0.0 and du > 0.0)
 
 
-def _exit_function(x: Sequence[float], p: float) -> float:
-    # Positive in contact; the first of u and (1/p + u') to reach zero ends the contact.
+def exit_function(x: Sequence[float], p: float) -> float:
+    """Return a function positive in contact: the first of u and 1/p + u' to reach 0 ends it."""
     u = x[0] - x[2]
     if p > 0.0:
         return min(u, 1.0 / p + (x[1] - x[3]))
     return u
 
 
-def _exit_slope(x: Sequence[float], dx: Sequence[float], p: float) -> float:
+def exit_slope(x: Sequence[float], dx: Sequence[float], p: float) -> float:
+    """Return the time derivative of ``exit_function`` at ``x``, whose derivative is ``dx``."""
     u = x[0] - x[2]
     if p > 0.0 and 1.0 / p + (x[1] - x[3]) < u:
         return dx[1] - dx[3]
     return dx[0] - dx[2]
 
 
-def _exit_cause(x: Sequence[float], p: float) -> str:
+def exit_cause(x: Sequence[float], p: float) -> str:
+    """Return why contact ends at ``x``: 'velocity' (u' = -1/p) or 'penetration' (u = 0)."""
     u = x[0] - x[2]
     if p > 0.0 and u > 0.0 and 1.0 / p + (x[1] - x[3]) <= u:
         return 'velocity'
     return 'penetration'
 
 
-def _may_touch(a: Sequence[float], b: Sequence[float]) -> bool:
+def may_touch(a: Sequence[float], b: Sequence[float]) -> bool:
     """Whether contact may start between two free-flight states of one short interval."""
     ua = a[0] - a[2]
     ub = b[0] - b[2]

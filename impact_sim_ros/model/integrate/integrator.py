@@ -25,7 +25,7 @@ from impact_sim_ros.model.integrate.contact_stepper import (
     derivative, derivative_w, step, step_w, StepConstants)
 from impact_sim_ros.model.integrate.dense_output import OutputSink
 from impact_sim_ros.model.integrate.events import (
-    _exit_cause, _exit_function, _exit_slope, _may_touch, ContactEvent)
+    ContactEvent, exit_cause, exit_function, exit_slope, may_touch)
 from impact_sim_ros.model.integrate.free_flight import (
     first_contact, FreeFlight, INTERVAL_PHASE, linear_key)
 from impact_sim_ros.model.params import ControllerGains, PlantParams
@@ -245,7 +245,7 @@ class Integrator:
             tau = min(flight.max_interval, t1 - t)
             to_end = tau == t1 - t
             new = flight.propagate(x, F0, tau)
-            if _may_touch(x, new):
+            if may_touch(x, new):
                 expansion = flight.taylor(x, F0)
                 halvings = 0
                 while not expansion.is_accurate(new, tau):
@@ -333,7 +333,7 @@ class Integrator:
                 if h > 1e-9 * h_step:
                     continue
                 h = 0.5 * h_step
-            if _exit_function(new, p) < 0.0:
+            if exit_function(new, p) < 0.0:
                 located = self._locate_exit(x, d, h_step, c)
                 if located is None:
                     # Too long a step to the exit for the tolerance: shorten and go on.
@@ -347,7 +347,7 @@ class Integrator:
                 if trace is not None:
                     trace.append((t_event, new, True))
                 self.stats.contact_steps += 1
-                self._event(events, t_event, False, _exit_cause(new, p), new)
+                self._event(events, t_event, False, exit_cause(new, p), new)
                 self._h = None
                 return new, t_event, False
             if not error <= 1.0:
@@ -502,13 +502,13 @@ class Integrator:
             return step(*x, *d, tau, c, rtol, atol)
 
         lo, hi = 0.0, h
-        g_lo = _exit_function(x, p)
+        g_lo = exit_function(x, p)
         if g_lo <= 0.0:
             # Contact just began on the boundary: find any point of the step still inside.
             probe = h
             for _ in range(60):
                 probe *= 0.5
-                g_probe = _exit_function(trial(probe)[0], p)
+                g_probe = exit_function(trial(probe)[0], p)
                 if g_probe > 0.0:
                     lo, g_lo = probe, g_probe
                     break
@@ -518,17 +518,17 @@ class Integrator:
                 new, d_new, _, stages = trial(0.0)
                 return 0.0, x, d, stages
         new, d_new, error, stages = trial(hi)
-        g = _exit_function(new, p)
+        g = exit_function(new, p)
         tau = hi
         for _ in range(100):
-            slope = _exit_slope(new, d_new, p)
+            slope = exit_slope(new, d_new, p)
             candidate = tau - g / slope if slope != 0.0 else 0.5 * (lo + hi)
             if not lo < candidate < hi:
                 candidate = 0.5 * (lo + hi)
             previous = tau
             tau = candidate
             new, d_new, error, stages = trial(tau)
-            g = _exit_function(new, p)
+            g = exit_function(new, p)
             if g > 0.0:
                 lo = tau
             else:
