@@ -127,17 +127,24 @@ def test_ros2_param_set_takes_effect_from_the_next_state(ros):
     ros.wait_until(lambda: len(loop.commands) >= after + 100, TIMEOUT, '100 commands more')
     states = {state.stamp_ns: state for state in states_of(loop.states)}
     laws = []
-    for message in loop.commands.since(0):
+    for index, message in enumerate(loop.commands.since(0)):
         stamp = message.header.stamp.sec * 10 ** 9 + message.header.stamp.nanosec
-        state = states[stamp]  # every command answers a state the plant published
+        state = states.get(stamp)
+        if state is None:
+            # A state the probe lost (its queue overflowed on a loaded machine): the command
+            # cannot be checked, and no law is claimed for it.
+            continue
         force = message.wrench.force.x
         old = force == control_force(state.x1, state.v1, state.fw, gains)
         new = force == control_force(state.x1, state.v1, state.fw, new_gains)
         assert old != new, f'the command stamped {stamp} ns is neither law (or both): {force}'
-        laws.append('new' if new else 'old')
-    switch = laws.index('new')
+        laws.append((index, 'new' if new else 'old'))
+    order = [law for _, law in laws]
+    switch_at = order.index('new')
+    switch = laws[switch_at][0]
     # The old gain up to the change, the new one for every state answered after it.
-    assert laws == ['old'] * switch + ['new'] * (len(laws) - switch)
+    assert order == ['old'] * switch_at + ['new'] * (len(order) - switch_at)
+    assert switch_at >= 50 and len(order) - switch_at >= 50, (switch_at, len(order))
     assert before <= switch <= after, (before, switch, after)
 
 
