@@ -48,8 +48,8 @@ import tempfile
 import time
 from typing import Callable, Dict, List, Optional, Sequence
 
-from impact_sim_ros.cli import die_with_parent
 from impact_sim_ros.contract import COMMAND_TOPIC, DIAGNOSTICS_TOPIC, PAUSE_SERVICE, STATE_TOPIC
+from impact_sim_ros.orchestration.processes import die_with_parent
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(HERE)

@@ -15,11 +15,9 @@ output-path checks. It imports no verb, so ``python -m impact_sim_ros.cli.main``
 """
 
 import argparse
-import ctypes
 import datetime
 import math
 import os
-import signal
 import sys
 import time
 from typing import Optional
@@ -215,29 +213,6 @@ def default_run_folder(name: str) -> str:
         number += 1
         folder = f'{base}-{number}'
     return folder
-
-
-# -- child processes ---------------------------------------------------------------------
-
-_PR_SET_PDEATHSIG = 1
-
-
-def die_with_parent():
-    """Return a ``preexec_fn`` giving the child SIGTERM when this process dies (Linux), or None."""
-    if not sys.platform.startswith('linux'):
-        return None
-    try:
-        prctl = ctypes.CDLL(None, use_errno=True).prctl
-    except (OSError, AttributeError):
-        return None
-    parent = os.getpid()
-
-    def setup():
-        prctl(_PR_SET_PDEATHSIG, int(signal.SIGTERM), 0, 0, 0)
-        if os.getppid() != parent:
-            # The parent died between fork and prctl: nobody would stop this child.
-            os._exit(1)
-    return setup
 
 
 # -- progress ----------------------------------------------------------------------------

@@ -1,0 +1,178 @@
+"""
+The closed loop of ``impact-sim run``: its processes, the wait until ready, the start.
+
+Which processes (``loop_processes``), when they are ready (``wait_until_ready``), how the
+plant is resumed and the run followed to its end.
+"""
+
+import os
+import time
+from typing import Dict, List, NamedTuple, Tuple
+
+from impact_sim_ros.contract import (
+    APPLIED_TOPIC, CLOCK_TOPIC, COMMAND_TOPIC, DIAGNOSTICS_TOPIC, PARAMETER_EVENTS_TOPIC,
+    PAUSE_SERVICE, STATE_TOPIC)
+from impact_sim_ros.errors import RunError
+from impact_sim_ros.orchestration.processes import check_alive
+from impact_sim_ros.orchestration.signals import Signals
+from impact_sim_ros.ros.monitor import Monitor
+
+RECORDING_FILE = 'recording.mcap'
+# Wall-clock limits [s].
+READY_TIMEOUT = 30.0
+STALL_TIMEOUT = 10.0
+
+
+class Endpoint(NamedTuple):
+    """A topic endpoint that a process must show in the ROS graph before the loop starts."""
+
+    topic: str
+    kind: str  # 'publisher' or 'subscription'
+    node: str
+
+    def __str__(self):
+        return f'{self.kind} of /{self.node} on {self.topic}'
+
+
+class Process(NamedTuple):
+    """One process of the run: the executable of the package and its ROS arguments."""
+
+    name: str
+    executable: str
+    ros_arguments: Tuple[str, ...]
+    ready: Tuple[Endpoint, ...]
+
+
+def _value(value) -> str:
+    """Return ``value`` as a ``-p name:=value`` literal of the parameter's declared type."""
+    if isinstance(value, bool):
+        return 'true' if value else 'false'
+    if isinstance(value, float):
+        # repr keeps a '.' or an exponent: '1000.0', not '1000', which ROS reads as integer.
+        return repr(value)
+    return str(value)
+
+
+def ros_arguments(params_path: str, overrides: Dict[str, object]) -> Tuple[str, ...]:
+    arguments = ['--ros-args', '--params-file', params_path]
+    for name, value in overrides.items():
+        arguments += ['-p', f'{name}:={_value(value)}']
+    return tuple(arguments)
+
+
+def loop_processes(args, scenario, params_path: str) -> List[Process]:
+    """
+    Return the processes of the run in their start order (they stop in the reverse order).
+
+    A recorder goes before the plant, so that it is stopped after it, with its
+    ``/plant/state`` subscription in ``ready``: ``min_subscribers`` of the plant counts the
+    ``ready`` subscriptions on ``/plant/state`` of every other process, plus this node.
+    """
+    recording = os.path.join(os.path.dirname(params_path), RECORDING_FILE)
+    recorder = Process(
+        'recorder', 'recorder',
+        # No use_sim_time: a time source would deserialize every /clock message as well.
+        ros_arguments(params_path, {'output': recording}),
+        (*(Endpoint(topic, 'subscription', 'recorder') for topic in (
+            STATE_TOPIC, COMMAND_TOPIC, APPLIED_TOPIC, CLOCK_TOPIC, DIAGNOSTICS_TOPIC,
+            PARAMETER_EVENTS_TOPIC)),
+         # Created once the start parameters are stored (see the module docstring).
+         Endpoint(DIAGNOSTICS_TOPIC, 'publisher', 'recorder')))
+    before_plant: List[Process] = [recorder]
+    controller = Process(
+        'controller', 'controller',
+        ros_arguments(params_path, {
+            # No use_sim_time: a /clock subscription at the loop rate cost the controller's
+            # executor as much as the states, and its answering thread the GIL (61 % of the
+            # states answered in realtime instead of 90 %). Its logs and diagnostics carry
+            # wall time; its commands carry the stamps of the states they answer.
+            # The plant's k1 and c1, for the controller's check of the stability conditions.
+            'k1': float(scenario.plant.k1), 'c1': float(scenario.plant.c1),
+            'realtime_priority': args.realtime_priority}),
+        (Endpoint(STATE_TOPIC, 'subscription', 'controller'),
+         Endpoint(COMMAND_TOPIC, 'publisher', 'controller'),
+         Endpoint(DIAGNOSTICS_TOPIC, 'publisher', 'controller')))
+    after_plant = [controller]
+    state_subscribers = 1 + sum(  # 1: this node
+        1 for process in before_plant + after_plant for endpoint in process.ready
+        if endpoint.topic == STATE_TOPIC and endpoint.kind == 'subscription')
+    loop = {'realtime_priority': args.realtime_priority}
+    if args.max_command_delay is not None:
+        loop['max_command_delay'] = float(args.max_command_delay)
+    plant = Process(
+        'plant', 'plant',
+        ros_arguments(params_path, {
+            **loop,
+            'mode': args.mode, 'rate_hz': float(args.rate), 'duration': float(args.duration),
+            # The clock's source: no use_sim_time, which would make it subscribe to its own
+            # /clock and deserialize every message it publishes there (up to +48 % CPU a
+            # step in lockstep, benchmarks/bench_ros.py). Its timers run on the steady clock.
+            'start_paused': True,
+            'min_subscribers': state_subscribers}),
+        (Endpoint(STATE_TOPIC, 'publisher', 'plant'),
+         Endpoint(APPLIED_TOPIC, 'publisher', 'plant'),
+         Endpoint(DIAGNOSTICS_TOPIC, 'publisher', 'plant')))
+    return [*before_plant, plant, *after_plant]
+
+
+class Interrupted(Exception):
+    """SIGINT or SIGTERM arrived while waiting."""
+
+
+def wait_until_ready(monitor: Monitor, processes, children, signals: Signals) -> float:
+    started = time.monotonic()
+    while True:
+        if signals.first is not None:
+            raise Interrupted()
+        check_alive(children)
+        missing = monitor.missing_endpoints(processes)
+        if not missing:
+            intruders = monitor.intruders()
+            if intruders:
+                domain = os.environ.get('ROS_DOMAIN_ID', '0 (ROS_DOMAIN_ID unset)')
+                raise RunError(f'another simulation in ROS domain {domain}: '
+                               f'{"; ".join(intruders)}; stop it or set another ROS_DOMAIN_ID')
+            return time.monotonic() - started
+        if time.monotonic() - started > READY_TIMEOUT:
+            raise RunError(f'not ready after {READY_TIMEOUT:g} s, waiting for: '
+                           f'{", ".join(missing)}')
+        monitor.spin_once()
+
+
+def resume_plant(monitor: Monitor, children, signals: Signals) -> None:
+    request = monitor._set_bool.Request(data=False)
+    future = monitor.pause_client.call_async(request)
+    started = time.monotonic()
+    while not future.done():
+        if signals.first is not None:
+            raise Interrupted()
+        check_alive(children)
+        if time.monotonic() - started > READY_TIMEOUT:
+            raise RunError(f'no answer from {PAUSE_SERVICE} after {READY_TIMEOUT:g} s')
+        monitor.spin_once()
+    response = future.result()
+    if response is None or not response.success:
+        message = response.message if response is not None else 'no response'
+        raise RunError(f'{PAUSE_SERVICE} refused to start the plant: {message}')
+
+
+def follow(monitor: Monitor, children, signals: Signals, progress, duration: float,
+           rate: float) -> None:
+    # The plant stops at the first tick within half a tick of the duration (its _done).
+    end = duration - 0.5 / rate
+    resumed_at = time.monotonic()
+    while True:
+        if signals.first is not None:
+            raise Interrupted()
+        if monitor.rows and monitor.rows[-1][0] >= end:
+            return
+        check_alive(children)
+        now = time.monotonic()
+        silent_since = monitor.last_at if monitor.last_at is not None else resumed_at
+        if now - silent_since > STALL_TIMEOUT:
+            where = (f'after t = {monitor.rows[-1][0]:.6g} s' if monitor.rows
+                     else 'since the start')
+            raise RunError(f'no state on {STATE_TOPIC} for {STALL_TIMEOUT:g} s {where} '
+                           f'(see the logs in {os.path.dirname(children[0].log_path)})')
+        progress.update(monitor)
+        monitor.spin_once()
