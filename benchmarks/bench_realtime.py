@@ -139,7 +139,7 @@ def scenario(folder: str, name: str) -> Dict[str, float]:
 
 def controller_capacity(folder: str) -> Dict[str, float]:
     """Feed the controller states at ``FLOOD_RATE`` Hz; return its answered share and cost."""
-    from pingpong import cpu_seconds
+    from impact_sim_ros.orchestration.processes import cpu_seconds
 
     env = _environment()
     os.environ.update({name: env[name] for name in (

@@ -27,7 +27,6 @@ Run alone with ``.venv/bin/python benchmarks/run_all.py --only recorder`` (about
 """
 
 import os
-import signal
 import tempfile
 import time
 from typing import Callable, Dict, NamedTuple, Optional
@@ -37,8 +36,8 @@ from bench_ros import (
     SPIN_PERIOD, STATE_TOPIC)
 from impact_sim_ros.bag.reader import read_log
 from impact_sim_ros.contract import DIAGNOSTICS_TOPIC
+from impact_sim_ros.orchestration.processes import cpu_seconds
 import numpy as np
-from pingpong import cpu_seconds
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 CASE_FILE = os.path.join(os.path.dirname(HERE), 'config', 'case3.yaml')
@@ -131,10 +130,9 @@ def record_realtime_loop(context, log_dir: str, label: str, rate: float, duratio
             if watch is not None:
                 watch(pids)
             children.finished_ok.add('recorder')
-            recorder.send_signal(signal.SIGINT)
-            recorder.wait(RECORDER_STOP_TIMEOUT)
-            if recorder.returncode != 0:
-                raise BenchError(f'{label}: the recorder exited with {recorder.returncode}\n'
+            code = recorder.stop(RECORDER_STOP_TIMEOUT)
+            if code != 0:
+                raise BenchError(f'{label}: the recorder exited with {code}\n'
                                  f'{children.describe()}')
         finally:
             probe.close()

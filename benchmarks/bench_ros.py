@@ -40,16 +40,16 @@ import contextlib
 import json
 import os
 import random
-import signal
 import struct
-import subprocess
 import sys
 import tempfile
 import time
 from typing import Callable, Dict, List, Optional, Sequence
 
 from impact_sim_ros.contract import COMMAND_TOPIC, DIAGNOSTICS_TOPIC, PAUSE_SERVICE, STATE_TOPIC
-from impact_sim_ros.orchestration.processes import die_with_parent
+from impact_sim_ros.errors import CommandError
+from impact_sim_ros.orchestration.processes import (
+    Child, cpu_seconds, find_executable, stop_children)
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(HERE)
@@ -114,27 +114,28 @@ def isolated_dds():
 
 
 def executable(name: str) -> str:
-    """Return ``<prefix>/lib/impact_sim_ros/<name>``, found as ``ros2 run`` finds it."""
-    from ament_index_python.packages import get_package_prefix
-    path = os.path.join(get_package_prefix(PACKAGE), 'lib', PACKAGE, name)
-    if not (os.path.isfile(path) and os.access(path, os.X_OK)):
-        raise BenchError(f'{path} is not an executable file (run `make venv`)')
-    return path
+    """Return the executable ``name`` of the package, found as ``ros2 run`` finds it."""
+    try:
+        return find_executable(name)
+    except CommandError as error:
+        raise BenchError(f'{error} (run `make venv`)') from None
 
 
 class Children:
     """
     The processes of one part of the benchmark, each logging to a file of its own.
 
-    A context manager: on leaving, every process still running gets SIGINT (in the reverse
-    start order), then ``STOP_TIMEOUT`` s, then SIGKILL.
+    Each is an ``impact_sim_ros.orchestration.processes.Child``.
+
+    A context manager: on leaving, every process still running is stopped as ``impact-sim
+    run`` stops its own (``stop_children``: reverse start order, SIGINT, ``STOP_TIMEOUT`` s,
+    SIGKILL).
     """
 
     def __init__(self, log_dir: str, label: str):
         self.log_dir = log_dir
         self.label = label
-        self.processes: List[subprocess.Popen] = []
-        self.names: List[str] = []
+        self.processes: List[Child] = []
         self.finished_ok: set = set()
 
     def __enter__(self):
@@ -147,45 +148,28 @@ class Children:
     def log_path(self, name: str) -> str:
         return os.path.join(self.log_dir, f'{self.label}-{name}.log')
 
-    def start(self, name: str, argv: Sequence[str]) -> subprocess.Popen:
-        env = dict(os.environ, PYTHONUNBUFFERED='1')
-        with open(self.log_path(name), 'wb') as log:
-            process = subprocess.Popen(
-                list(argv), env=env, stdin=subprocess.DEVNULL, stdout=log,
-                stderr=subprocess.STDOUT, process_group=0, preexec_fn=die_with_parent())
+    def start(self, name: str, argv: Sequence[str]) -> Child:
+        process = Child(name, argv, self.log_path(name))
         self.processes.append(process)
-        self.names.append(name)
         return process
 
     def log(self, name: str, last: Optional[int] = 3000) -> str:
         """Return the last ``last`` characters of a process's output (all of it if None)."""
-        try:
-            with open(self.log_path(name), 'rb') as stream:
-                text = stream.read().decode(errors='replace')
-                return text if last is None else text[-last:]
-        except OSError:
-            return ''
+        return next(process for process in self.processes if process.name == name).output(last)
 
     def describe(self) -> str:
-        return '\n'.join(f'--- {name} (exit code {process.poll()}) ---\n{self.log(name)}'
-                         for name, process in zip(self.names, self.processes))
+        return '\n'.join(f'--- {process.name} (exit code {process.poll()}) ---\n'
+                         f'{process.output(3000)}' for process in self.processes)
 
     def check(self) -> None:
         """Raise ``BenchError`` if a process exited that should still run."""
-        for name, process in zip(self.names, self.processes):
-            if name not in self.finished_ok and process.poll() is not None:
-                raise BenchError(f'{self.label}: {name} exited early\n{self.describe()}')
+        for process in self.processes:
+            if process.name not in self.finished_ok and process.poll() is not None:
+                raise BenchError(f'{self.label}: {process.name} exited early\n'
+                                 f'{self.describe()}')
 
     def stop_all(self) -> None:
-        for process in reversed(self.processes):
-            if process.poll() is None:
-                process.send_signal(signal.SIGINT)
-        for process in reversed(self.processes):
-            try:
-                process.wait(STOP_TIMEOUT)
-            except subprocess.TimeoutExpired:
-                process.kill()
-                process.wait()
+        stop_children(self.processes, timeout=STOP_TIMEOUT)
 
 
 # -- this process's node --------------------------------------------------------------------
@@ -325,7 +309,7 @@ def pingpong(log_dir: str, label: str) -> dict:
             time.sleep(0.1)
         lines = [line for line in children.log('ping', None).splitlines()
                  if line.startswith('{')]
-        if ping.returncode != 0 or not lines:
+        if ping.poll() != 0 or not lines:
             raise BenchError(f'{label}: ping failed\n{children.describe()}')
     return json.loads(lines[-1])
 
@@ -352,8 +336,6 @@ def _pingpong_figures(runs: Sequence[dict], prefix: str) -> Dict[str, float]:
 def lockstep(context, log_dir: str, name: str, plant_sim_time: bool,
              controller_sim_time: bool) -> Dict[str, float]:
     """Run one lockstep loop to its duration; return its steps/s, wall and CPU time."""
-    from pingpong import cpu_seconds
-
     label = f'lockstep-{name}'
     with Children(log_dir, label) as children:
         probe = Probe(context, children)
@@ -446,8 +428,6 @@ def realtime(context, log_dir: str, name: str, rate: float, priority: int) -> Di
     from sensor_msgs.msg import JointState
 
     from impact_sim_ros.ros.messages import LOOP_QOS
-    from pingpong import cpu_seconds
-
     label = f'realtime-{name}'
     stream = StateStream(rate)
     qos = QoSProfile(history=LOOP_QOS.history, depth=STATE_QUEUE_DEPTH,

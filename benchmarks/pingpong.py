@@ -20,8 +20,6 @@ from /proc, given ``--pong-pid``) and exits; ``pong`` runs until SIGINT.
 
 import argparse
 import json
-import math
-import os
 import sys
 import time
 from typing import Optional, Tuple
@@ -29,6 +27,7 @@ from typing import Optional, Tuple
 from builtin_interfaces.msg import Time
 from geometry_msgs.msg import WrenchStamped
 from impact_sim_ros.contract import JOINT_NAMES
+from impact_sim_ros.orchestration.processes import cpu_seconds
 from impact_sim_ros.ros.messages import LOOP_QOS
 import rclpy
 from rclpy.executors import ExternalShutdownException
@@ -41,18 +40,6 @@ FRAME = 'world'
 PERIOD_NS = 1_000_000  # the stamps of a 1 kHz plant
 RESEND_PERIOD = 0.2
 MATCH_TIMEOUT = 30.0
-
-
-def cpu_seconds(pid: Optional[int]) -> float:
-    """Return the CPU time (user + system, all threads) of process ``pid`` [s], or nan."""
-    if pid is None:
-        return math.nan
-    try:
-        with open(f'/proc/{pid}/stat') as stream:
-            fields = stream.read().rsplit(')', 1)[1].split()
-    except OSError:
-        return math.nan
-    return (int(fields[11]) + int(fields[12])) / os.sysconf('SC_CLK_TCK')
 
 
 class Finished(Exception):

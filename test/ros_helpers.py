@@ -13,8 +13,9 @@ Design
 - Every wait is a poll of a predicate with a deadline; discovery is awaited by counting matched
   endpoints or graph entries, never by a fixed sleep. While waiting, the processes the test
   started are watched: one that exits early fails the test at once, with its log.
-- Every process started by a harness is stopped by the harness finalizer (SIGINT, wait,
-  SIGKILL), also when the test fails.
+- Every process started by a harness is an ``impact_sim_ros.orchestration`` child, stopped
+  by the harness finalizer as ``impact-sim run`` stops its own (``stop_children``: in the
+  reverse start order, SIGINT, wait, SIGKILL), also when the test fails.
 """
 
 import math
@@ -27,12 +28,15 @@ import sys
 import time
 from typing import Callable, Dict, List, NamedTuple, Optional, Sequence
 
+# cpu_seconds: the tests take it from here.
+from impact_sim_ros.orchestration.processes import (  # noqa: F401
+    Child, cpu_seconds, find_executable, stop_children, STOP_TIMEOUT)
+
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 PACKAGE = 'impact_sim_ros'
 # The venv is the prefix the ROS wheels and this package's ament index entry are installed to.
 VENV_PREFIX = sys.prefix
 DOMAIN_ID_RANGE = (1, 101)
-STOP_TIMEOUT = 5.0
 ROS2_MISSING = ('the ROS 2 command-line tools are not on PATH (source a Jazzy installation, or '
                 '../shared/ros2-tools/install.sh DIR && source DIR/env.sh)')
 RESEND_AFTER = 2.0
@@ -66,10 +70,10 @@ def node_environment(extra: Optional[Dict[str, str]] = None) -> Dict[str, str]:
 
 
 def executable(name: str, prefix: Optional[str] = None) -> str:
-    """Return ``<prefix>/lib/impact_sim_ros/<name>`` as ``ros2 run`` finds it (ament index)."""
+    """Return the executable ``name`` of the package as ``ros2 run`` finds it (ament index)."""
     if prefix is None:
-        from ament_index_python.packages import get_package_prefix
-        prefix = get_package_prefix(PACKAGE)
+        return find_executable(name)
+    # A given prefix (a colcon install): the same layout, without the ament index.
     path = os.path.join(prefix, 'lib', PACKAGE, name)
     if not (os.path.isfile(path) and os.access(path, os.X_OK)):
         raise FileNotFoundError(f'{path} is not an executable file (run `make venv`)')
@@ -83,13 +87,6 @@ def ros2_run(name: str, env: Optional[Dict[str, str]] = None) -> List[str]:
     if ros2 is None:
         raise FileNotFoundError(f'no ros2 on PATH={path}')
     return [ros2, 'run', PACKAGE, name]
-
-
-def cpu_seconds(pid: int) -> float:
-    """Return the CPU time (user + system, all threads) process ``pid`` used so far [s]."""
-    with open(f'/proc/{pid}/stat') as stream:
-        fields = stream.read().rsplit(')', 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf('SC_CLK_TCK')
 
 
 def config_file(case: int) -> str:
@@ -108,68 +105,40 @@ def package_prefix(workspace) -> str:
 # -- processes ------------------------------------------------------------------------------
 
 
-class NodeProcess:
-    """A node started as a subprocess, its output in a log file."""
+class NodeProcess(Child):
+    """A node started as a subprocess (``orchestration.processes.Child``), its output in a log."""
 
     def __init__(self, name: str, argv: Sequence[str], env: Dict[str, str], log_dir: str,
                  new_session: bool = False):
-        self.name = name
-        self.argv = list(argv)
-        self.log_path = os.path.join(log_dir, f'{name}.log')
-        self.expected_running = True
-        self.interrupted = False
         # A launcher such as `ros2 run` does not pass a signal on to the node it started: like
         # a terminal's Ctrl-C, the signals then go to the process group it leads.
-        self.new_session = new_session
-        with open(self.log_path, 'wb') as log:
-            self.process = subprocess.Popen(self.argv, env=env, stdout=log,
-                                            stderr=subprocess.STDOUT,
-                                            stdin=subprocess.DEVNULL,
-                                            start_new_session=new_session)
+        super().__init__(name, argv, os.path.join(log_dir, f'{name}.log'), env=env,
+                         own_group=False, session=new_session)
+        self.expected_running = True
 
     @property
-    def pid(self) -> int:
-        return self.process.pid
+    def argv(self) -> List[str]:
+        return self.command
+
+    @property
+    def process(self) -> subprocess.Popen:
+        return self.popen
 
     def alive(self) -> bool:
-        return self.process.poll() is None
+        return self.poll() is None
 
     def log(self, last: int = 4000) -> str:
-        try:
-            with open(self.log_path, 'rb') as stream:
-                text = stream.read().decode(errors='replace')
-        except OSError:
-            return ''
-        return text[-last:]
+        return self.output(last)
 
     def interrupt(self) -> None:
         """Send SIGINT (the node's clean shutdown) if it is still running."""
         self.expected_running = False
-        if self.alive():
-            self.signal(signal.SIGINT)
-            self.interrupted = True
+        super().interrupt()
 
-    def signal(self, number: int) -> None:
-        """Send ``number`` to the process, or to its process group if it leads one."""
-        if self.new_session:
-            try:
-                os.killpg(self.pid, number)
-            except ProcessLookupError:
-                pass  # the group is gone: the process has exited
-        else:
-            self.process.send_signal(number)
-
-    def stop(self, timeout: float = STOP_TIMEOUT) -> Optional[int]:
+    def stop(self, timeout: float = STOP_TIMEOUT, urgent=None) -> Optional[int]:
         """SIGINT (unless sent already), wait, then SIGKILL; return the exit code."""
-        # Once only: a second SIGINT means "no waiting" to the recorder, which then drops
-        # what DDS still holds for it.
-        if not self.interrupted:
-            self.interrupt()
-        try:
-            return self.process.wait(timeout)
-        except subprocess.TimeoutExpired:
-            self.signal(signal.SIGKILL)
-            return self.process.wait(timeout)
+        self.expected_running = False
+        return super().stop(timeout, urgent)
 
     def describe(self) -> str:
         return (f'{self.name} (pid {self.pid}, exit code {self.process.poll()}): '
@@ -240,10 +209,8 @@ class Harness:
                 raise AssertionError(f'a node exited unexpectedly: {process.describe()}')
 
     def stop_all(self) -> Dict[str, Optional[int]]:
-        """Stop every process (SIGINT to all first, then wait and SIGKILL what remains)."""
-        for process in reversed(self.processes):
-            process.interrupt()
-        return {process.name: process.stop() for process in reversed(self.processes)}
+        """Stop every process as a run stops its own (``stop_children``); return the codes."""
+        return stop_children(self.processes, timeout=STOP_TIMEOUT)
 
     def close(self) -> None:
         try:

@@ -54,6 +54,7 @@ from typing import Callable, Dict, List, Optional, Sequence, TYPE_CHECKING
 from impact_sim_ros.cli import check_domain_id, one_line, ProgressLine, read_log_file
 from impact_sim_ros.contract import PARAMETER_EVENTS_TOPIC, ROSOUT_TOPIC, STATE_TOPIC
 from impact_sim_ros.errors import CommandError, ReplayError
+from impact_sim_ros.orchestration.signals import StopSignals
 from impact_sim_ros.ros.replayer import ACK_TIMEOUT, message_class, QUEUE_DEPTH, STALL_TIMEOUT
 import numpy as np
 
@@ -363,32 +364,6 @@ def load_plan(path: str, topics: Optional[Sequence[str]] = None,
 
 # -- ROS ----------------------------------------------------------------------------------
 
-class Signals:
-    """SIGINT and SIGTERM raise ``Stopped`` once (later ones are ignored); restored after."""
-
-    def __init__(self):
-        self.previous = {}
-        self.received: List[int] = []
-
-    def _handle(self, number, frame):
-        self.received.append(number)
-        if len(self.received) == 1:
-            raise Stopped(number)
-
-    def __enter__(self):
-        for number in (signal.SIGINT, signal.SIGTERM):
-            try:
-                self.previous[number] = signal.signal(number, self._handle)
-            except ValueError:  # not the main thread
-                pass
-        return self
-
-    def __exit__(self, *exc_info):
-        for number, handler in self.previous.items():
-            signal.signal(number, handler)
-        return False
-
-
 class Progress(ProgressLine):
     """The replay's progress: messages sent, log time reached, messages per second."""
 
@@ -460,7 +435,7 @@ def run(args) -> int:
     wall = None
     replayer = None
     progress = None
-    with Signals():
+    with StopSignals(raise_as=Stopped):
         try:
             import rclpy
             from rclpy.signals import SignalHandlerOptions

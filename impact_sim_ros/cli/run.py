@@ -63,10 +63,10 @@ from impact_sim_ros.cli import (
     one_line, positive_float, prepare_output, ProgressLine, scenario_from_args)
 from impact_sim_ros.errors import CommandError, RunError
 from impact_sim_ros.orchestration.closed_loop import (
-    follow, Interrupted, loop_processes, RECORDING_FILE, resume_plant, wait_until_ready)
-from impact_sim_ros.orchestration.processes import (
-    Child, find_executable, start_children, stop_children)
-from impact_sim_ros.orchestration.signals import Signals
+    follow, Interrupted, loop_processes, RECORDING_FILE, resume_plant, start_children,
+    wait_until_ready)
+from impact_sim_ros.orchestration.processes import Child, find_executable, stop_children
+from impact_sim_ros.orchestration.signals import StopSignals
 from impact_sim_ros.ros.monitor import Monitor
 
 NAME = 'run'
@@ -278,7 +278,7 @@ def run(args) -> int:
 
     failure = None
     completed = False
-    with Signals() as signals:
+    with StopSignals() as signals:
         import rclpy
         from rclpy.signals import SignalHandlerOptions
 
@@ -309,7 +309,7 @@ def run(args) -> int:
         finally:
             if progress is not None:
                 progress.end()
-            stop_children(children, signals, args.verbose)
+            stop_children(children, signals, verbose=args.verbose)
             if monitor is not None:
                 monitor.destroy()
             rclpy.try_shutdown(context=context)

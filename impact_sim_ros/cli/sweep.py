@@ -12,18 +12,17 @@ the rows the table has); exit code 130.
 """
 
 import argparse
-from contextlib import closing, contextmanager
+from contextlib import closing
 import os
-import signal
 import sys
-import threading
 import time
-from typing import Iterator, List
+from typing import List
 
 from impact_sim_ros.cli import (
     add_scenario_arguments, default_run_folder, positive_float, prepare_output, scenario_from_args)
 from impact_sim_ros.errors import ClusterError, CommandError, SweepError
 from impact_sim_ros.model.simulation import CONTROL_MODES
+from impact_sim_ros.orchestration.signals import StopSignals
 from impact_sim_ros.plotting.heatmap import HeatmapCollector, slice_indices, write_heatmaps
 from impact_sim_ros.sweep.cluster import connect, default_workers
 from impact_sim_ros.sweep.grid import Grid, PARAMETERS, parse_axis
@@ -193,49 +192,9 @@ def _folder(args, name: str) -> str:
     return folder
 
 
-class _Interrupts:
-    """
-    Turn SIGINT and SIGTERM into KeyboardInterrupt, but never inside ``deferred()``.
-
-    Writing a batch to the table and to the summary and heatmap collectors is one step: an
-    interrupt between the two would leave a summary that does not count rows the table has.
-    A signal that arrives inside ``deferred()`` is raised when it ends.
-    """
-
-    SIGNALS = (signal.SIGINT, signal.SIGTERM)
-
-    def __init__(self):
-        self.critical = False
-        self.pending = False
-
-    def _handle(self, signum, frame):
-        if self.critical:
-            self.pending = True
-        else:
-            raise KeyboardInterrupt
-
-    @contextmanager
-    def installed(self) -> Iterator['_Interrupts']:
-        if threading.current_thread() is not threading.main_thread():
-            yield self
-            return
-        previous = {number: signal.signal(number, self._handle) for number in self.SIGNALS}
-        try:
-            yield self
-        finally:
-            for number, handler in previous.items():
-                signal.signal(number, handler)
-
-    @contextmanager
-    def deferred(self) -> Iterator[None]:
-        self.critical = True
-        try:
-            yield
-        finally:
-            self.critical = False
-        if self.pending:
-            self.pending = False
-            raise KeyboardInterrupt
+def _interrupt(number: int) -> KeyboardInterrupt:
+    # Every signal: a second Ctrl-C also cuts the cluster's shutdown short.
+    return KeyboardInterrupt()
 
 
 def _progress_bar(args, total: int):
@@ -273,7 +232,7 @@ def run(args) -> int:
     writer = runner = None
     bar = _progress_bar(args, spec.size)
     try:
-        with _Interrupts().installed() as interrupts, connect(
+        with StopSignals(raise_as=_interrupt, every=True) as interrupts, connect(
                 workers=args.workers, scheduler=args.scheduler) as connection:
             description = connection.description
             writer = TableWriter(table_path, spec.columns)

@@ -6,6 +6,7 @@ plant is resumed and the run followed to its end.
 """
 
 import os
+import sys
 import time
 from typing import Dict, List, NamedTuple, Tuple
 
@@ -13,8 +14,9 @@ from impact_sim_ros.contract import (
     APPLIED_TOPIC, CLOCK_TOPIC, COMMAND_TOPIC, DIAGNOSTICS_TOPIC, PARAMETER_EVENTS_TOPIC,
     PAUSE_SERVICE, STATE_TOPIC)
 from impact_sim_ros.errors import RunError
-from impact_sim_ros.orchestration.processes import check_alive
-from impact_sim_ros.orchestration.signals import Signals
+from impact_sim_ros.orchestration.processes import (
+    check_alive, Child, find_executable, stop_children)
+from impact_sim_ros.orchestration.signals import StopSignals
 from impact_sim_ros.ros.monitor import Monitor
 
 RECORDING_FILE = 'recording.mcap'
@@ -115,11 +117,29 @@ def loop_processes(args, scenario, params_path: str) -> List[Process]:
     return [*before_plant, plant, *after_plant]
 
 
+def start_children(processes: List[Process], folder: str, verbose: bool) -> List[Child]:
+    """Start ``processes`` in order, each logging to ``<folder>/<name>.log``; stop all on error."""
+    children = []
+    try:
+        for process in processes:
+            command = [find_executable(process.executable), *process.ros_arguments]
+            child = Child(process.name, command, os.path.join(folder, f'{process.name}.log'),
+                          tee=True, verbose=verbose)
+            children.append(child)
+            if verbose:
+                print(f'started {process.name} (pid {child.pid}): {" ".join(command)}',
+                      file=sys.stderr, flush=True)
+    except BaseException:
+        stop_children(children, None, verbose=verbose)
+        raise
+    return children
+
+
 class Interrupted(Exception):
     """SIGINT or SIGTERM arrived while waiting."""
 
 
-def wait_until_ready(monitor: Monitor, processes, children, signals: Signals) -> float:
+def wait_until_ready(monitor: Monitor, processes, children, signals: StopSignals) -> float:
     started = time.monotonic()
     while True:
         if signals.first is not None:
@@ -139,7 +159,7 @@ def wait_until_ready(monitor: Monitor, processes, children, signals: Signals) ->
         monitor.spin_once()
 
 
-def resume_plant(monitor: Monitor, children, signals: Signals) -> None:
+def resume_plant(monitor: Monitor, children, signals: StopSignals) -> None:
     request = monitor._set_bool.Request(data=False)
     future = monitor.pause_client.call_async(request)
     started = time.monotonic()
@@ -156,7 +176,7 @@ def resume_plant(monitor: Monitor, children, signals: Signals) -> None:
         raise RunError(f'{PAUSE_SERVICE} refused to start the plant: {message}')
 
 
-def follow(monitor: Monitor, children, signals: Signals, progress, duration: float,
+def follow(monitor: Monitor, children, signals: StopSignals, progress, duration: float,
            rate: float) -> None:
     # The plant stops at the first tick within half a tick of the duration (its _done).
     end = duration - 0.5 / rate

@@ -1,27 +1,31 @@
 """
-The child processes of a run: found as ``ros2 run`` finds them, started, watched and stopped.
+Child processes: found as ``ros2 run`` finds them, started, watched and stopped. ROS-free.
 
-ROS-free: a child is a subprocess whose output goes to a log file; it gets SIGTERM should this
-process die without stopping it (Linux, ``die_with_parent``).
+The one home of process supervision for ``impact-sim run``, the tests (test/ros_helpers.py)
+and the benchmarks. A ``Child`` is a subprocess whose output goes to a log file; it gets
+SIGTERM should this process die without stopping it (Linux, ``die_with_parent``). Its stop is
+SIGINT (a node's clean shutdown), then SIGKILL after a timeout or at once on an urgent request
+(a second Ctrl-C); ``stop_children`` stops a run's children one by one in the reverse order of
+their start, so that the recorder, started first, sees every message of the others.
 """
 
 import collections
 import ctypes
+import math
 import os
 import signal
 import subprocess
 import sys
 import threading
 import time
-from typing import List, Optional, TYPE_CHECKING
+from typing import Callable, Dict, Optional, Sequence
 
 from impact_sim_ros.errors import CommandError, RunError
-from impact_sim_ros.orchestration.signals import Signals
-
-if TYPE_CHECKING:  # the process specs import this module
-    from impact_sim_ros.orchestration.closed_loop import Process
+from impact_sim_ros.orchestration.signals import StopSignals
 
 PACKAGE = 'impact_sim_ros'
+# The stderr lines a child keeps for its error message.
+KEPT_LINES = 20
 # Wall-clock limit of a child's stop after SIGINT [s].
 STOP_TIMEOUT = 5.0
 _PR_SET_PDEATHSIG = 1
@@ -92,32 +96,69 @@ def find_executable(executable: str, package: str = PACKAGE) -> str:
 
 
 class Child:
-    """A started process: its output goes to ``<folder>/<name>.log``, the last lines kept."""
+    """
+    A started process, its output (stdout and stderr) in the log file ``log_path``.
 
-    def __init__(self, process: 'Process', command: List[str], folder: str, verbose: bool):
-        self.name = process.name
-        self.command = command
+    Parameters
+    ----------
+    name : str
+        For messages.
+    command : sequence of str
+        The program and its arguments.
+    log_path : str
+        The log file, appended to.
+    env : dict, optional
+        The environment (default: this process's, with PYTHONUNBUFFERED=1).
+    tee : bool
+        Read stderr in a thread: into the log, the last lines kept (``last_line``), and echoed
+        on this process's stderr if ``verbose``.
+    own_group : bool
+        Start the process in a process group of its own: a Ctrl-C in the terminal then
+        reaches only this process, which stops the child in its turn.
+    session : bool
+        Start it in a session of its own, and send the signals to its process group: for a
+        launcher such as ``ros2 run``, which does not pass a signal on to the node it started.
+
+    Raises
+    ------
+    RunError
+        If the process cannot be started.
+
+    """
+
+    def __init__(self, name: str, command: Sequence[str], log_path: str, *,
+                 env: Optional[Dict[str, str]] = None, tee: bool = False,
+                 verbose: bool = False, own_group: bool = True, session: bool = False):
+        self.name = name
+        self.command = list(command)
+        self.log_path = log_path
         self.verbose = verbose
-        self.lines = collections.deque(maxlen=20)
-        self.log_path = os.path.join(folder, f'{process.name}.log')
-        self.log = open(self.log_path, 'ab', buffering=0)
-        environment = dict(os.environ, PYTHONUNBUFFERED='1')
+        self.session = session
+        self.interrupted = False
+        self.lines = collections.deque(maxlen=KEPT_LINES)
+        self.log_file = open(log_path, 'ab', buffering=0)
+        group = {'start_new_session': True} if session else (
+            {'process_group': 0} if own_group else {})
         try:
             self.popen = subprocess.Popen(
-                command, stdin=subprocess.DEVNULL, stdout=self.log, stderr=subprocess.PIPE,
-                env=environment, process_group=0, preexec_fn=die_with_parent())
+                self.command, stdin=subprocess.DEVNULL, stdout=self.log_file,
+                stderr=subprocess.PIPE if tee else subprocess.STDOUT,
+                env=env if env is not None else dict(os.environ, PYTHONUNBUFFERED='1'),
+                preexec_fn=die_with_parent(), **group)
         except OSError as error:
-            self.log.close()
-            raise RunError(f'cannot start {self.name} ({command[0]}): '
+            self.log_file.close()
+            raise RunError(f'cannot start {self.name} ({self.command[0]}): '
                            f'{error.strerror or error}') from None
         self.pid = self.popen.pid
-        self.reader = threading.Thread(target=self._read, name=f'{self.name}-stderr',
-                                       daemon=True)
-        self.reader.start()
+        self.reader = None
+        if tee:
+            self.reader = threading.Thread(target=self._read, name=f'{self.name}-stderr',
+                                           daemon=True)
+            self.reader.start()
 
     def _read(self):
         for raw in self.popen.stderr:
-            self.log.write(raw)
+            self.log_file.write(raw)
             line = raw.decode('utf-8', 'replace').rstrip()
             if line.strip():
                 self.lines.append(line)
@@ -128,8 +169,62 @@ class Child:
         """Return the exit code, or None while the process runs."""
         return self.popen.poll()
 
+    def signal(self, number: int) -> None:
+        """Send ``number`` to the process, or to its process group if it leads a session."""
+        if self.session:
+            try:
+                os.killpg(self.pid, number)
+            except ProcessLookupError:
+                pass  # the group is gone: the process has exited
+        elif self.popen.poll() is None:
+            self.popen.send_signal(number)
+
+    def interrupt(self) -> None:
+        """Send SIGINT, the node's clean shutdown, once (a second means "no waiting")."""
+        if self.poll() is None and not self.interrupted:
+            self.signal(signal.SIGINT)
+            self.interrupted = True
+
+    def stop(self, timeout: float = STOP_TIMEOUT,
+             urgent: Optional[Callable[[], bool]] = None) -> int:
+        """
+        Stop the process: SIGINT, then SIGKILL after ``timeout`` s; return the exit code.
+
+        ``urgent()``, polled while waiting, cuts the wait short when true.
+        """
+        if self.poll() is None:
+            self.interrupt()
+            deadline = time.monotonic() + timeout
+            while self.poll() is None and time.monotonic() < deadline:
+                if urgent is not None and urgent():
+                    break
+                try:
+                    self.popen.wait(timeout=0.05)
+                except subprocess.TimeoutExpired:
+                    pass
+            if self.poll() is None:
+                print(f'{self.name} (pid {self.pid}) did not stop after SIGINT: killing it',
+                      file=sys.stderr, flush=True)
+                self.signal(signal.SIGKILL)
+                self.popen.wait()
+        return self.popen.returncode
+
+    def output(self, last: Optional[int] = None) -> str:
+        """Return the log (its last ``last`` characters if given), '' if it cannot be read."""
+        if self.reader is not None and self.poll() is not None:
+            self.reader.join(timeout=2.0)
+        try:
+            with open(self.log_path, 'rb') as stream:
+                text = stream.read().decode(errors='replace')
+        except OSError:
+            return ''
+        return text if last is None else text[-last:]
+
     def last_line(self) -> str:
         """Return the process's last non-empty line of stderr, once all of it is read."""
+        if self.reader is None:
+            lines = [line for line in self.output().splitlines() if line.strip()]
+            return lines[-1].strip() if lines else '(no output)'
         self.reader.join(timeout=2.0)
         return self.lines[-1].strip() if self.lines else '(no output)'
 
@@ -145,57 +240,52 @@ class Child:
 
     def close(self):
         """Release the pipe and the log file (after the process has ended)."""
-        self.reader.join(timeout=2.0)
+        if self.reader is not None:
+            self.reader.join(timeout=2.0)
         if self.popen.stderr is not None:
             self.popen.stderr.close()
-        self.log.close()
+        self.log_file.close()
 
 
-def start_children(processes: List['Process'], folder: str, verbose: bool) -> List[Child]:
-    children = []
-    try:
-        for process in processes:
-            command = [find_executable(process.executable), *process.ros_arguments]
-            child = Child(process, command, folder, verbose)
-            children.append(child)
-            if verbose:
-                print(f'started {process.name} (pid {child.pid}): {" ".join(command)}',
-                      file=sys.stderr, flush=True)
-    except BaseException:
-        stop_children(children, None, verbose)
-        raise
-    return children
+def stop_children(children: Sequence[Child], signals: Optional[StopSignals] = None,
+                  timeout: float = STOP_TIMEOUT, verbose: bool = False) -> Dict[str, int]:
+    """
+    Stop each child in the reverse start order (``Child.stop``); return the exit codes by name.
 
+    A signal more than those ``signals`` had when the stop began (at least two in all: a
+    second Ctrl-C, or SIGTERM) cuts every wait short. The children are closed afterwards.
+    """
+    already = len(signals.received) if signals is not None else 0
 
-def stop_children(children: List[Child], signals: Optional[Signals], verbose: bool) -> None:
-    """SIGINT each child in the reverse start order, wait STOP_TIMEOUT s, then SIGKILL."""
-    urgent = len(signals.received) if signals is not None else 0
+    def urgent() -> bool:
+        return signals is not None and len(signals.received) > max(already, 1)
+
+    codes = {}
     for child in reversed(children):
-        if child.poll() is None:
-            child.popen.send_signal(signal.SIGINT)
-            deadline = time.monotonic() + STOP_TIMEOUT
-            while child.poll() is None and time.monotonic() < deadline:
-                # A second Ctrl-C (or SIGTERM) while stopping: no more waiting.
-                if signals is not None and len(signals.received) > max(urgent, 1):
-                    break
-                try:
-                    child.popen.wait(timeout=0.05)
-                except subprocess.TimeoutExpired:
-                    pass
-            if child.poll() is None:
-                print(f'{child.name} (pid {child.pid}) did not stop after SIGINT: killing it',
-                      file=sys.stderr, flush=True)
-                child.popen.kill()
-                child.popen.wait()
+        codes[child.name] = child.stop(timeout, urgent)
         if verbose:
             print(f'{child.name} (pid {child.pid}) {child.exit_text()}', file=sys.stderr,
                   flush=True)
     for child in children:
         child.close()
+    return codes
 
 
-def check_alive(children: List[Child]) -> None:
+def check_alive(children: Sequence[Child]) -> None:
+    """Raise ``RunError`` naming the first child that has exited, with its last line."""
     for child in children:
         if child.poll() is not None:
             raise RunError(f'{child.name} {child.exit_text()} before the end of the run: '
                            f'{child.last_line()} (see {child.log_path})')
+
+
+def cpu_seconds(pid: Optional[int]) -> float:
+    """Return the CPU time (user + system, all threads) of process ``pid`` [s], or nan."""
+    if pid is None:
+        return math.nan
+    try:
+        with open(f'/proc/{pid}/stat') as stream:
+            fields = stream.read().rsplit(')', 1)[1].split()
+    except OSError:
+        return math.nan
+    return (int(fields[11]) + int(fields[12])) / os.sysconf('SC_CLK_TCK')

@@ -48,7 +48,6 @@ and exit code 1.
 import json
 import os
 import queue
-import signal
 import sys
 import threading
 import time
@@ -61,6 +60,7 @@ from impact_sim_ros.contract import (
     APPLIED_TOPIC, CLOCK_TOPIC, COMMAND_TOPIC, DIAGNOSTICS_TOPIC, PARAMETER_EVENTS_TOPIC,
     PARAMETERS_METADATA, STATE_TOPIC, TOPIC_TYPES)
 from impact_sim_ros.errors import ImpactSimError, ParameterError, RecorderError
+from impact_sim_ros.orchestration.signals import StopSignals
 from impact_sim_ros.ros.entry import stop_requested
 from impact_sim_ros.ros.parameters import declare, ParameterSpec, validate_change
 from impact_sim_ros.ros.support import diagnostics, PolledGroup
@@ -612,38 +612,10 @@ class RecorderNode(Node):
         return 0
 
 
-class _StopSignals:
-    """SIGINT and SIGTERM as a flag with the time of the first (rclpy's handlers stay off)."""
-
-    def __init__(self):
-        self.count = 0
-        self.first_ns = 0
-
-    def install(self) -> None:
-        for number in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(number, self._handle)
-
-    def _handle(self, number, frame):
-        if not self.count:
-            self.first_ns = time.time_ns()
-        self.count += 1
-
-    @property
-    def requested(self) -> bool:
-        """Tell whether a stop signal came."""
-        return self.count > 0
-
-    @property
-    def urgent(self) -> bool:
-        """Tell whether a second signal came: no more waiting."""
-        return self.count > 1
-
-
 def main(args=None):
     # Not lifecycle.spin_node: rclpy's signal handlers would shut the context down at once,
     # and the messages DDS still holds for the recorder would be lost instead of written.
-    stop = _StopSignals()
-    stop.install()
+    stop = StopSignals().install()
     if stop_requested():
         return 0  # before the recorder's own handlers were in place
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
