@@ -278,8 +278,8 @@ def test_find_executable_as_ros2_run(tmp_path, monkeypatch):
 def test_contact_intervals_and_csv(tmp_path):
     rows = [(0.0, 0, 0, 0, 0, 0.0), (0.1, 0, 0, 0, 0, 2.5), (0.2, 0, 0, 0, 0, 1.0),
             (0.3, 0, 0, 0, 0, 0.0), (0.4, 0, 0, 0, 0, 3.0)]
-    assert run_verb.contact_intervals(rows) == [(0.1, 0.3), (0.4, None)]
-    assert run_verb.contact_intervals(rows[:1]) == []
+    assert run_verb.state_contact_spans(rows) == [(0.1, 0.3), (0.4, None)]
+    assert run_verb.state_contact_spans(rows[:1]) == []
     path = tmp_path / 'states.csv'
     exact = (0.1, -0.09999875008437074, 1 / 3, 1e-300, -0.0, 5e-324)
     run_verb.write_csv(str(path), [exact])

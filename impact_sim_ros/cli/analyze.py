@@ -12,6 +12,7 @@ up to its last complete record, with a warning on stderr.
 import json
 import os
 import sys
+from typing import List, NamedTuple, Optional
 
 from impact_sim_ros.cli import load_scenario_file, one_line, prepare_output, read_log_file
 from impact_sim_ros.errors import CommandError
@@ -75,46 +76,77 @@ def _plot(analysis, path) -> None:
                 impact_intervals(analysis), title=title, extra_panels=panels)
 
 
+class AnalyzeOptions(NamedTuple):
+    """What ``analyze_log`` does besides the summary: its parameters and files to write."""
+
+    params_file: Optional[str] = None
+    json: Optional[str] = None
+    plot: Optional[str] = None
+
+
 def run(args) -> int:
     """Carry out ``impact-sim analyze`` (see ``add_parser``) and return the exit code."""
-    if args.json is not None:
-        prepare_output(args.json, '--json')
-    if args.plot is not None:
-        prepare_output(args.plot, '--plot', suffix='.png')
-    if args.json is not None and args.plot is not None and (
-            os.path.abspath(args.json) == os.path.abspath(args.plot)):
-        raise CommandError(f'--json and --plot name the same file {args.json}')
-    scenario = _scenario(args.params_file)
-    log = _read(args.log)
+    options = AnalyzeOptions(params_file=args.params_file, json=args.json, plot=args.plot)
+    return analyze_log(args.log, options, args.handler_prog)
+
+
+def analyze_log(path: str, options: AnalyzeOptions, prog: str) -> int:
+    """
+    Analyse the log at ``path``: warnings on stderr, the summary and the files on stdout.
+
+    Returns
+    -------
+    int
+        0 when V decreases, ``DEGRADED`` or ``VIOLATED`` otherwise.
+
+    Raises
+    ------
+    CommandError
+        For an option or a log that cannot be used (one line).
+
+    """
+    if options.json is not None:
+        prepare_output(options.json, '--json')
+    if options.plot is not None:
+        prepare_output(options.plot, '--plot', suffix='.png')
+    if options.json is not None and options.plot is not None and (
+            os.path.abspath(options.json) == os.path.abspath(options.plot)):
+        raise CommandError(f'--json and --plot name the same file {options.json}')
+    scenario = _scenario(options.params_file)
+    log = _read(path)
     from impact_sim_ros.analysis.log_analysis import analyze
     try:
         analysis = analyze(log, scenario)
     except ValueError as error:
         raise CommandError(error) from None
     except Exception as error:  # never a traceback for a strange log
-        raise CommandError(f'{args.log}: cannot analyse the log: {type(error).__name__}: '
+        raise CommandError(f'{path}: cannot analyse the log: {type(error).__name__}: '
                            f'{error}') from None
-    prog = args.handler_prog
     for warning in analysis.warnings:
         print(f'{prog}: warning: {one_line(warning)}', file=sys.stderr)
-    written = []
-    if args.json is not None:
-        try:
-            with open(args.json, 'w', encoding='utf-8') as stream:
-                json.dump(analysis.to_json(), stream, indent=2, allow_nan=False)
-                stream.write('\n')
-        except OSError as error:
-            raise CommandError(f'--json {args.json}: {error.strerror or error}') from None
-        written.append(args.json)
-    if args.plot is not None:
-        try:
-            _plot(analysis, args.plot)
-        except OSError as error:
-            raise CommandError(f'--plot {args.plot}: {error.strerror or error}') from None
-        written.append(args.plot)
+    written = _write(analysis, options)
     print(analysis.summary())
-    for path in written:
-        print(f'wrote:          {path}')
+    for written_path in written:
+        print(f'wrote:          {written_path}')
     if analysis.ok:
         return 0
     return DEGRADED if analysis.verdict == 'degraded' else VIOLATED
+
+
+def _write(analysis, options: AnalyzeOptions) -> List[str]:
+    written = []
+    if options.json is not None:
+        try:
+            with open(options.json, 'w', encoding='utf-8') as stream:
+                json.dump(analysis.to_json(), stream, indent=2, allow_nan=False)
+                stream.write('\n')
+        except OSError as error:
+            raise CommandError(f'--json {options.json}: {error.strerror or error}') from None
+        written.append(options.json)
+    if options.plot is not None:
+        try:
+            _plot(analysis, options.plot)
+        except OSError as error:
+            raise CommandError(f'--plot {options.plot}: {error.strerror or error}') from None
+        written.append(options.plot)
+    return written

@@ -59,8 +59,9 @@ import sys
 from typing import List, Optional, Tuple
 
 from impact_sim_ros.cli import (
-    add_scenario_arguments, analyze as analyze_verb, check_domain_id, default_run_folder,
+    add_scenario_arguments, check_domain_id, default_run_folder,
     one_line, positive_float, prepare_output, ProgressLine, scenario_from_args)
+from impact_sim_ros.cli.analyze import analyze_log, AnalyzeOptions
 from impact_sim_ros.errors import CommandError, RunError
 from impact_sim_ros.orchestration.closed_loop import (
     follow, Interrupted, loop_processes, RECORDING_FILE, resume_plant, start_children,
@@ -200,7 +201,7 @@ class Progress(ProgressLine):
 
 # -- results ------------------------------------------------------------------------------
 
-def contact_intervals(rows) -> List[Tuple[float, Optional[float]]]:
+def state_contact_spans(rows) -> List[Tuple[float, Optional[float]]]:
     """Return (start, end) of each run of states with fw != 0; end None if still in contact."""
     intervals = []
     start = None
@@ -242,7 +243,7 @@ def summary(monitor: Monitor, scenario, args) -> str:
         steps = (len(rows) - 1) / wall
         lines.append(f'achieved:       {steps:.0f} steps/s over {wall:.3g} s of wall time '
                      f'({(rows[-1][0] - rows[0][0]) / wall:.3g} x real time)')
-    intervals = contact_intervals(rows)
+    intervals = state_contact_spans(rows)
     if not intervals:
         lines.append('contact:        none (fw = 0 in every state)')
     else:
@@ -356,12 +357,11 @@ def _analyze_recording(children, folder: str, args) -> int:
         print(f'{_prog(args)}: error: recorder {recorder.exit_text()}: {recorder.last_line()} '
               f'(see {recorder.log_path})', file=sys.stderr)
         return 1
-    request = argparse.Namespace(
-        log=log_path, params_file=None, json=os.path.join(folder, ANALYSIS_JSON),
-        plot=os.path.join(folder, ANALYSIS_PLOT), handler_prog=_prog(args))
+    options = AnalyzeOptions(json=os.path.join(folder, ANALYSIS_JSON),
+                             plot=os.path.join(folder, ANALYSIS_PLOT))
     print(f'wrote:          {log_path}', flush=True)
     try:
-        analyze_verb.run(request)
+        analyze_log(log_path, options, _prog(args))
         return 0
     except CommandError as error:
         print(f'{_prog(args)}: error: analysis of {log_path}: {one_line(error)}',
