@@ -112,8 +112,10 @@ class NodeProcess(Child):
                  new_session: bool = False):
         # A launcher such as `ros2 run` does not pass a signal on to the node it started: like
         # a terminal's Ctrl-C, the signals then go to the process group it leads.
-        super().__init__(name, argv, os.path.join(log_dir, f'{name}.log'), env=env,
-                         own_group=False, session=new_session)
+        log_path = os.path.join(log_dir, f'{name}.log')
+        # A new log: a test that clears its processes starts the same names again.
+        open(log_path, 'wb').close()
+        super().__init__(name, argv, log_path, env=env, own_group=False, session=new_session)
         self.expected_running = True
 
     @property
