@@ -35,7 +35,7 @@ import tempfile
 import time
 from typing import Dict
 
-from impact_sim_ros.analysis.log_analysis import analyze
+from impact_sim_ros.analysis import analyze
 from impact_sim_ros.bag.reader import read_log
 from impact_sim_ros.contract import CLOCK_TOPIC, COMMAND_TOPIC, STATE_TOPIC
 from impact_sim_ros.model.plant import tick_stamp_ns

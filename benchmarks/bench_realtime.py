@@ -90,7 +90,7 @@ def _plant_diagnostics(path: str) -> Dict[str, str]:
 
 def scenario(folder: str, name: str) -> Dict[str, float]:
     """Run one ``impact-sim run`` scenario and return its figures."""
-    from impact_sim_ros.analysis.log_analysis import analyze
+    from impact_sim_ros.analysis import analyze
     from impact_sim_ros.bag.reader import read_log
     from impact_sim_ros.contract import APPLIED_FRESH
 

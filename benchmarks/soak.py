@@ -26,7 +26,7 @@ from typing import Dict, List
 
 from bench_recorder import loss_figures, record_realtime_loop
 from bench_ros import isolated_dds
-from impact_sim_ros.analysis.log_analysis import analyze
+from impact_sim_ros.analysis import analyze
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 DEFAULT_OUTPUT = os.path.join(os.path.dirname(HERE), 'bench-results.json')

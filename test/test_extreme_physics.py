@@ -12,10 +12,11 @@ import math
 import signal
 
 from hypothesis import given, settings, strategies as st
+from impact_sim_ros.analysis.decrease import check_decrease
 from impact_sim_ros.cli.main import main
 from impact_sim_ros.errors import IntegrationError
 from impact_sim_ros.model.integrate.integrator import Integrator, sampled_constants
-from impact_sim_ros.model.lyapunov import check_decrease, HERTZ_WEIGHT
+from impact_sim_ros.model.lyapunov import HERTZ_WEIGHT
 from impact_sim_ros.model.params import InitialState
 from impact_sim_ros.model.plant import Plant
 from impact_sim_ros.model.scenario import preset, Scenario

@@ -18,7 +18,7 @@ import signal
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import WrenchStamped
-from impact_sim_ros.analysis.log_analysis import analyze
+from impact_sim_ros.analysis import analyze
 from impact_sim_ros.bag.reader import read_log
 from impact_sim_ros.contract import COMMAND_TOPIC, DIAGNOSTICS_TOPIC, STATE_TOPIC
 import pytest

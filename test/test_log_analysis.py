@@ -17,11 +17,11 @@ Tolerances used here, and why:
 
 import json
 
-from impact_sim_ros.analysis.log_analysis import analyze
+from impact_sim_ros.analysis import analyze
+from impact_sim_ros.analysis.decrease import check_decrease
 from impact_sim_ros.bag.reader import read_log
 from impact_sim_ros.errors import AnalysisError
 from impact_sim_ros.model.control import control_force
-from impact_sim_ros.model.lyapunov import check_decrease
 from impact_sim_ros.model.params import ControllerGains
 from impact_sim_ros.model.plant import Plant
 from impact_sim_ros.model.scenario import preset, Scenario
@@ -293,7 +293,7 @@ def test_realtime_commands_count_from_their_receipt(tmp_path):
     run = realtime_run(preset(2), 2.0, answer_latency=0.02)
     late = analyse_run(run, tmp_path / 'late.mcap', mode='realtime')
     # Explained, though degraded: a 20-tick delay in case 2 (no dampers) undoes half of what
-    # the collisions dissipate (module docstring of log_analysis: 0.52).
+    # the collisions dissipate (module docstring of analysis.loop_figures: 0.52).
     assert late.violation_count == 0
     assert late.verdict == 'degraded' and late.loop['degraded_by'] == ['hold_share']
     shifted = run.copy(command_receipt_ns=run.command_receipt_ns + 30_000_000)
@@ -337,7 +337,7 @@ class _Samples:
 
 
 def test_command_outages_follow_the_plants_rule():
-    from impact_sim_ros.analysis.log_analysis import command_outages
+    from impact_sim_ros.analysis.loop_figures import command_outages
     ticks = np.arange(400)
     # States every 1 ms of wall time; each answered 0.4 ms later, except states 100..249
     # (the controller dead), and a 70 ms stall of the plant itself after state 300.

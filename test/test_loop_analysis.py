@@ -21,8 +21,8 @@ Tolerances used here, and why:
 
 import math
 
-from impact_sim_ros.analysis import log_analysis
-from impact_sim_ros.analysis.log_analysis import analyze, DEGRADED_SHARE, HEALTHY_SHARE
+from impact_sim_ros.analysis import analyze, DEGRADED_SHARE, HEALTHY_SHARE, hold_curves, hold_note
+from impact_sim_ros.analysis import loop_figures
 from impact_sim_ros.bag.reader import read_log
 from impact_sim_ros.contract import APPLIED_FRESH, APPLIED_NONE, APPLIED_STALE, APPLIED_TOPIC
 from impact_sim_ros.model.scenario import preset
@@ -135,7 +135,7 @@ def test_the_hold_share_threshold_is_the_boundary(loops, folder, monkeypatch, fa
                                                   verdict):
     # The healthy log's own share as the threshold, just below and just above it.
     share = loops[1][1].loop['hold_share']
-    monkeypatch.setattr(log_analysis, 'DEGRADED_SHARE', factor * share)
+    monkeypatch.setattr(loop_figures, 'DEGRADED_SHARE', factor * share)
     analysis = analyze(read_log(str(folder / 'case3_d1.mcap')))
     assert analysis.verdict == verdict
 
@@ -144,7 +144,7 @@ def test_the_hold_share_threshold_is_the_boundary(loops, folder, monkeypatch, fa
 def test_growth_of_V_alone_makes_a_loop_degraded(folder, loops, monkeypatch, delay, verdict):
     # With the share rule off, the growth rule alone: at d = 300 V grows (244x), at d = 100 it
     # still falls (to 0.02 V(0)).
-    monkeypatch.setattr(log_analysis, 'DEGRADED_SHARE', math.inf)
+    monkeypatch.setattr(loop_figures, 'DEGRADED_SHARE', math.inf)
     analysis = analyze(read_log(str(folder / f'case3_d{delay}.mcap')))
     assert analysis.verdict == verdict
     assert analysis.loop['degraded_by'] == (['V_grew'] if verdict == 'degraded' else [])
@@ -293,14 +293,14 @@ def test_an_infinite_share_is_degraded_and_said_so(tmp_path):
 
 def test_hold_curves_end_at_the_sums(loops):
     analysis = loops[1][100]
-    curves = dict(log_analysis.hold_curves(analysis))
+    curves = dict(hold_curves(analysis))
     work = curves['hold work (running sum)']
     taken = curves['dissipated (running sum)']
     assert work.shape == taken.shape == analysis.t.shape
     np.testing.assert_allclose([work[-1], taken[-1]],
                                [analysis.loop['hold_work'], analysis.loop['dissipated']],
                                rtol=1e-9)
-    note = log_analysis.hold_note(analysis)
+    note = hold_note(analysis)
     assert 'verdict degraded' in note and 'hold share 0.85' in note
 
 

@@ -4,9 +4,9 @@ import math
 
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
+from impact_sim_ros.analysis.decrease import check_decrease
 from impact_sim_ros.model.lyapunov import (
-    check_decrease, contact_force, contact_state, dissipation, Equilibrium, equilibrium,
-    lyapunov)
+    contact_force, contact_state, dissipation, Equilibrium, equilibrium, lyapunov)
 from impact_sim_ros.model.params import ControllerGains, PlantParams
 import numpy as np
 import pytest

@@ -21,7 +21,7 @@ import subprocess
 import sys
 
 from diagnostic_msgs.msg import DiagnosticArray
-from impact_sim_ros.analysis.log_analysis import analyze
+from impact_sim_ros.analysis import analyze
 from impact_sim_ros.bag.reader import read_log
 from impact_sim_ros.contract import (
     APPLIED_FRESH, APPLIED_NONE, APPLIED_STALE, DIAGNOSTICS_TOPIC, STATE_TOPIC)

@@ -16,7 +16,7 @@ first: re-record with ``make test-data``.
 import json
 import os
 
-from impact_sim_ros.analysis.log_analysis import analyze
+from impact_sim_ros.analysis import analyze
 from impact_sim_ros.bag.reader import read_log
 from impact_sim_ros.cli.main import main
 from impact_sim_ros.contract import COMMAND_TOPIC, STATE_TOPIC

@@ -3,7 +3,8 @@
 import math
 
 from hypothesis import example, given, HealthCheck, settings, strategies as st
-from impact_sim_ros.model.lyapunov import check_decrease, dissipation, equilibrium
+from impact_sim_ros.analysis.decrease import check_decrease
+from impact_sim_ros.model.lyapunov import dissipation, equilibrium
 from impact_sim_ros.model.params import ControllerGains, InitialState, PlantParams
 from impact_sim_ros.model.scenario import preset, Scenario
 from impact_sim_ros.model.simulation import output_grid, simulate

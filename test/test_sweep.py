@@ -5,7 +5,7 @@ import json
 import math
 
 from hypothesis import given, settings, strategies
-from impact_sim_ros.model.lyapunov import check_decrease, settle_time
+from impact_sim_ros.analysis.decrease import check_decrease, settle_time
 from impact_sim_ros.model.scenario import preset
 from impact_sim_ros.model.simulation import simulate
 from impact_sim_ros.plotting.heatmap import draw_heatmap, HeatmapCollector, slice_indices

@@ -2,7 +2,7 @@
 ``impact-sim analyze``: the Lyapunov analysis of a recorded MCAP log (no ROS needed).
 
 Reads ``LOG.mcap`` (``impact_sim_ros.bag.reader``), analyses it
-(``impact_sim_ros.analysis.log_analysis``), prints a summary, and optionally writes the full result
+(``impact_sim_ros.analysis``), prints a summary, and optionally writes the full result
 as JSON and a figure. Exit code 0 when V decreases, 1 when the check finds a violation or the
 loop is degraded (its held force undoes more than ``DEGRADED_SHARE`` of the damping, or V
 grew), 2 when the log (or an option) is unusable. A truncated log (killed recorder) is analysed
@@ -61,7 +61,7 @@ def _read(path):
 
 
 def _plot(analysis, path) -> None:
-    from impact_sim_ros.analysis.log_analysis import (
+    from impact_sim_ros.analysis import (
         dvdt_curves, hold_curves, hold_note, impact_intervals)
     from impact_sim_ros.plotting.figures import Panel, plot_arrays
     plant = analysis.params['plant']
@@ -86,7 +86,7 @@ def run(args) -> int:
         raise CommandError(f'--json and --plot name the same file {args.json}')
     scenario = _scenario(args.params_file)
     log = _read(args.log)
-    from impact_sim_ros.analysis.log_analysis import analyze
+    from impact_sim_ros.analysis import analyze
     try:
         analysis = analyze(log, scenario)
     except ValueError as error:

@@ -43,7 +43,7 @@ terminal reaches only this process, which stops them in that order; on Linux the
 SIGTERM if this process dies without stopping them (PR_SET_PDEATHSIG).
 
 Results: ``states.csv`` (the states this node received) and, after a complete run, the
-analysis of the recording (``impact_sim_ros.analysis.log_analysis``, as ``impact-sim analyze``):
+analysis of the recording (``impact_sim_ros.analysis``, as ``impact-sim analyze``):
 its summary printed, ``analysis.json`` and ``analysis.png`` beside the log. The verdict does
 not change the exit code (0 for a complete run; ``impact-sim analyze LOG`` exits 1 on a
 violation or a degraded loop): a realtime run's verdict depends on the machine it ran on as

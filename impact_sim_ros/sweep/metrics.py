@@ -6,11 +6,11 @@ sampled at the output rate and the exact contact intervals of the ``SimulationRe
 
 verdict, max_increase, t_max_increase
     Whether V decreases and the largest ``V[k+1] - V[k]``. In continuous control V' <= 0
-    holds along the solution, and ``lyapunov.check_decrease`` checks it sample by sample. In
+    holds along the solution, and ``decrease.check_decrease`` checks it sample by sample. In
     sampled control V legitimately rises by the work of the held force, so the trajectory goes
-    through the log analysis (``log_analysis.analyze``) as the lockstep log the ROS loop would
+    through the log analysis (``analysis.analyze``) as the lockstep log the ROS loop would
     record, which accepts exactly that work; it calls the point ``'degraded'`` when that work
-    adds up to more than ``log_analysis.DEGRADED_SHARE`` of the dissipation or V grew (the
+    adds up to more than ``loop_figures.DEGRADED_SHARE`` of the dissipation or V grew (the
     sampled loop undoes the damping: a low rate, or no damping to speak of, as in case 1).
     ``'diverged'``: the state or V left the floating point range (the integrator could not
     follow it); ``'undefined'``: k1 + Kp <= 0, so there is no Lyapunov function (13).
@@ -40,11 +40,12 @@ from dataclasses import dataclass
 import math
 from typing import Dict, Optional, Tuple
 
-from impact_sim_ros.analysis.log_analysis import analyze, contact_fraction
+from impact_sim_ros.analysis import analyze
+from impact_sim_ros.analysis.decrease import check_decrease, contact_fraction, SETTLE_FRACTION
+from impact_sim_ros.analysis.decrease import settle_time
 from impact_sim_ros.bag.reader import (
     CommandSamples, RecordedLog, RecordedParameters, StateSamples)
-from impact_sim_ros.model.lyapunov import check_decrease, dissipation, SETTLE_FRACTION
-from impact_sim_ros.model.lyapunov import settle_time
+from impact_sim_ros.model.lyapunov import dissipation
 from impact_sim_ros.model.params import stability_conditions
 import numpy as np
 

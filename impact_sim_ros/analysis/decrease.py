@@ -1,0 +1,467 @@
+"""
+The decrease checks of V: on a sampled V alone, and with the force held in each tick.
+
+``check_decrease`` checks that a sampled V(t) never increases by more than a tolerance (the
+continuous-control statement V' <= 0); ``settle_time`` says when V settles. The check of a
+sampled loop (``_analyse_segment``, one segment of ``analyze``) is this:
+
+Sampled control and the decrease check
+--------------------------------------
+The ROS loop holds the force ``F_k`` computed from state k over the tick ``[t_k, t_k+1]``. With
+a held force V is not non-increasing: along the trajectory
+
+    dV/dt = -D(x) + 2 x1' (F_k - f_law(x(t)))
+
+where D is the sum of the dissipation terms (14)/(20) (``lyapunov.dissipation``) and
+``f_law = -Kp (x1 - xd) - Kv x1' - Kf fw x1'``. The second term, the control-work mismatch,
+is positive on average: a zero-order-held spring lags by half a tick and pumps energy in, about
+``Kp x1'^2 h^2`` per tick (case 2 between impacts gains V steadily in sampled control). The
+conditions (13)-(22) make D >= 0, so the correct per-sample statement is
+
+    V(t_k+1) - V(t_k) <= M_k,      M_k = integral over the tick of 2 x1' (F_k - f_law).
+
+M_k is known almost in closed form. Because V = 2 E_plant + Kp (x1 - xd)^2 + const (E_plant the
+plant's mechanical energy) and the held force does the work ``F_k (x1(t_k+1) - x1(t_k))``:
+
+    M_k = 2 F_k dx1 + Kp ((x1_k+1 - xd)^2 - (x1_k - xd)^2) + integral 2 (Kv + Kf fw) x1'^2
+        = dx1 (Kp dx1 + 2 (F_k - f_law(x_k)) - 2 (Kv + Kf fw_k) x1'_k) + integral ...
+
+exactly, whatever happens inside the tick (contact or not). Only the last integral, the
+controller's own dissipation, needs a quadrature; it is taken by the trapezoid rule from the two
+samples. The check is therefore ``excess_k = dV_k - M_k <= tolerance_k``. For a correct log
+``excess_k = -(integral of the plant's passive dissipation 2 c1 x1'^2 + 2 c2 x2'^2 +
+2 p H u^(3/2) u'^2) - (trapezoid of the controller's) <= 0``, up to rounding and the
+integrator's error; a violation is energy that neither the held force nor the model's terms
+explain (a bug, a corrupted log, a gain breaking (15)/(18), a return into contact at positive
+penetration).
+
+Tolerance
+---------
+``tolerance_k`` is the sum of three bounds, evaluated at the log's own magnitudes:
+
+1. Rounding of V at both samples and of M_k. V is a sum of five non-negative terms, each a
+   square of a state difference (x1 - x1*, x2 - x2*, u) times a constant. Every term carries a
+   few ulps of itself, and the subtractions carry ``eps |x|`` each, which the squares amplify by
+   their gradient: ``|dV| <= eps (8 V + 2 (k1+Kp) |x1-x1*| |x1| + 2 k2 |x2-x2*| |x2|
+   + 2 |H u^(3/2) - fw*| (|x1| + |x2|))``; the bound used is twice that per sample, plus
+   ``8 eps`` times the magnitudes in M_k (``|dx1| (|F_k| + |f_law| terms)`` and the trapezoid).
+2. The integrator. The plant integrates each tick with DOP853 at ``rtol``/``atol`` (the core
+   ``Plant`` defaults 1e-10 / 1e-13 unless the log's parameters say otherwise), so each state
+   component at the end of a tick may be off by ``rtol |x_i| + atol`` per step. ``excess``
+   depends on the end state through the plant's energy gradient
+   ``(2 (k1 x1 + H u^(3/2) - F_k), 2 m1 x1', 2 (k2 x2 - H u^(3/2)), 2 m2 x2')``; the bound is
+   that gradient times the per-component error, times 8 (2 because the error norm is an RMS
+   over four components, 4 steps per tick) for ticks up to 5 ms, proportionally more for
+   longer ticks. In Table 1 the plant takes about one DOP853 step per 1-ms contact tick and at
+   most 6 per 20-ms tick; the largest excess of a lockstep log is 7e-5 of this bound at 1 kHz
+   and 0.07 at 50 Hz (case 1, the one without any dissipation to hide behind).
+3. The trapezoid of the controller's dissipation, only when Kv < 0 or Kf < 0 (then that
+   integral has no sign and its quadrature error matters): ``(2/3) h |Kv-| (dx1'^2 +
+   |x1'| |d^2 x1'|)``, from the trapezoid error ``h^3/12 (x1'^2)''``.
+
+For Table 1 at 1 kHz the tolerance is at most ~4e-9 V(0) (1e-9 J; median 1e-12 to 4e-10 J):
+any increase of physical size is caught, while the ZOH increases of V itself (up to 4e-6 J per
+tick in cases 1 and 2) are explained by M_k and not flagged. The check does not see an anomaly
+smaller than the tick's own dissipation (V still falls): the energy balance residual does.
+
+Energy balance
+--------------
+``residual_k = dV_k + T_k[D] - M_k`` with ``T_k`` the trapezoid over the tick, the contact
+terms only over the part of the tick in contact (the crossing interpolated linearly). Its
+running sum compared with V(0) of the segment is ``max_residual_rel``; it is the quadrature
+error of the passive dissipation and shrinks as h^2. A tick where contact ends by the velocity
+condition (u > 0 at both samples) drops the Hertz term of V at once (Appendix 2); its residual is
+reported as ``jump_loss`` and left out of the running sum.
+"""
+
+from dataclasses import dataclass
+import inspect
+import math
+from typing import Dict, List, Optional, Tuple
+
+from impact_sim_ros.analysis.held_force import (
+    _Held, _held_forces, _newest_receivable, _realtime_forces)
+from impact_sim_ros.analysis.trajectory import Segment
+from impact_sim_ros.errors import ParameterError
+from impact_sim_ros.model.lyapunov import (
+    contact_force, contact_state, dissipation, equilibrium, lyapunov)
+from impact_sim_ros.model.params import require_real
+from impact_sim_ros.model.plant import Plant
+import numpy as np
+
+EPS = float(np.finfo(float).eps)
+# A step between stamps longer than this many median periods is a gap in the log.
+GAP_FACTOR = 1.5
+# Safety factors of the tolerance (see the module docstring).
+ROUNDING_FACTOR = 16.0
+INTEGRATOR_FACTOR = 8.0
+# Ticks up to this long [s] get the budget of 4 integrator steps; longer ones proportionally more.
+STEP_BUDGET_PERIOD = 0.005
+_PLANT_DEFAULTS = inspect.signature(Plant.__init__).parameters
+DEFAULT_RTOL = float(_PLANT_DEFAULTS['rtol'].default)
+DEFAULT_ATOL = float(_PLANT_DEFAULTS['atol'].default)
+# Rounding budget of the default atol of check_decrease, in units of eps * max|V|.
+_ROUNDING_ULPS = 64.0
+
+
+@dataclass(frozen=True)
+class DecreaseCheck:
+    """
+    Verdict of ``check_decrease`` on a sampled V(t).
+
+    Attributes
+    ----------
+    verdict : str
+        ``'decrease'`` if no sample-to-sample increase exceeds ``tolerance``, else
+        ``'violated'``.
+    tolerance : float
+        Largest increase of V between two samples that is accepted [same unit as V].
+    violations : list of (float, float)
+        ``(t[k+1], V[k+1] - V[k])`` for every increase above ``tolerance``.
+    max_increase : (float, float)
+        ``(t[k+1], V[k+1] - V[k])`` of the largest difference, violation or not (negative when
+        V decreases at every sample).
+    jumps_down : list of float
+        ``t[k+1]`` where contact ends while ``u > 0`` at both samples: the velocity condition
+        ended it and V may drop by the Hertz term (Appendix 2). Empty without ``contact``/``u``.
+    jumps_up : list of float
+        ``t[k+1]`` where contact starts while ``u > 0`` at both samples: a return into contact
+        at positive penetration, which the paper argues never happens. Reported, but a
+        violation only if the increase exceeds ``tolerance``.
+
+    """
+
+    verdict: str
+    tolerance: float
+    violations: List[Tuple[float, float]]
+    max_increase: Tuple[float, float]
+    jumps_down: List[float]
+    jumps_up: List[float]
+
+    @property
+    def ok(self) -> bool:
+        """Whether the verdict is ``'decrease'``."""
+        return self.verdict == 'decrease'
+
+
+def _samples(name: str, values, length: Optional[int] = None) -> np.ndarray:
+    try:
+        array = np.asarray(values, dtype=float)
+    except (TypeError, ValueError):
+        raise ParameterError(f'{name} must be a 1-D array of real numbers') from None
+    if array.ndim != 1:
+        raise ParameterError(f'{name} must be 1-D, got shape {array.shape}')
+    if length is None and array.size < 2:
+        raise ParameterError(f'{name} must have at least 2 samples, got {array.size}')
+    if length is not None and array.size != length:
+        raise ParameterError(f'{name} must have the same length as t ({length}), got {array.size}')
+    if not np.all(np.isfinite(array)):
+        bad = int(np.flatnonzero(~np.isfinite(array))[0])
+        raise ParameterError(f'{name} must be finite, got {array[bad]!r} at index {bad}')
+    return array
+
+
+def _flags(name: str, values, length: int) -> np.ndarray:
+    array = np.asarray(values)
+    if array.ndim != 1 or array.size != length:
+        raise ParameterError(
+            f'{name} must be 1-D with the same length as t ({length}), got shape {array.shape}')
+    if array.dtype != bool:
+        if not np.all((array == 0) | (array == 1)):
+            raise ParameterError(f'{name} must hold booleans (or 0/1)')
+        array = array.astype(bool)
+    return array
+
+
+def check_decrease(t, V, *, rtol: float = 1e-9, atol: Optional[float] = None,
+                   contact=None, u=None) -> DecreaseCheck:
+    """
+    Check that a sampled V(t) never increases by more than a tolerance.
+
+    Every ``dV = V[k+1] - V[k] > tol`` is a violation, with ``tol = atol + rtol * |V[0]|``.
+
+    Parameters
+    ----------
+    t : array_like
+        Sample times [s], 1-D, non-decreasing, at least 2 samples, finite.
+    V : array_like
+        V at ``t``, same length, finite.
+    rtol : float, optional
+        Accepted increase per sample relative to ``|V[0]|``; covers the integrator's
+        truncation error (a 1e-12 rtol integrator drifts far less than 1e-9 V(0) per sample).
+    atol : float, optional
+        Absolute part of the tolerance. Default ``64 eps max|V|``: one V sample is a sum of
+        five non-negative terms, each from a square of a state that is itself rounded, so it
+        carries a rounding error of about ``10 eps max|V|``; a difference of two samples twice
+        that. 64 leaves a factor ~3 of headroom and is still ~1e-14 relative, far below any
+        physical increase.
+    contact : array_like of bool, optional
+        Contact flag at each sample; with ``u``, enables the jump report.
+    u : array_like, optional
+        Penetration ``x1 - x2`` at each sample [m].
+
+    Returns
+    -------
+    DecreaseCheck
+        Verdict, tolerance, violations, largest increase and Appendix-2 jumps.
+
+    Raises
+    ------
+    ValueError
+        On malformed input (the message names the argument), or if only one of ``contact``
+        and ``u`` is given.
+
+    """
+    t = _samples('t', t)
+    V = _samples('V', V, length=t.size)
+    if np.any(np.diff(t) < 0.0):
+        bad = int(np.flatnonzero(np.diff(t) < 0.0)[0])
+        raise ParameterError(f't must be non-decreasing: t[{bad + 1}] = {t[bad + 1]!r} < '
+                             f't[{bad}] = {t[bad]!r}')
+    rtol = require_real('rtol', rtol)
+    if rtol < 0.0:
+        raise ParameterError(f'rtol = {rtol!r} must be >= 0')
+    if atol is None:
+        atol = _ROUNDING_ULPS * EPS * float(np.max(np.abs(V)))
+    else:
+        atol = require_real('atol', atol)
+        if atol < 0.0:
+            raise ParameterError(f'atol = {atol!r} must be >= 0')
+    tolerance = atol + rtol * abs(float(V[0]))
+
+    increase = np.diff(V)
+    violations = [(float(t[k + 1]), float(increase[k]))
+                  for k in np.flatnonzero(increase > tolerance)]
+    largest = int(np.argmax(increase))
+    max_increase = (float(t[largest + 1]), float(increase[largest]))
+
+    if (contact is None) != (u is None):
+        missing = 'u' if u is None else 'contact'
+        raise ParameterError(f'{missing} must be given too: the jump report needs contact and u')
+    jumps_down: List[float] = []
+    jumps_up: List[float] = []
+    if contact is not None:
+        contact = _flags('contact', contact, t.size)
+        u = _samples('u', u, length=t.size)
+        # Both samples at u > 0: a switch there cannot be the geometric one at u = 0.
+        penetrated = (u[:-1] > 0.0) & (u[1:] > 0.0)
+        left = contact[:-1] & ~contact[1:] & penetrated
+        entered = ~contact[:-1] & contact[1:] & penetrated
+        jumps_down = [float(t[k + 1]) for k in np.flatnonzero(left)]
+        jumps_up = [float(t[k + 1]) for k in np.flatnonzero(entered)]
+
+    return DecreaseCheck(
+        verdict='violated' if violations else 'decrease',
+        tolerance=tolerance,
+        violations=violations,
+        max_increase=max_increase,
+        jumps_down=jumps_down,
+        jumps_up=jumps_up)
+
+
+# V has settled once it stays below this fraction of V(0).
+SETTLE_FRACTION = 1e-3
+
+
+def settle_time(t: np.ndarray, V: np.ndarray,
+                fraction: float = SETTLE_FRACTION) -> Optional[float]:
+    """
+    Return the first time from which V stays below ``fraction`` V(0) to the end.
+
+    None if V(0) is not positive or V is not below it at the last sample.
+    """
+    V0 = float(V[0])
+    if not (math.isfinite(V0) and V0 > 0.0):
+        return None
+    below = V < fraction * V0
+    if not below[-1]:
+        return None
+    above = np.flatnonzero(~below)
+    return float(t[above[-1] + 1]) if above.size else float(t[0])
+
+
+# -- one segment -------------------------------------------------------------------------------
+
+@dataclass
+class _Tick:
+    """Per-sample and per-tick arrays of one segment."""
+
+    contact: np.ndarray
+    V: np.ndarray
+    dV: np.ndarray
+    mismatch: np.ndarray
+    dissipated: np.ndarray
+    excess: np.ndarray
+    tolerance: np.ndarray
+    residual: np.ndarray
+    jump_down: np.ndarray
+    jump_up: np.ndarray
+    fw_mismatch: int
+    lyapunov_ok: bool
+    gaps: int
+    estimated: np.ndarray  # per tick: the force is a candidate's (realtime, none recorded)
+
+
+def contact_fraction(contact: np.ndarray, u: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """Fraction of each tick spent in contact (linear interpolation of the switching function)."""
+    fraction = np.where(contact[:-1] & contact[1:], 1.0, 0.0)
+    changed = contact[:-1] != contact[1:]
+    if np.any(changed):
+        index = np.flatnonzero(changed)
+        ua, ub = u[index], u[index + 1]
+        wa, wb = w[index], w[index + 1]
+        by_u = (ua < 0.0) != (ub < 0.0)
+        num = np.where(by_u, ua, wa)
+        den = np.where(by_u, ua - ub, wa - wb)
+        cross = np.clip(np.divide(num, den, out=np.full(index.size, 0.5), where=den != 0.0),
+                        0.0, 1.0)
+        entering = contact[index + 1]
+        fraction[index] = np.where(entering, 1.0 - cross, cross)
+    return fraction
+
+
+def _tolerance(segment: Segment, x1, v1, x2, v2, fw, V, rest, hertz, h, dx1, own_trapezoid,
+               force_size, force: Optional[np.ndarray], rtol: float,
+               atol: float) -> np.ndarray:
+    """
+    Return the tolerance of each tick (module docstring) for the held ``force``.
+
+    ``force_size`` is ``|force|``; with ``force`` None (a realtime log, the force not known)
+    it is a bound on ``|force|`` and the spring term takes ``|k1 x1 + H u^1.5| + force_size``.
+    """
+    plant, gains = segment.plant, segment.gains
+    n = x1.size
+    if rest is not None:
+        stiffness = plant.k1 + gains.Kp
+        rounding = 2.0 * EPS * (
+            8.0 * np.abs(V) + 2.0 * stiffness * np.abs(x1 - rest.x1) * np.abs(x1)
+            + 2.0 * plant.k2 * np.abs(x2 - rest.x2) * np.abs(x2)
+            + 2.0 * np.abs(hertz - rest.fw) * (np.abs(x1) + np.abs(x2)))
+    else:
+        rounding = np.zeros(n)
+    mismatch_rounding = ROUNDING_FACTOR / 2.0 * EPS * (
+        np.abs(dx1) * (force_size + abs(gains.Kp) * (np.abs(x1[:-1]) + abs(gains.xd))
+                       + np.abs(gains.Kv * v1[:-1]) + np.abs(gains.Kf * fw[:-1] * v1[:-1])
+                       + abs(gains.Kp) * np.abs(dx1))
+        + np.abs(own_trapezoid))
+    end = slice(1, None)
+    steps = np.maximum(1.0, h / STEP_BUDGET_PERIOD)
+    spring = plant.k1 * x1[end] + hertz[end]
+    spring = np.abs(spring - force) if force is not None else np.abs(spring) + force_size
+    integrator = INTEGRATOR_FACTOR * steps * (
+        2.0 * spring * (rtol * np.abs(x1[end]) + atol)
+        + 2.0 * plant.m1 * np.abs(v1[end]) * (rtol * np.abs(v1[end]) + atol)
+        + 2.0 * np.abs(plant.k2 * x2[end] - hertz[end]) * (rtol * np.abs(x2[end]) + atol)
+        + 2.0 * plant.m2 * np.abs(v2[end]) * (rtol * np.abs(v2[end]) + atol))
+    tolerance = rounding[:-1] + rounding[1:] + mismatch_rounding + integrator
+    negative = max(-gains.Kv, 0.0) + max(-gains.Kf, 0.0) * np.maximum(fw[:-1], fw[1:])
+    if np.any(negative > 0.0) and n > 2:
+        dv1 = np.diff(v1)
+        curvature = np.zeros(n - 1)
+        curvature[1:] = np.abs(np.diff(dv1))
+        curvature[:-1] = np.maximum(curvature[:-1], np.abs(np.diff(dv1)))
+        tolerance = tolerance + (2.0 / 3.0) * h * negative * (
+            dv1 ** 2 + np.abs(v1[:-1]) * curvature)
+    return tolerance
+
+
+def _analyse_segment(segment: Segment, states, commands, realtime: bool, held: _Held,
+                     rtol: float, atol: float, period: float, counts: Dict[str, int],
+                     recorded: np.ndarray) -> _Tick:
+    """
+    Analyse one segment; ``recorded`` is the applied force of each of its ticks (NaN: none).
+
+    A tick with an applied message is checked with that force, exactly, in both modes; the
+    others by the rules for logs without ``/plant/applied`` (the lockstep command match, or the
+    realtime candidates).
+    """
+    span = slice(segment.start, segment.stop)
+    t = states.t[span]
+    x1, v1, x2, v2, fw = (states.x1[span], states.v1[span], states.x2[span], states.v2[span],
+                          states.fw[span])
+    plant, gains = segment.plant, segment.gains
+    n = t.size
+    contact = np.asarray(contact_state(x1, v1, x2, v2, plant.p), dtype=bool).reshape(n)
+    u = x1 - x2
+    du = v1 - v2
+    expected = np.asarray(contact_force(x1, v1, x2, v2, plant), dtype=float).reshape(n)
+    fw_mismatch = int(np.count_nonzero(
+        np.abs(expected - fw) > 1e-9 * np.maximum(1.0, np.abs(expected))))
+    try:
+        rest = equilibrium(plant, gains)
+        V = np.asarray(lyapunov(x1, v1, x2, v2, contact, plant, gains, equilibrium=rest),
+                       dtype=float).reshape(n)
+        lyapunov_ok = True
+    except ValueError:
+        rest = None
+        V = np.full(n, np.nan)
+        lyapunov_ok = False
+
+    h = np.diff(t)
+    dx1 = np.diff(x1)
+    dV = np.diff(V)
+    law = -gains.Kp * (x1 - gains.xd) - gains.Kv * v1 - gains.Kf * fw * v1
+    own = 2.0 * (gains.Kv + gains.Kf * fw) * v1 ** 2
+    own_trapezoid = 0.5 * h * (own[:-1] + own[1:])
+    # A tick longer than 1.5 periods is a gap (lost messages): the held force is unknown there.
+    gap = h > GAP_FACTOR * period
+    hertz = plant.H * np.where(contact, np.maximum(u, 0.0), 0.0) ** 1.5
+    # Dissipation terms; contact terms only over the part of the tick in contact.
+    terms = dissipation(v1, v2, u, du, fw, contact, plant, gains)
+    smooth = np.broadcast_to(terms.damping_manipulator + terms.damping_wall, (n,))
+    impact = np.broadcast_to(terms.contact_loss + terms.impact_control, (n,))
+    fraction = contact_fraction(contact, u, 1.0 + plant.p * du)
+    impact_sum = np.where(contact[:-1], impact[:-1], 0.0) + np.where(contact[1:], impact[1:], 0.0)
+    dissipated = 0.5 * h * (smooth[:-1] + smooth[1:]) + 0.5 * h * fraction * impact_sum
+    exact = np.isfinite(recorded)
+    counts['applied'] += int(np.count_nonzero(exact))
+    candidates = realtime and len(commands) > 0 and not np.all(exact)
+    if candidates:
+        # The excess falls by 2 F dx1 with the held force F; the tolerance is taken at the
+        # largest |F| of any candidate, so that it bounds the one of every candidate.
+        excess0 = dV - (dx1 * (gains.Kp * dx1 - 2.0 * law[:-1]
+                               - 2.0 * (gains.Kv + gains.Kf * fw[:-1]) * v1[:-1])
+                        + own_trapezoid)
+        largest = float(np.max(np.abs(commands.f)))
+        candidate_tolerance = _tolerance(segment, x1, v1, x2, v2, fw, V, rest, hertz, h, dx1,
+                                         own_trapezoid, largest, None, rtol, atol)
+        newest = _newest_receivable(states.stamp_ns[span], states.log_time_ns[span], commands)
+        # Ticks whose force the log records are left out (NaN): they say nothing about
+        # which command the plant had reached.
+        candidate = _realtime_forces(np.where(gap | exact, np.nan, excess0), dx1,
+                                     candidate_tolerance, newest, commands.f,
+                                     excess0 + dissipated, held)
+        counts['window'] += int(np.count_nonzero(~exact))
+        force = np.where(exact, recorded, candidate)
+        # As the candidate check computed them: the excess is linear in the force.
+        candidate_excess = excess0 - 2.0 * force * dx1
+    else:
+        force = _held_forces(states.stamp_ns[span], commands, law, counts, ~exact)
+        force = np.where(exact, recorded, force)
+    if candidates and not np.any(exact):
+        # A log without /plant/applied: the rule for such logs alone, as it always was.
+        excess, tolerance = candidate_excess, candidate_tolerance
+        mismatch = dV - excess
+    else:
+        closed_form = dx1 * (gains.Kp * dx1 + 2.0 * (force - law[:-1])
+                             - 2.0 * (gains.Kv + gains.Kf * fw[:-1]) * v1[:-1])
+        mismatch = closed_form + own_trapezoid
+        excess = dV - mismatch
+        tolerance = _tolerance(segment, x1, v1, x2, v2, fw, V, rest, hertz, h, dx1,
+                               own_trapezoid, np.abs(force), force, rtol, atol)
+        if candidates:
+            excess = np.where(exact, excess, candidate_excess)
+            mismatch = np.where(exact, mismatch, dV - excess)
+            tolerance = np.where(exact, tolerance, candidate_tolerance)
+    residual = dV + dissipated - mismatch
+    penetrated = (u[:-1] > 0.0) & (u[1:] > 0.0)
+    jump_down = contact[:-1] & ~contact[1:] & penetrated
+    jump_up = ~contact[:-1] & contact[1:] & penetrated
+    if np.any(gap):
+        excess = np.where(gap, np.nan, excess)
+        residual = np.where(gap, 0.0, residual)
+    return _Tick(contact=contact, V=V, dV=dV, mismatch=mismatch, dissipated=dissipated,
+                 excess=excess, tolerance=tolerance, residual=residual, jump_down=jump_down,
+                 jump_up=jump_up, fw_mismatch=fw_mismatch, lyapunov_ok=lyapunov_ok,
+                 gaps=int(np.count_nonzero(gap)), estimated=~exact if candidates else
+                 np.zeros(n - 1, dtype=bool))
