@@ -15,6 +15,7 @@ Tolerances used here, and why:
   asserted only that it is below, and positive.
 """
 
+import dataclasses
 import json
 
 from impact_sim_ros.analysis import analyze
@@ -22,6 +23,7 @@ from impact_sim_ros.analysis.decrease import check_decrease
 from impact_sim_ros.bag.reader import read_log
 from impact_sim_ros.errors import AnalysisError
 from impact_sim_ros.model.control import control_force
+from impact_sim_ros.model.integrate.integrator import DEFAULT_ATOL, DEFAULT_RTOL
 from impact_sim_ros.model.params import ControllerGains
 from impact_sim_ros.model.plant import Plant
 from impact_sim_ros.model.scenario import preset, Scenario
@@ -174,6 +176,26 @@ def test_unstable_gains_are_violations(tmp_path):
     assert analysis.verdict == 'violated'
     assert analysis.violation_count > 100
     assert any('(15)' in reason for reason in analysis.reasons)
+
+
+def test_integrator_tolerances_are_the_models_defaults(tmp_path):
+    # The plant node declares no rtol/atol: it integrates with the integrator's defaults, and
+    # the analysis takes those whatever a log's parameters hold, unless it is given others.
+    path = tmp_path / 'case3.mcap'
+    write_log(path, case_run(3, 1.0))
+    log = read_log(str(path))
+    plant = Plant(preset(3).plant, preset(3).initial, 1000.0)
+    assert (plant.integrator.rtol, plant.integrator.atol) == (DEFAULT_RTOL, DEFAULT_ATOL)
+    baseline = analyze(log)
+    assert (baseline.params['integrator_rtol'], baseline.params['integrator_atol']) == (
+        DEFAULT_RTOL, DEFAULT_ATOL)
+    initial = {**log.parameters.initial, 'plant.rtol': 1e-3, 'plant.atol': 1e-3}
+    foreign = dataclasses.replace(log, parameters=dataclasses.replace(log.parameters,
+                                                                      initial=initial))
+    assert analyze(foreign).to_json() == baseline.to_json()
+    loose = analyze(log, rtol=1e-6, atol=1e-9)
+    assert (loose.params['integrator_rtol'], loose.params['integrator_atol']) == (1e-6, 1e-9)
+    assert loose.tolerance > 100.0 * baseline.tolerance
 
 
 def test_segments_at_parameter_changes(tmp_path):

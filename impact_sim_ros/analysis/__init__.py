@@ -27,8 +27,7 @@ command delay, the hold share and the degraded verdict).
 from typing import Dict, List, Optional
 
 from impact_sim_ros.analysis.decrease import (
-    _analyse_segment, check_decrease, DecreaseCheck, DEFAULT_ATOL, DEFAULT_RTOL, GAP_FACTOR,
-    SETTLE_FRACTION, settle_time)
+    _analyse_segment, check_decrease, DecreaseCheck, GAP_FACTOR, SETTLE_FRACTION, settle_time)
 from impact_sim_ros.analysis.held_force import _Held, _recorded_forces
 from impact_sim_ros.analysis.impacts import _impacts, Impact
 from impact_sim_ros.analysis.loop_figures import (
@@ -40,6 +39,7 @@ from impact_sim_ros.analysis.trajectory import (
     _float_parameter, _initial_parameters, _segments)
 from impact_sim_ros.contract import APPLIED_TOPIC, DEFAULT_COMMAND_TIMEOUT
 from impact_sim_ros.errors import AnalysisError
+from impact_sim_ros.model.integrate.integrator import DEFAULT_ATOL, DEFAULT_RTOL
 from impact_sim_ros.model.lyapunov import equilibrium
 from impact_sim_ros.model.params import stability_conditions
 import numpy as np
@@ -74,8 +74,9 @@ def analyze(log, scenario=None, *, rtol: Optional[float] = None,
         Plant and gains to use instead of the log's start parameters (parameter changes in the
         log still apply on top).
     rtol, atol : float, optional
-        Tolerances the plant integrated with; default ``plant.rtol``/``plant.atol`` from the
-        log's parameters, else the core ``Plant``'s defaults.
+        Tolerances the plant integrated with; default the integrator's ``DEFAULT_RTOL`` and
+        ``DEFAULT_ATOL``, those of the plant node (which has no parameter for them) and of
+        ``simulate``.
 
     Returns
     -------
@@ -102,8 +103,8 @@ def _analyze(log, scenario, rtol: Optional[float], atol: Optional[float]) -> Ana
     warnings = list(log.warnings)
     values = log.parameters.initial
     plant, gains, source = _initial_parameters(values, scenario)
-    rtol = _float_parameter(values, 'plant.rtol', DEFAULT_RTOL) if rtol is None else rtol
-    atol = _float_parameter(values, 'plant.atol', DEFAULT_ATOL) if atol is None else atol
+    rtol = DEFAULT_RTOL if rtol is None else rtol
+    atol = DEFAULT_ATOL if atol is None else atol
     mode = values.get('plant.mode')
     mode = mode if isinstance(mode, str) else None
     realtime = mode == 'realtime'

@@ -45,8 +45,9 @@ Tolerance
    their gradient: ``|dV| <= eps (8 V + 2 (k1+Kp) |x1-x1*| |x1| + 2 k2 |x2-x2*| |x2|
    + 2 |H u^(3/2) - fw*| (|x1| + |x2|))``; the bound used is twice that per sample, plus
    ``8 eps`` times the magnitudes in M_k (``|dx1| (|F_k| + |f_law| terms)`` and the trapezoid).
-2. The integrator. The plant integrates each tick with DOP853 at ``rtol``/``atol`` (the core
-   ``Plant`` defaults 1e-10 / 1e-13 unless the log's parameters say otherwise), so each state
+2. The integrator. The plant integrates each tick with DOP853 at ``rtol``/``atol`` (the
+   integrator's ``DEFAULT_RTOL`` / ``DEFAULT_ATOL``, 1e-10 / 1e-13, with which the plant node
+   and the offline simulation run, unless ``analyze`` is given others), so each state
    component at the end of a tick may be off by ``rtol |x_i| + atol`` per step. ``excess``
    depends on the end state through the plant's energy gradient
    ``(2 (k1 x1 + H u^(3/2) - F_k), 2 m1 x1', 2 (k2 x2 - H u^(3/2)), 2 m2 x2')``; the bound is
@@ -75,7 +76,6 @@ reported as ``jump_loss`` and left out of the running sum.
 """
 
 from dataclasses import dataclass
-import inspect
 import math
 from typing import Dict, List, Optional, Tuple
 
@@ -86,7 +86,6 @@ from impact_sim_ros.errors import ParameterError
 from impact_sim_ros.model.lyapunov import (
     contact_force, contact_state, dissipation, equilibrium, lyapunov)
 from impact_sim_ros.model.params import require_real
-from impact_sim_ros.model.plant import Plant
 import numpy as np
 
 EPS = float(np.finfo(float).eps)
@@ -97,9 +96,6 @@ ROUNDING_FACTOR = 16.0
 INTEGRATOR_FACTOR = 8.0
 # Ticks up to this long [s] get the budget of 4 integrator steps; longer ones proportionally more.
 STEP_BUDGET_PERIOD = 0.005
-_PLANT_DEFAULTS = inspect.signature(Plant.__init__).parameters
-DEFAULT_RTOL = float(_PLANT_DEFAULTS['rtol'].default)
-DEFAULT_ATOL = float(_PLANT_DEFAULTS['atol'].default)
 # Rounding budget of the default atol of check_decrease, in units of eps * max|V|.
 _ROUNDING_ULPS = 64.0
 

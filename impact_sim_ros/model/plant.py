@@ -10,7 +10,8 @@ from typing import List, Optional, Sequence, Tuple
 
 from impact_sim_ros.errors import ParameterError
 from impact_sim_ros.model.integrate.integrator import (
-    ContactEvent, in_contact, Integrator, OutputSink, sampled_constants)
+    ContactEvent, DEFAULT_ATOL, DEFAULT_RTOL, in_contact, Integrator, OutputSink,
+    sampled_constants)
 from impact_sim_ros.model.params import InitialState, PlantParams
 
 State = Tuple[float, float, float, float]
@@ -47,7 +48,7 @@ class Plant:
     """
 
     def __init__(self, params: PlantParams, initial: InitialState, rate_hz: float,
-                 rtol: float = 1e-10, atol: float = 1e-13):
+                 rtol: float = DEFAULT_RTOL, atol: float = DEFAULT_ATOL):
         if isinstance(rate_hz, bool) or not (isinstance(rate_hz, (int, float))
                                              and math.isfinite(rate_hz) and rate_hz > 0.0):
             raise ParameterError(f'rate_hz = {rate_hz!r} must be finite and > 0')

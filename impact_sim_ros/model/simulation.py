@@ -14,7 +14,8 @@ from typing import List, Optional, Tuple
 from impact_sim_ros.errors import ParameterError
 from impact_sim_ros.model.control import control_force
 from impact_sim_ros.model.integrate.integrator import (
-    ContactEvent, continuous_constants, in_contact, Integrator, IntegratorStats, OutputSink)
+    ContactEvent, continuous_constants, DEFAULT_ATOL, DEFAULT_RTOL, in_contact, Integrator,
+    IntegratorStats, OutputSink)
 from impact_sim_ros.model.lyapunov import contact_force, lyapunov
 from impact_sim_ros.model.plant import Plant
 from impact_sim_ros.model.scenario import Scenario
@@ -127,7 +128,7 @@ def output_grid(duration: float, rate: float) -> np.ndarray:
 
 def simulate(scenario: Scenario, duration: float = 20.0, control: str = 'continuous',
              sample_rate: float = 1000.0, output_rate: Optional[float] = 1000.0,
-             rtol: float = 1e-10, atol: float = 1e-13) -> SimulationResult:
+             rtol: float = DEFAULT_RTOL, atol: float = DEFAULT_ATOL) -> SimulationResult:
     """
     Simulate the closed loop of ``scenario``.
 

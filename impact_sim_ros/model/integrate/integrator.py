@@ -36,6 +36,10 @@ _ERROR_EXPONENT = -1.0 / 8.0  # DOP853's error estimator is of order 7
 # Steps (free-flight intervals, accepted and rejected contact steps) one ``advance`` may take
 # by default: minutes of work, far above any run of the valid model seen, yet finite.
 MAX_STEPS_PER_CALL = 10_000_000
+# DOP853's tolerances inside contact unless a caller gives others: those of the plant node,
+# the offline simulation and (the bound of its integrator term) the log analysis.
+DEFAULT_RTOL = 1e-10
+DEFAULT_ATOL = 1e-13  # m, m/s
 _MAX_SWITCHES_IN_PLACE = 16
 # Halvings of a free-flight interval whose Taylor expansion disagrees with the exact solution;
 # 2^-200 of an interval is below any time that can still be added to t.
@@ -229,7 +233,7 @@ class Integrator:
 
     """
 
-    def __init__(self, rtol: float = 1e-10, atol: float = 1e-13,
+    def __init__(self, rtol: float = DEFAULT_RTOL, atol: float = DEFAULT_ATOL,
                  max_steps: int = MAX_STEPS_PER_CALL):
         if not (math.isfinite(rtol) and rtol > 0.0):
             raise ParameterError(f'rtol = {rtol!r} must be finite and > 0')
