@@ -35,10 +35,8 @@ from impact_sim_ros.analysis.loop_figures import (
     DEGRADED_SHARE, HEALTHY_SHARE)
 from impact_sim_ros.analysis.report import (
     Analysis, dvdt_curves, hold_curves, hold_note, impact_intervals)
-from impact_sim_ros.analysis.trajectory import (
-    _float_parameter, _initial_parameters, _segments)
-from impact_sim_ros.contract import APPLIED_TOPIC, DEFAULT_COMMAND_TIMEOUT
-from impact_sim_ros.errors import AnalysisError
+from impact_sim_ros.analysis.trajectory import Trajectory, trajectory_of
+from impact_sim_ros.contract import APPLIED_TOPIC
 from impact_sim_ros.model.integrate.integrator import DEFAULT_ATOL, DEFAULT_RTOL
 from impact_sim_ros.model.lyapunov import equilibrium
 from impact_sim_ros.model.params import stability_conditions
@@ -47,7 +45,7 @@ import numpy as np
 __all__ = [
     'analyze', 'Analysis', 'applied_outages', 'check_decrease', 'command_outages',
     'DecreaseCheck', 'DEGRADED_SHARE', 'dvdt_curves', 'HEALTHY_SHARE', 'hold_curves',
-    'hold_note', 'Impact', 'impact_intervals', 'SETTLE_FRACTION', 'settle_time']
+    'hold_note', 'Impact', 'impact_intervals', 'SETTLE_FRACTION', 'settle_time', 'Trajectory']
 
 # Violations listed in full in to_json(); the count is always complete.
 MAX_LISTED_VIOLATIONS = 1000
@@ -61,18 +59,20 @@ def _point(t: np.ndarray, dV: np.ndarray, excess: np.ndarray, index: int,
     return point
 
 
-def analyze(log, scenario=None, *, rtol: Optional[float] = None,
+def analyze(source, scenario=None, *, rtol: Optional[float] = None,
             atol: Optional[float] = None) -> Analysis:
     """
-    Analyse a recorded log (see the module docstring).
+    Analyse a recorded log or a sampled-control simulation (see the module docstring).
 
     Parameters
     ----------
-    log : RecordedLog
-        From ``read_log``.
+    source : Trajectory, RecordedLog or SimulationResult
+        A log from ``read_log``, a ``simulate`` result of sampled control output at the
+        controller's ticks (analysed as the lockstep log the ROS loop would record), or either
+        made a ``Trajectory``.
     scenario : Scenario, optional
         Plant and gains to use instead of the log's start parameters (parameter changes in the
-        log still apply on top).
+        log still apply on top) or the simulation's; not with a Trajectory.
     rtol, atol : float, optional
         Tolerances the plant integrated with; default the integrator's ``DEFAULT_RTOL`` and
         ``DEFAULT_ATOL``, those of the plant node (which has no parameter for them) and of
@@ -86,36 +86,31 @@ def analyze(log, scenario=None, *, rtol: Optional[float] = None,
     Raises
     ------
     AnalysisError
-        If the log has too few states or no usable parameters and no scenario is given.
+        If the log has too few states or no usable parameters and no scenario is given, or
+        the simulation is of continuous control.
 
     """
     # Values beyond the floating-point range of V overflow (inf, NaN): reported once below,
     # not as NumPy warnings.
     with np.errstate(over='ignore', invalid='ignore', divide='ignore'):
-        return _analyze(log, scenario, rtol, atol)
+        return _analyze(trajectory_of(source, scenario), rtol, atol)
 
 
-def _analyze(log, scenario, rtol: Optional[float], atol: Optional[float]) -> Analysis:
-    states = log.states
+def _analyze(trajectory: Trajectory, rtol: Optional[float], atol: Optional[float]) -> Analysis:
+    states = trajectory
     n = len(states)
-    if n < 2:
-        raise AnalysisError(f'{log.path}: only {n} usable state(s); the analysis needs 2')
-    warnings = list(log.warnings)
-    values = log.parameters.initial
-    plant, gains, source = _initial_parameters(values, scenario)
+    warnings = list(trajectory.warnings)
     rtol = DEFAULT_RTOL if rtol is None else rtol
     atol = DEFAULT_ATOL if atol is None else atol
-    mode = values.get('plant.mode')
-    mode = mode if isinstance(mode, str) else None
-    realtime = mode == 'realtime'
-    segments = _segments(log, plant, gains, warnings)
+    source, mode, realtime = trajectory.source, trajectory.mode, trajectory.realtime
+    segments = trajectory.segments
 
     counts = {'applied': 0, 'exact': 0, 'held': 0, 'law': 0, 'window': 0}
     period = float(np.median(np.diff(states.t)))
     held = _Held()
-    applied = log.applied
+    applied = trajectory.applied
     recorded = _recorded_forces(states.stamp_ns, applied)
-    ticks = [_analyse_segment(segment, states, log.commands, realtime, held, rtol, atol,
+    ticks = [_analyse_segment(segment, states, trajectory.commands, realtime, held, rtol, atol,
                               period, counts, recorded[segment.start:segment.stop - 1])
              for segment in segments]
     gaps = sum(tick.gaps for tick in ticks)
@@ -130,7 +125,7 @@ def _analyze(log, scenario, rtol: Optional[float], atol: Optional[float]) -> Ana
                     else 'the command answering their state (else the previous command, else '
                     'the law) is taken as held')
             warnings.append(f'{unrecorded} tick(s) without a {APPLIED_TOPIC} message: {rule}')
-    elif len(log.commands) == 0:
+    elif len(trajectory.commands) == 0:
         warnings.append('no /controller/command messages: the held force is taken to be the '
                         'control law at each state')
     elif counts['held'] or counts['law']:
@@ -186,7 +181,8 @@ def _analyze(log, scenario, rtol: Optional[float], atol: Optional[float]) -> Ana
     if np.any(jump_up):
         reasons.append(f'{int(np.count_nonzero(jump_up))} return(s) into contact at u > 0 '
                        '(the paper argues there are none)')
-    loop = _loop_figures(applied, counts, n - len(segments), values, period, realtime)
+    loop = _loop_figures(applied, counts, n - len(segments), trajectory.rate_hz, period,
+                         realtime)
     loop.update(_hold_figures(ticks, mismatch, dissipated, excess, tolerances))
     degraded = _degraded_reasons(loop)
     reasons += degraded
@@ -268,31 +264,31 @@ def _analyze(log, scenario, rtol: Optional[float], atol: Optional[float]) -> Ana
 
     outages = []
     if realtime:
-        timeout = _float_parameter(values, 'plant.command_timeout', DEFAULT_COMMAND_TIMEOUT)
-        if len(log.applied):
-            outages = applied_outages(states, log.applied, timeout)
+        timeout = trajectory.command_timeout
+        if len(applied):
+            outages = applied_outages(states, applied, timeout)
         else:
-            outages = command_outages(states, log.commands, timeout)
+            outages = command_outages(states, trajectory.commands, timeout)
 
     first = segments[0]
     step = np.diff(t)
     params = {
         'source': source, 'mode': mode, 'plant': first.plant.to_dict(),
         'controller': first.gains.to_dict(),
-        'rate_hz': _float_parameter(values, 'plant.rate_hz', float('nan')),
+        'rate_hz': trajectory.rate_hz,
         'sample_period': float(np.median(step)) if step.size else None,
         'integrator_rtol': rtol, 'integrator_atol': atol,
         'stability': [{'condition': c.expression, 'equation': c.equation, 'value': c.value,
                        'holds': c.holds}
                       for c in stability_conditions(first.plant, first.gains)],
         'changes': [{'t_log': c.t_log, 'node': c.node, 'name': c.name, 'value': c.value}
-                    for c in log.parameters.changes],
+                    for c in trajectory.changes],
     }
     log_json = {
-        'path': log.path, 'profile': log.profile, 'library': log.library,
-        'truncated': log.truncated, 'counts': dict(log.counts),
-        'commands': len(log.commands), 'held_force': dict(counts),
-        'decode': {topic: vars(stats) for topic, stats in log.decode.items()},
+        'path': trajectory.path, 'profile': trajectory.profile, 'library': trajectory.library,
+        'truncated': trajectory.truncated, 'counts': dict(trajectory.counts),
+        'commands': len(trajectory.commands), 'held_force': dict(counts),
+        'decode': {topic: vars(stats) for topic, stats in trajectory.decode.items()},
     }
     finite_tolerance = tolerances[np.isfinite(tolerances)]
     return Analysis(

@@ -42,7 +42,6 @@ stalled, or none yet at the start.
 import math
 from typing import Dict, List, Optional, Tuple
 
-from impact_sim_ros.analysis.trajectory import _float_parameter
 from impact_sim_ros.contract import (
     APPLIED_FRESH, APPLIED_NONE, APPLIED_STALE, APPLIED_TOPIC)
 import numpy as np
@@ -60,8 +59,8 @@ def _quantile(ordered: np.ndarray, q: float) -> Optional[float]:
     return float(ordered[min(ordered.size - 1, int(q * ordered.size))])
 
 
-def _loop_figures(applied, counts: Dict[str, int], ticks: int, values: Dict[str, object],
-                  period: float, realtime: bool) -> Dict[str, object]:
+def _loop_figures(applied, counts: Dict[str, int], ticks: int, rate_hz: float, period: float,
+                  realtime: bool) -> Dict[str, object]:
     """
     Return the command delay and freshness figures of the ``loop`` section.
 
@@ -69,7 +68,7 @@ def _loop_figures(applied, counts: Dict[str, int], ticks: int, values: Dict[str,
     for a lockstep log from the exact command matches (delay 0), else (a realtime log recorded
     before the topic) none.
     """
-    rate = _float_parameter(values, 'plant.rate_hz', math.nan)
+    rate = rate_hz
     if not rate > 0.0:
         rate = 1.0 / period if period > 0.0 else math.nan
     unrecorded = counts['held'] + counts['law'] + counts['window']

@@ -1,11 +1,24 @@
-"""The parameters of a recorded run: the start set and a segment per parameter change."""
+"""
+The input of every check: a trajectory, from a recorded log or a sampled-control simulation.
 
-from dataclasses import dataclass
+``Trajectory.from_log`` takes a ``RecordedLog`` (``bag.reader``): its states, its commands and
+``/plant/applied``, the parameters of its ``impact_sim_ros.parameters`` metadata (or of a given
+scenario, which wins) and a new segment at every parameter change on ``/parameter_events``.
+``Trajectory.from_simulation`` takes a ``SimulationResult`` of sampled control as the lockstep
+run the ROS loop would record: one state per output sample and the command it answered (the
+force held from it on), stamped with the sample time.
+"""
+
+from dataclasses import dataclass, field
 import math
-from typing import Dict, List, Tuple
+from typing import Dict, List, Optional, Tuple
 
+from impact_sim_ros.bag.reader import (
+    AppliedSamples, CommandSamples, no_applied, ParameterChange, RecordedLog)
+from impact_sim_ros.contract import DEFAULT_COMMAND_TIMEOUT
 from impact_sim_ros.errors import AnalysisError
 from impact_sim_ros.model.params import ControllerGains, PlantParams
+from impact_sim_ros.model.simulation import SimulationResult
 import numpy as np
 
 _CONTROLLER_DEFAULTS = {'Kf': 0.0, 'xd': 0.0}
@@ -23,6 +36,179 @@ class Segment:
     plant: PlantParams
     gains: ControllerGains
     changes: Tuple[str, ...] = ()
+
+
+@dataclass(frozen=True)
+class Trajectory:
+    """
+    The states of a run, the commands and held forces, the parameters of each segment.
+
+    Attributes
+    ----------
+    t, x1, v1, x2, v2, fw : numpy.ndarray
+        Time [s] (simulation time, ``stamp_ns / 1e9``), the state [m, m/s] and the contact force
+        [N] of every sample, in stamp order.
+    stamp_ns, log_time_ns : numpy.ndarray of int64
+        Each state's stamp and the time it was received (the log time; a simulation's stamp).
+    commands : CommandSamples
+        The commands, each stamped with the state it answers.
+    applied : AppliedSamples
+        The force the plant held in each tick and its freshness code (``/plant/applied``);
+        empty when not recorded.
+    segments : tuple of Segment
+        The samples split at every parameter change, with the parameters of each part.
+    source : str
+        Where the start parameters come from: ``'log metadata'`` or ``'scenario'``.
+    mode : str or None
+        ``plant.mode``, ``'lockstep'`` or ``'realtime'`` (None if not known).
+    rate_hz : float
+        The plant's tick rate [Hz] (NaN if not known).
+    command_timeout : float
+        The plant's ``command_timeout`` [s] (the node's default if not known).
+    changes : tuple of ParameterChange
+        The parameter changes as recorded.
+    path, profile, library : str
+        The log file and its MCAP header (``'<simulation>'``, '' and '' for a simulation).
+    truncated : bool
+        Whether the log ended before its data section.
+    counts : dict of str to int
+        Messages per topic, as read.
+    decode : dict
+        Per decoded topic, ``DecodeStats``.
+    warnings : tuple of str
+        The reader's, then those of the parameter changes.
+
+    """
+
+    t: np.ndarray = field(repr=False)
+    x1: np.ndarray = field(repr=False)
+    v1: np.ndarray = field(repr=False)
+    x2: np.ndarray = field(repr=False)
+    v2: np.ndarray = field(repr=False)
+    fw: np.ndarray = field(repr=False)
+    stamp_ns: np.ndarray = field(repr=False)
+    log_time_ns: np.ndarray = field(repr=False)
+    commands: CommandSamples = field(repr=False)
+    applied: AppliedSamples = field(repr=False)
+    segments: Tuple[Segment, ...]
+    source: str
+    mode: Optional[str]
+    rate_hz: float
+    command_timeout: float
+    changes: Tuple[ParameterChange, ...] = ()
+    path: str = '<simulation>'
+    profile: str = ''
+    library: str = ''
+    truncated: bool = False
+    counts: Dict[str, int] = field(default_factory=dict)
+    decode: Dict[str, object] = field(default_factory=dict)
+    warnings: Tuple[str, ...] = ()
+
+    def __len__(self) -> int:
+        return int(self.t.size)
+
+    @property
+    def realtime(self) -> bool:
+        """Whether the plant ran in realtime mode (else lockstep, or not known)."""
+        return self.mode == 'realtime'
+
+    @classmethod
+    def from_log(cls, log: RecordedLog, scenario=None) -> 'Trajectory':
+        """
+        Return the trajectory of a recorded log.
+
+        Parameters
+        ----------
+        log : RecordedLog
+            From ``read_log``.
+        scenario : Scenario, optional
+            Plant and gains to use instead of the log's start parameters (parameter changes in
+            the log still apply on top).
+
+        Raises
+        ------
+        AnalysisError
+            If the log has fewer than 2 states, or no usable parameters and no scenario is
+            given.
+
+        """
+        states = log.states
+        n = len(states)
+        if n < 2:
+            raise AnalysisError(f'{log.path}: only {n} usable state(s); the analysis needs 2')
+        warnings = list(log.warnings)
+        values = log.parameters.initial
+        plant, gains, source = _initial_parameters(values, scenario)
+        mode = values.get('plant.mode')
+        segments = _segments(log, plant, gains, warnings)
+        return cls(
+            t=states.t, x1=states.x1, v1=states.v1, x2=states.x2, v2=states.v2, fw=states.fw,
+            stamp_ns=states.stamp_ns, log_time_ns=states.log_time_ns, commands=log.commands,
+            applied=log.applied, segments=tuple(segments), source=source,
+            mode=mode if isinstance(mode, str) else None,
+            rate_hz=_float_parameter(values, 'plant.rate_hz', math.nan),
+            command_timeout=_float_parameter(values, 'plant.command_timeout',
+                                             DEFAULT_COMMAND_TIMEOUT),
+            changes=tuple(log.parameters.changes), path=log.path, profile=log.profile,
+            library=log.library, truncated=log.truncated, counts=dict(log.counts),
+            decode=dict(log.decode), warnings=tuple(warnings))
+
+    @classmethod
+    def from_simulation(cls, result: SimulationResult, scenario=None) -> 'Trajectory':
+        """
+        Return a sampled-control simulation as the lockstep run the ROS loop would record.
+
+        Parameters
+        ----------
+        result : SimulationResult
+            Of sampled control, output at the controller's ticks (``output_rate =
+            sample_rate``): each sample's ``f`` is the force held from it on.
+        scenario : Scenario, optional
+            Plant and gains to use instead of the result's.
+
+        Raises
+        ------
+        AnalysisError
+            If ``result`` is of continuous control (no force is held) or has fewer than 2
+            samples.
+
+        """
+        if result.control != 'sampled':
+            raise AnalysisError(f'a {result.control}-control simulation holds no force: the '
+                                'held-force check needs sampled control')
+        n = result.t.size
+        if n < 2:
+            raise AnalysisError(f'<simulation>: only {n} sample(s); the analysis needs 2')
+        scenario = result.scenario if scenario is None else scenario
+        stamp = np.round(result.t * 1e9).astype(np.int64)
+        t = stamp / 1e9
+        segment = _segment(0, 0, n, t, scenario.plant, scenario.gains, [])
+        return cls(
+            t=t, x1=result.x1, v1=result.v1, x2=result.x2, v2=result.v2, fw=result.fw,
+            stamp_ns=stamp, log_time_ns=stamp,
+            commands=CommandSamples(stamp_ns=stamp, t=t, f=result.f, log_time_ns=stamp),
+            applied=no_applied(), segments=(segment,), source='scenario', mode='lockstep',
+            rate_hz=float(result.sample_rate), command_timeout=DEFAULT_COMMAND_TIMEOUT)
+
+
+def trajectory_of(source, scenario=None) -> Trajectory:
+    """
+    Return ``source`` as a ``Trajectory``: a Trajectory, a RecordedLog or a SimulationResult.
+
+    ``scenario`` replaces the start parameters of a log or a simulation; a Trajectory has its
+    own, so it takes none.
+    """
+    if isinstance(source, Trajectory):
+        if scenario is not None:
+            raise TypeError('a Trajectory has its parameters: give the scenario to '
+                            'Trajectory.from_log or from_simulation')
+        return source
+    if isinstance(source, SimulationResult):
+        return Trajectory.from_simulation(source, scenario)
+    if isinstance(source, RecordedLog):
+        return Trajectory.from_log(source, scenario)
+    raise TypeError(f'cannot analyse a {type(source).__name__}: give a Trajectory, a '
+                    'RecordedLog or a SimulationResult')
 
 
 def _number(key: str, value) -> float:
@@ -99,17 +285,17 @@ def _segments(log, plant: PlantParams, gains: ControllerGains,
             warnings.append(f'parameter change {note} after the last state: no effect here')
             continue
         if index > start:
-            segments.append(_segment(len(segments), start, index, states, plant, gains, notes))
+            segments.append(_segment(len(segments), start, index, states.t, plant, gains, notes))
             start, notes = index, []
         notes.append(note)
         plant, gains = new_plant, new_gains
-    segments.append(_segment(len(segments), start, n, states, plant, gains, notes))
+    segments.append(_segment(len(segments), start, n, states.t, plant, gains, notes))
     return segments
 
 
-def _segment(index, start, stop, states, plant, gains, notes) -> Segment:
-    return Segment(index=index, start=start, stop=stop, t_start=float(states.t[start]),
-                   t_end=float(states.t[stop - 1]), plant=plant, gains=gains,
+def _segment(index, start, stop, t, plant, gains, notes) -> Segment:
+    return Segment(index=index, start=start, stop=stop, t_start=float(t[start]),
+                   t_end=float(t[stop - 1]), plant=plant, gains=gains,
                    changes=tuple(notes))
 
 

@@ -8,7 +8,7 @@ verdict, max_increase, t_max_increase
     Whether V decreases and the largest ``V[k+1] - V[k]``. In continuous control V' <= 0
     holds along the solution, and ``decrease.check_decrease`` checks it sample by sample. In
     sampled control V legitimately rises by the work of the held force, so the trajectory goes
-    through the log analysis (``analysis.analyze``) as the lockstep log the ROS loop would
+    through the analysis of a log (``analysis.analyze``) as the lockstep log the ROS loop would
     record, which accepts exactly that work; it calls the point ``'degraded'`` when that work
     adds up to more than ``loop_figures.DEGRADED_SHARE`` of the dissipation or V grew (the
     sampled loop undoes the damping: a low rate, or no damping to speak of, as in case 1).
@@ -43,8 +43,6 @@ from typing import Dict, Optional, Tuple
 from impact_sim_ros.analysis import analyze
 from impact_sim_ros.analysis.decrease import check_decrease, contact_fraction, SETTLE_FRACTION
 from impact_sim_ros.analysis.decrease import settle_time
-from impact_sim_ros.bag.reader import (
-    CommandSamples, RecordedLog, RecordedParameters, StateSamples)
 from impact_sim_ros.model.lyapunov import dissipation
 from impact_sim_ros.model.params import stability_conditions
 import numpy as np
@@ -146,30 +144,10 @@ def dissipated_energies(result) -> Tuple[float, float]:
     return E_contact, E_damping
 
 
-def recorded_log(result) -> RecordedLog:
-    """
-    Return a sampled-control ``result`` as the lockstep log the ROS loop would record.
-
-    One state per output sample and the command it answered (the force held from it), stamped
-    with the sample time; ``result`` must be output at the controller's ticks.
-    """
-    stamp = np.round(result.t * 1e9).astype(np.int64)
-    t = stamp / 1e9
-    states = StateSamples(stamp_ns=stamp, t=t, log_time_ns=stamp, x1=result.x1, v1=result.v1,
-                          x2=result.x2, v2=result.v2, fw=result.fw)
-    commands = CommandSamples(stamp_ns=stamp, t=t, f=result.f, log_time_ns=stamp)
-    parameters = RecordedParameters(
-        initial={'plant.mode': 'lockstep', 'plant.rate_hz': float(result.sample_rate)},
-        changes=[])
-    return RecordedLog(path='<simulation>', profile='', library='', states=states,
-                       commands=commands, parameters=parameters, counts={}, truncated=False,
-                       warnings=[])
-
-
 def _decrease(result) -> Tuple[str, Optional[float], Optional[float]]:
     """Return (verdict, largest increase, its time) of a trajectory with a finite V."""
     if result.control == 'sampled':
-        analysis = analyze(recorded_log(result), result.scenario)
+        analysis = analyze(result)
         increase = analysis.max_increase
         return analysis.verdict, increase['dV'], increase['t']
     check = check_decrease(result.t, result.V, contact=result.contact,
