@@ -42,6 +42,7 @@ from dataclasses import dataclass
 import math
 from typing import Dict, List
 
+from impact_sim_ros.contract import APPLIED_TOPIC
 import numpy as np
 
 # Realtime logs: the plant and the recorder receive a command at (nearly) the same time; the
@@ -189,3 +190,35 @@ def _recorded_forces(stamp_ns: np.ndarray, applied) -> np.ndarray:
         match = applied.stamp_ns[index] == stamp_ns
         forces[match] = applied.f[index[match]]
     return forces
+
+
+def held_force_counts() -> Dict[str, int]:
+    """Return the counts of the ticks by how their held force was found, all 0."""
+    return {'applied': 0, 'exact': 0, 'held': 0, 'law': 0, 'window': 0}
+
+
+def held_force_warnings(trajectory, counts: Dict[str, int]) -> List[str]:
+    """Return the warnings on the ticks whose held force the log does not record."""
+    warnings = []
+    if len(trajectory.applied):
+        unrecorded = counts['exact'] + counts['held'] + counts['law'] + counts['window']
+        if unrecorded:
+            rule = ('the check accepts 0 or any command the plant can have held in the tick '
+                    f'(the rule for realtime logs without {APPLIED_TOPIC})' if counts['window']
+                    else 'the command answering their state (else the previous command, else '
+                    'the law) is taken as held')
+            warnings.append(f'{unrecorded} tick(s) without a {APPLIED_TOPIC} message: {rule}')
+    elif len(trajectory.commands) == 0:
+        warnings.append('no /controller/command messages: the held force is taken to be the '
+                        'control law at each state')
+    elif counts['held'] or counts['law']:
+        warnings.append(f'{counts["held"] + counts["law"]} tick(s) without the command '
+                        'answering their state: the previous command (or the law) is assumed')
+    if trajectory.realtime and not len(trajectory.applied):
+        warnings.append(f'realtime log without {APPLIED_TOPIC} (recorded before the plant '
+                        'published the force it held): the held force is not recorded; the '
+                        'check accepts 0 or any command the plant can have held in the tick '
+                        '(one it had received, in the order it received them); no command '
+                        'delay figures, and the hold share is an estimate from the forces that '
+                        'check reports')
+    return warnings

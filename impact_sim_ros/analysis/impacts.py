@@ -137,3 +137,11 @@ def _impacts(t, u, du, contact, fw, V, p) -> List[Impact]:
             dV=_finite(after - before), start_cause=start_cause, end_cause=end_cause,
             samples=last - first + 1))
     return impacts
+
+
+def contact_intervals(trajectory, contact: np.ndarray, V: np.ndarray) -> List[Impact]:
+    """Return the contact intervals of ``trajectory`` with its ``contact`` flags and ``V``."""
+    p = np.concatenate([np.full(s.stop - s.start, s.plant.p) for s in trajectory.segments])
+    u = trajectory.x1 - trajectory.x2
+    du = trajectory.v1 - trajectory.v2
+    return _impacts(trajectory.t, u, du, contact, trajectory.fw, V, p)

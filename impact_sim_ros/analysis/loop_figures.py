@@ -236,3 +236,22 @@ def applied_outages(states, applied, timeout: float) -> List[Dict[str, object]]:
             'wall_s': (wall[1] - wall[0] if None not in wall else end - start) / 1e9,
             'ticks': int(stop - first), 'command_timeout': timeout, 'ongoing': bool(ongoing)})
     return outages
+
+
+def loop_section(trajectory, counts: Dict[str, int], ticks, joined,
+                 period: float) -> Tuple[Dict[str, object], List[str]]:
+    """Return the ``loop`` section and why the loop is degraded (empty: it is not)."""
+    loop = _loop_figures(trajectory.applied, counts, len(trajectory) - len(trajectory.segments),
+                         trajectory.rate_hz, period, trajectory.realtime)
+    loop.update(_hold_figures(ticks, joined.mismatch, joined.dissipated, joined.excess,
+                              joined.tolerances))
+    return loop, _degraded_reasons(loop)
+
+
+def outages(trajectory) -> List[Dict[str, object]]:
+    """Return the controller's outages of a realtime run (module docstring), else none."""
+    if not trajectory.realtime:
+        return []
+    if len(trajectory.applied):
+        return applied_outages(trajectory, trajectory.applied, trajectory.command_timeout)
+    return command_outages(trajectory, trajectory.commands, trajectory.command_timeout)

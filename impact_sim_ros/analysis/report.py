@@ -7,6 +7,7 @@ from typing import Dict, List, Optional, Sequence, Tuple, TYPE_CHECKING
 from impact_sim_ros.analysis.decrease import SETTLE_FRACTION
 from impact_sim_ros.analysis.loop_figures import DEGRADED_SHARE
 from impact_sim_ros.contract import APPLIED_TOPIC
+from impact_sim_ros.model.params import stability_conditions
 import numpy as np
 
 if TYPE_CHECKING:
@@ -134,6 +135,15 @@ class Analysis:
 
     def summary(self) -> str:
         """Return a human-readable report of a few dozen lines."""
+        lines = self._head_lines()
+        lines += self._loop_lines()
+        lines += self._check_lines()
+        lines += self._contact_lines()
+        lines += self._convergence_lines()
+        return '\n'.join(lines)
+
+    def _head_lines(self) -> List[str]:
+        """Return the summary's lines on the log, the parameters, V and the verdict."""
         log = self.log
         lines = [f'log:            {log["path"]}',
                  f'samples:        {self.samples} states, t = {self.t[0]:.6g} .. '
@@ -154,7 +164,11 @@ class Analysis:
             lines.append(f'verdict:        {verdict} ({check})')
         for reason in self.reasons:
             lines.append(f'                {reason}')
-        lines += self._loop_lines()
+        return lines
+
+    def _check_lines(self) -> List[str]:
+        """Return the summary's lines on the largest increase, the violations, the balance."""
+        lines = []
         increase = self.max_increase
         if increase.get('t') is not None:
             lines.append(f'largest dV:     {increase["dV"]:.3g} J at t = {increase["t"]:.6g} s '
@@ -169,8 +183,12 @@ class Analysis:
         lines.append(f'energy balance: largest residual {balance["max_residual_rel"]:.3g} V(0); '
                      f'dissipated {balance["dissipated"]:.6g} J, sampling work '
                      f'{balance["sampling_work"]:.6g} J')
+        return lines
+
+    def _contact_lines(self) -> List[str]:
+        """Return the summary's lines on the contacts, one per contact for the first 12."""
         impacts = [impact for impact in self.impacts if impact.start_cause != 'log start']
-        lines.append(f'contacts:       {len(self.impacts)} interval(s), {len(impacts)} impact(s)')
+        lines = [f'contacts:       {len(self.impacts)} interval(s), {len(impacts)} impact(s)']
         for impact in self.impacts[:12]:
             if impact.e_measured is not None:
                 restitution = (f'e = {impact.e_measured:.5f} (A15: {impact.e_predicted:.5f})')
@@ -182,12 +200,16 @@ class Analysis:
                          f'{impact.peak_penetration:.3g} m  dV {dv}')
         if len(self.impacts) > 12:
             lines.append(f'  ... {len(self.impacts) - 12} more')
+        return lines
+
+    def _convergence_lines(self) -> List[str]:
+        """Return the summary's lines on convergence and on the controller's outages."""
         convergence = self.convergence
         settle = convergence['settled_at']
         if settle is not None:
-            lines.append(f'settles:        V < {SETTLE_FRACTION:g} V(0) from t = {settle:.6g} s')
+            lines = [f'settles:        V < {SETTLE_FRACTION:g} V(0) from t = {settle:.6g} s']
         else:
-            lines.append(f'settles:        V not below {SETTLE_FRACTION:g} V(0) at the end')
+            lines = [f'settles:        V not below {SETTLE_FRACTION:g} V(0) at the end']
         since = convergence['permanent_contact_since']
         if since is not None:
             lines.append(f'last contact:   permanent since t = {since:.6g} s')
@@ -205,7 +227,7 @@ class Analysis:
                          f'command_timeout {outage["command_timeout"]:g} s; f = 0 held)')
         if len(self.command_outages) > MAX_LISTED_OUTAGES:
             lines.append(f'  ... {len(self.command_outages) - MAX_LISTED_OUTAGES} more')
-        return '\n'.join(lines)
+        return lines
 
 
 def _clean(value):
@@ -270,3 +292,31 @@ def hold_note(analysis: Analysis) -> str:
     if loop['V_grew']:
         lines.append(f'V grew by {loop["V_change"]:.3g} J')
     return '\n'.join(lines)
+
+
+def params_json(trajectory, rtol: float, atol: float) -> Dict[str, object]:
+    """Return the ``params`` section: the start parameters, the rates, the changes."""
+    first = trajectory.segments[0]
+    step = np.diff(trajectory.t)
+    return {
+        'source': trajectory.source, 'mode': trajectory.mode, 'plant': first.plant.to_dict(),
+        'controller': first.gains.to_dict(),
+        'rate_hz': trajectory.rate_hz,
+        'sample_period': float(np.median(step)) if step.size else None,
+        'integrator_rtol': rtol, 'integrator_atol': atol,
+        'stability': [{'condition': c.expression, 'equation': c.equation, 'value': c.value,
+                       'holds': c.holds}
+                      for c in stability_conditions(first.plant, first.gains)],
+        'changes': [{'t_log': c.t_log, 'node': c.node, 'name': c.name, 'value': c.value}
+                    for c in trajectory.changes],
+    }
+
+
+def log_json(trajectory, counts: Dict[str, int]) -> Dict[str, object]:
+    """Return the ``log`` section: the file, its messages and how the held forces were found."""
+    return {
+        'path': trajectory.path, 'profile': trajectory.profile, 'library': trajectory.library,
+        'truncated': trajectory.truncated, 'counts': dict(trajectory.counts),
+        'commands': len(trajectory.commands), 'held_force': dict(counts),
+        'decode': {topic: vars(stats) for topic, stats in trajectory.decode.items()},
+    }
