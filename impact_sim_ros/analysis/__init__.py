@@ -6,7 +6,7 @@ recorded state, with the parameters of the log's ``impact_sim_ros.parameters`` m
 a given scenario, which wins) and a new segment at every parameter change on
 ``/parameter_events``. It reports
 
-- the verdict: ``violated`` if the per-sample decrease check (``decrease``) fails, else
+- the verdict: ``violated`` if the per-sample decrease check (``sampled_check``) fails, else
   ``degraded`` if the loop's hold undoes the damping (``loop_figures``), else ``decrease``;
   with every violation;
 - the loop: the command delay, the share of ticks that held a fresh command, and the hold
@@ -19,16 +19,15 @@ a given scenario, which wins) and a new segment at every parameter change on
 - convergence: V(end)/V(0), when V settles below 1e-3 V(0), whether the last contact is
   permanent and, for xd != 0, the final contact force against the equilibrium's.
 
-The method is documented with the checks: ``decrease`` (the per-sample check, its tolerance and
-the energy balance), ``held_force`` (which force each tick held) and ``loop_figures`` (the
-command delay, the hold share and the degraded verdict).
+The method is documented with the checks: ``sampled_check`` (the per-sample check and its
+tolerance), ``energy`` (the energy balance), ``held_force`` (which force each tick held) and
+``loop_figures`` (the command delay, the hold share and the degraded verdict).
 """
 
 from typing import Optional
 
 from impact_sim_ros.analysis.decrease import (
-    check_decrease, check_segments, decrease_reasons, DecreaseCheck, extremes, GAP_FACTOR,
-    join_ticks, SETTLE_FRACTION, settle_time, value_warnings)
+    check_decrease, DecreaseCheck, SETTLE_FRACTION, settle_time)
 from impact_sim_ros.analysis.energy import convergence, energy_balance
 from impact_sim_ros.analysis.held_force import held_force_counts, held_force_warnings
 from impact_sim_ros.analysis.impacts import contact_intervals, Impact
@@ -36,6 +35,8 @@ from impact_sim_ros.analysis.loop_figures import (
     applied_outages, command_outages, DEGRADED_SHARE, HEALTHY_SHARE, loop_section, outages)
 from impact_sim_ros.analysis.report import (
     Analysis, dvdt_curves, hold_curves, hold_note, impact_intervals, log_json, params_json)
+from impact_sim_ros.analysis.sampled_check import (
+    check_segments, decrease_reasons, extremes, GAP_FACTOR, join_ticks, value_warnings)
 from impact_sim_ros.analysis.trajectory import Trajectory, trajectory_of
 from impact_sim_ros.model.integrate.integrator import DEFAULT_ATOL, DEFAULT_RTOL
 import numpy as np

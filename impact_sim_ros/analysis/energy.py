@@ -16,7 +16,8 @@ is permanent and, for xd != 0, the final contact force against the equilibrium's
 
 from typing import Dict, List, Sequence, Tuple
 
-from impact_sim_ros.analysis.decrease import Joined, SETTLE_FRACTION, settle_time
+from impact_sim_ros.analysis.decrease import SETTLE_FRACTION, settle_time
+from impact_sim_ros.analysis.sampled_check import Joined
 from impact_sim_ros.model.lyapunov import equilibrium
 import numpy as np
 

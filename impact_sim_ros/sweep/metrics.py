@@ -41,8 +41,8 @@ import math
 from typing import Dict, Optional, Tuple
 
 from impact_sim_ros.analysis import analyze
-from impact_sim_ros.analysis.decrease import check_decrease, contact_fraction, SETTLE_FRACTION
-from impact_sim_ros.analysis.decrease import settle_time
+from impact_sim_ros.analysis.decrease import check_decrease, SETTLE_FRACTION, settle_time
+from impact_sim_ros.analysis.sampled_check import contact_fraction
 from impact_sim_ros.model.lyapunov import dissipation
 from impact_sim_ros.model.params import stability_conditions
 import numpy as np
