@@ -104,8 +104,18 @@ def _loop_figures(applied, counts: Dict[str, int], ticks: int, rate_hz: float, p
     return figures
 
 
-def _hold_figures(ticks, mismatch: np.ndarray, dissipated: np.ndarray, excess: np.ndarray,
-                  tolerances: np.ndarray) -> Dict[str, object]:
+def counted_ticks(arrays) -> np.ndarray:
+    """
+    Return the ticks (at t[k+1]) the hold figures sum over: those checked, with finite terms.
+
+    ``arrays`` has the per-tick ``excess``, ``mismatch``, ``dissipated`` and ``tolerances``
+    (``sampled_check.Joined``, ``report.Analysis``).
+    """
+    return (np.isfinite(arrays.excess) & np.isfinite(arrays.mismatch)
+            & np.isfinite(arrays.dissipated) & np.isfinite(arrays.tolerances))
+
+
+def _hold_figures(ticks, joined) -> Dict[str, object]:
     """
     Return the hold energy figures of the ``loop`` section (module docstring).
 
@@ -114,8 +124,8 @@ def _hold_figures(ticks, mismatch: np.ndarray, dissipated: np.ndarray, excess: n
     segments, ``V_change``, which counts as growth (``V_grew``) beyond the sum of the check's
     tolerances (rounding, when the loop rests).
     """
-    counted = (np.isfinite(excess) & np.isfinite(mismatch) & np.isfinite(dissipated)
-               & np.isfinite(tolerances))
+    counted = counted_ticks(joined)
+    mismatch, dissipated, tolerances = joined.mismatch, joined.dissipated, joined.tolerances
     hold_work = float(np.sum(mismatch[counted]))
     taken = float(np.sum(dissipated[counted]))
     if taken > 0.0:
@@ -243,8 +253,7 @@ def loop_section(trajectory, counts: Dict[str, int], ticks, joined,
     """Return the ``loop`` section and why the loop is degraded (empty: it is not)."""
     loop = _loop_figures(trajectory.applied, counts, len(trajectory) - len(trajectory.segments),
                          trajectory.rate_hz, period, trajectory.realtime)
-    loop.update(_hold_figures(ticks, joined.mismatch, joined.dissipated, joined.excess,
-                              joined.tolerances))
+    loop.update(_hold_figures(ticks, joined))
     return loop, _degraded_reasons(loop)
 
 

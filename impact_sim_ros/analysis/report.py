@@ -5,7 +5,7 @@ import math
 from typing import Dict, List, Optional, Sequence, Tuple, TYPE_CHECKING
 
 from impact_sim_ros.analysis.decrease import SETTLE_FRACTION
-from impact_sim_ros.analysis.loop_figures import DEGRADED_SHARE
+from impact_sim_ros.analysis.loop_figures import counted_ticks, DEGRADED_SHARE
 from impact_sim_ros.contract import APPLIED_TOPIC
 from impact_sim_ros.model.params import stability_conditions
 import numpy as np
@@ -259,12 +259,6 @@ def dvdt_curves(analysis: Analysis) -> Sequence[Tuple[str, np.ndarray]]:
     return (('dV/dt (log)', recorded), ('-D + mismatch', model))
 
 
-def _counted(analysis: Analysis) -> np.ndarray:
-    """Return the ticks (at t[k+1]) the hold figures sum over (see ``_hold_figures``)."""
-    return (np.isfinite(analysis.excess) & np.isfinite(analysis.mismatch)
-            & np.isfinite(analysis.dissipated) & np.isfinite(analysis.tolerances))
-
-
 def hold_curves(analysis: Analysis) -> Sequence[Tuple[str, np.ndarray]]:
     """
     Curves of the hold panel: the running sums of the hold work M_k and of the dissipation.
@@ -272,7 +266,7 @@ def hold_curves(analysis: Analysis) -> Sequence[Tuple[str, np.ndarray]]:
     With the dissipation's ``DEGRADED_SHARE``: a hold work above that line at the end is a
     degraded loop.
     """
-    counted = _counted(analysis)
+    counted = counted_ticks(analysis)
     work = np.cumsum(np.where(counted, analysis.mismatch, 0.0))
     taken = np.cumsum(np.where(counted, analysis.dissipated, 0.0))
     return (('hold work (running sum)', work), ('dissipated (running sum)', taken),
