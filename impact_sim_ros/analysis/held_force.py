@@ -54,8 +54,8 @@ _SCAN_AHEAD = 32
 _REPORT_DEPTH = 8
 
 
-def _held_forces(stamp_ns: np.ndarray, commands, law: np.ndarray, counts: Dict[str, int],
-                 counted: np.ndarray) -> np.ndarray:
+def lockstep_forces(stamp_ns: np.ndarray, commands, law: np.ndarray, counts: Dict[str, int],
+                    counted: np.ndarray) -> np.ndarray:
     """
     Force held over each tick k -> k+1 of a lockstep log (module docstring), one per tick.
 
@@ -77,7 +77,7 @@ def _held_forces(stamp_ns: np.ndarray, commands, law: np.ndarray, counts: Dict[s
 
 
 @dataclass
-class _Held:
+class RealtimeProgress:
     """What the realtime check carries from one segment to the next."""
 
     # The earliest command the plant can still hold (index into the log's commands): the
@@ -85,7 +85,7 @@ class _Held:
     earliest: int = 0
 
 
-def _newest_receivable(stamp_ns: np.ndarray, log_time_ns: np.ndarray, commands) -> np.ndarray:
+def newest_receivable(stamp_ns: np.ndarray, log_time_ns: np.ndarray, commands) -> np.ndarray:
     """
     Per tick k -> k+1: the newest command the plant can have applied in it (-1: none).
 
@@ -101,9 +101,9 @@ def _newest_receivable(stamp_ns: np.ndarray, log_time_ns: np.ndarray, commands) 
     return np.maximum.accumulate(np.minimum(by_stamp, by_receipt))
 
 
-def _realtime_forces(excess0: np.ndarray, dx1: np.ndarray, tolerance: np.ndarray,
-                     newest: np.ndarray, force: np.ndarray, residual0: np.ndarray,
-                     held: _Held) -> np.ndarray:
+def realtime_forces(excess0: np.ndarray, dx1: np.ndarray, tolerance: np.ndarray,
+                    newest: np.ndarray, force: np.ndarray, residual0: np.ndarray,
+                    held: RealtimeProgress) -> np.ndarray:
     """
     Force taken for each tick of a realtime log (see the module docstring), one per tick.
 
@@ -182,7 +182,7 @@ def _realtime_forces(excess0: np.ndarray, dx1: np.ndarray, tolerance: np.ndarray
     return values
 
 
-def _recorded_forces(stamp_ns: np.ndarray, applied) -> np.ndarray:
+def recorded_forces(stamp_ns: np.ndarray, applied) -> np.ndarray:
     """Return, per state, the force the applied message stamped with it held (NaN: none)."""
     forces = np.full(stamp_ns.size, np.nan)
     if len(applied):

@@ -8,7 +8,7 @@ measured restitution against (A15)/(A16), peak force and penetration, and V's ch
 from dataclasses import dataclass
 from typing import List, Optional, Tuple
 
-from impact_sim_ros.analysis.report import _finite
+from impact_sim_ros.analysis.report import finite_or_none
 from impact_sim_ros.model.restitution import restitution_coefficient
 import numpy as np
 
@@ -134,7 +134,7 @@ def _impacts(t, u, du, contact, fw, V, p) -> List[Impact]:
             e_measured=None if e_measured is None else float(e_measured),
             e_predicted=e_predicted, peak_force=float(np.max(fw[first:last + 1])),
             peak_penetration=float(np.max(u[first:last + 1])),
-            dV=_finite(after - before), start_cause=start_cause, end_cause=end_cause,
+            dV=finite_or_none(after - before), start_cause=start_cause, end_cause=end_cause,
             samples=last - first + 1))
     return impacts
 

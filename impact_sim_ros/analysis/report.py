@@ -16,7 +16,7 @@ if TYPE_CHECKING:
 MAX_LISTED_OUTAGES = 10
 
 
-def _finite(value) -> Optional[float]:
+def finite_or_none(value) -> Optional[float]:
     if value is None:
         return None
     value = float(value)
@@ -69,10 +69,11 @@ class Analysis:
     def impact_json(self) -> List[Dict[str, object]]:
         return [{
             't_start': impact.t_start, 't_end': impact.t_end, 'duration': impact.duration,
-            'v_approach': _finite(impact.v_approach), 'v_rebound': _finite(impact.v_rebound),
-            'e_measured': _finite(impact.e_measured),
-            'e_predicted': _finite(impact.e_predicted), 'peak_force': impact.peak_force,
-            'peak_penetration': impact.peak_penetration, 'dV': _finite(impact.dV),
+            'v_approach': finite_or_none(impact.v_approach),
+            'v_rebound': finite_or_none(impact.v_rebound),
+            'e_measured': finite_or_none(impact.e_measured),
+            'e_predicted': finite_or_none(impact.e_predicted), 'peak_force': impact.peak_force,
+            'peak_penetration': impact.peak_penetration, 'dV': finite_or_none(impact.dV),
             'start_cause': impact.start_cause, 'end_cause': impact.end_cause,
             'samples': impact.samples} for impact in self.impacts]
 
@@ -241,7 +242,7 @@ def _clean(value):
     if isinstance(value, (int, np.integer)):
         return int(value)
     if isinstance(value, (float, np.floating)):
-        return _finite(value)
+        return finite_or_none(value)
     return value
 
 

@@ -70,7 +70,7 @@ from typing import Dict, List, Optional, Sequence
 
 from impact_sim_ros.analysis.decrease import EPS
 from impact_sim_ros.analysis.held_force import (
-    _Held, _held_forces, _newest_receivable, _realtime_forces, _recorded_forces)
+    lockstep_forces, newest_receivable, realtime_forces, RealtimeProgress, recorded_forces)
 from impact_sim_ros.analysis.trajectory import Segment
 from impact_sim_ros.model.lyapunov import (
     contact_force, contact_state, dissipation, Equilibrium, equilibrium, lyapunov)
@@ -238,7 +238,7 @@ def _dissipated(segment: Segment, s: _Samples) -> np.ndarray:
     return 0.5 * h * (smooth[:-1] + smooth[1:]) + 0.5 * h * fraction * impact_sum
 
 
-def _held_check(segment: Segment, s: _Samples, trajectory, held: _Held, rtol: float,
+def _held_check(segment: Segment, s: _Samples, trajectory, held: RealtimeProgress, rtol: float,
                 atol: float, counts: Dict[str, int], recorded: np.ndarray, gap: np.ndarray,
                 dissipated: np.ndarray):
     """
@@ -262,19 +262,19 @@ def _held_check(segment: Segment, s: _Samples, trajectory, held: _Held, rtol: fl
                         + s.own_trapezoid)
         largest = float(np.max(np.abs(commands.f)))
         candidate_tolerance = _tolerance(segment, s, largest, None, rtol, atol)
-        newest = _newest_receivable(trajectory.stamp_ns[span], trajectory.log_time_ns[span],
-                                    commands)
+        newest = newest_receivable(trajectory.stamp_ns[span], trajectory.log_time_ns[span],
+                                   commands)
         # Ticks whose force the log records are left out (NaN): they say nothing about
         # which command the plant had reached.
-        candidate = _realtime_forces(np.where(gap | exact, np.nan, excess0), dx1,
-                                     candidate_tolerance, newest, commands.f,
-                                     excess0 + dissipated, held)
+        candidate = realtime_forces(np.where(gap | exact, np.nan, excess0), dx1,
+                                    candidate_tolerance, newest, commands.f,
+                                    excess0 + dissipated, held)
         counts['window'] += int(np.count_nonzero(~exact))
         force = np.where(exact, recorded, candidate)
         # As the candidate check computed them: the excess is linear in the force.
         candidate_excess = excess0 - 2.0 * force * dx1
     else:
-        force = _held_forces(trajectory.stamp_ns[span], commands, law, counts, ~exact)
+        force = lockstep_forces(trajectory.stamp_ns[span], commands, law, counts, ~exact)
         force = np.where(exact, recorded, force)
     estimated = ~exact if candidates else np.zeros(dV.size, dtype=bool)
     if candidates and not np.any(exact):
@@ -292,8 +292,9 @@ def _held_check(segment: Segment, s: _Samples, trajectory, held: _Held, rtol: fl
     return mismatch, excess, tolerance, estimated
 
 
-def _analyse_segment(segment: Segment, trajectory, held: _Held, rtol: float, atol: float,
-                     period: float, counts: Dict[str, int], recorded: np.ndarray) -> _Tick:
+def _analyse_segment(segment: Segment, trajectory, held: RealtimeProgress, rtol: float,
+                     atol: float, period: float, counts: Dict[str, int],
+                     recorded: np.ndarray) -> _Tick:
     """Analyse one segment; ``recorded`` is the applied force of each of its ticks (NaN: none)."""
     s = _segment_samples(segment, trajectory)
     # A tick longer than 1.5 periods is a gap (lost messages): the held force is unknown there.
@@ -323,8 +324,8 @@ def check_segments(trajectory, rtol: float, atol: float, period: float,
     ``period`` is the median step of the stamps; ``counts`` counts the ticks by how their held
     force was found (``held_force.held_force_counts``).
     """
-    held = _Held()
-    recorded = _recorded_forces(trajectory.stamp_ns, trajectory.applied)
+    held = RealtimeProgress()
+    recorded = recorded_forces(trajectory.stamp_ns, trajectory.applied)
     return [_analyse_segment(segment, trajectory, held, rtol, atol, period, counts,
                              recorded[segment.start:segment.stop - 1])
             for segment in trajectory.segments]
