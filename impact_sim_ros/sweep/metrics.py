@@ -42,6 +42,7 @@ from typing import Dict, Optional, Tuple
 
 from impact_sim_ros.analysis import analyze
 from impact_sim_ros.analysis.decrease import check_decrease, SETTLE_FRACTION, settle_time
+from impact_sim_ros.analysis.report import finite_or_none
 from impact_sim_ros.analysis.sampled_check import contact_fraction
 from impact_sim_ros.model.lyapunov import dissipation
 from impact_sim_ros.model.params import stability_conditions
@@ -155,10 +156,6 @@ def _decrease(result) -> Tuple[str, Optional[float], Optional[float]]:
     return check.verdict, check.max_increase[1], check.max_increase[0]
 
 
-def _finite_or_none(value: float) -> Optional[float]:
-    return value if math.isfinite(value) else None
-
-
 def trajectory_metrics(result) -> Dict[str, object]:
     """
     Return the ``METRICS`` of a ``SimulationResult`` (None where a figure does not exist).
@@ -191,7 +188,7 @@ def trajectory_metrics(result) -> Dict[str, object]:
         values['verdict'], values['max_increase'], values['t_max_increase'] = _decrease(result)
     if not undefined:
         V0, V_end = float(V[0]), float(V[-1])
-        values['V0'] = _finite_or_none(V0)
+        values['V0'] = finite_or_none(V0)
         values['V_end'] = V_end if not math.isnan(V_end) else None
         if V0 > 0.0 and not math.isnan(V_end):
             values['V_ratio'] = V_end / V0
@@ -199,10 +196,10 @@ def trajectory_metrics(result) -> Dict[str, object]:
     values['impacts'] = sum(1 for interval in result.contact_intervals
                             if interval.start > float(t[0]))
     values['permanent_contact_since'] = result.permanent_contact_since
-    values['peak_force'] = _finite_or_none(float(np.max(result.fw)))
+    values['peak_force'] = finite_or_none(float(np.max(result.fw)))
     E_contact, E_damping = dissipated_energies(result)
-    values['E_contact'] = _finite_or_none(E_contact)
-    values['E_damping'] = _finite_or_none(E_damping)
+    values['E_contact'] = finite_or_none(E_contact)
+    values['E_damping'] = finite_or_none(E_damping)
     total = E_contact + E_damping
     if math.isfinite(total) and total > 0.0:
         values['contact_share'] = E_contact / total
