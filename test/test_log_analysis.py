@@ -15,13 +15,15 @@ Tolerances used here, and why:
   asserted only that it is below, and positive.
 """
 
+import dataclasses
 import json
 
-from impact_sim_ros.analysis.log_analysis import analyze
+from impact_sim_ros.analysis import analyze
+from impact_sim_ros.analysis.decrease import check_decrease
 from impact_sim_ros.bag.reader import read_log
 from impact_sim_ros.errors import AnalysisError
 from impact_sim_ros.model.control import control_force
-from impact_sim_ros.model.lyapunov import check_decrease
+from impact_sim_ros.model.integrate.integrator import DEFAULT_ATOL, DEFAULT_RTOL
 from impact_sim_ros.model.params import ControllerGains
 from impact_sim_ros.model.plant import Plant
 from impact_sim_ros.model.scenario import preset, Scenario
@@ -176,6 +178,26 @@ def test_unstable_gains_are_violations(tmp_path):
     assert any('(15)' in reason for reason in analysis.reasons)
 
 
+def test_integrator_tolerances_are_the_models_defaults(tmp_path):
+    # The plant node declares no rtol/atol: it integrates with the integrator's defaults, and
+    # the analysis takes those whatever a log's parameters hold, unless it is given others.
+    path = tmp_path / 'case3.mcap'
+    write_log(path, case_run(3, 1.0))
+    log = read_log(str(path))
+    plant = Plant(preset(3).plant, preset(3).initial, 1000.0)
+    assert (plant.integrator.rtol, plant.integrator.atol) == (DEFAULT_RTOL, DEFAULT_ATOL)
+    baseline = analyze(log)
+    assert (baseline.params['integrator_rtol'], baseline.params['integrator_atol']) == (
+        DEFAULT_RTOL, DEFAULT_ATOL)
+    initial = {**log.parameters.initial, 'plant.rtol': 1e-3, 'plant.atol': 1e-3}
+    foreign = dataclasses.replace(log, parameters=dataclasses.replace(log.parameters,
+                                                                      initial=initial))
+    assert analyze(foreign).to_json() == baseline.to_json()
+    loose = analyze(log, rtol=1e-6, atol=1e-9)
+    assert (loose.params['integrator_rtol'], loose.params['integrator_atol']) == (1e-6, 1e-9)
+    assert loose.tolerance > 100.0 * baseline.tolerance
+
+
 def test_segments_at_parameter_changes(tmp_path):
     scenario = preset(3)
     changes = [(2000, '/controller', 'Kv', 6.0), (3000, '/plant', 'k2', 400.0)]
@@ -293,7 +315,7 @@ def test_realtime_commands_count_from_their_receipt(tmp_path):
     run = realtime_run(preset(2), 2.0, answer_latency=0.02)
     late = analyse_run(run, tmp_path / 'late.mcap', mode='realtime')
     # Explained, though degraded: a 20-tick delay in case 2 (no dampers) undoes half of what
-    # the collisions dissipate (module docstring of log_analysis: 0.52).
+    # the collisions dissipate (module docstring of analysis.loop_figures: 0.52).
     assert late.violation_count == 0
     assert late.verdict == 'degraded' and late.loop['degraded_by'] == ['hold_share']
     shifted = run.copy(command_receipt_ns=run.command_receipt_ns + 30_000_000)
@@ -337,7 +359,7 @@ class _Samples:
 
 
 def test_command_outages_follow_the_plants_rule():
-    from impact_sim_ros.analysis.log_analysis import command_outages
+    from impact_sim_ros.analysis.loop_figures import command_outages
     ticks = np.arange(400)
     # States every 1 ms of wall time; each answered 0.4 ms later, except states 100..249
     # (the controller dead), and a 70 ms stall of the plant itself after state 300.

@@ -3,8 +3,9 @@
 import math
 
 from hypothesis import example, given, HealthCheck, settings, strategies as st
+from impact_sim_ros.analysis.decrease import check_decrease
 from impact_sim_ros.model.control import control_force
-from impact_sim_ros.model.lyapunov import check_decrease, dissipation, equilibrium
+from impact_sim_ros.model.lyapunov import dissipation, equilibrium
 from impact_sim_ros.model.params import ControllerGains, InitialState, PlantParams
 from impact_sim_ros.model.plant import Plant
 from impact_sim_ros.model.scenario import preset, Scenario

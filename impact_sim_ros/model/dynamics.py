@@ -39,7 +39,7 @@ def contact_force_at(x: Sequence[float], plant: PlantParams, contact: bool) -> f
     return max(0.0, hertz_force(u, x[1] - x[3], plant.H, plant.p))
 
 
-def _output(value: np.ndarray):
+def scalar_or_array(value: np.ndarray):
     """Plain Python scalar for 0-d results, the array otherwise."""
     return value.item() if value.ndim == 0 else value
 
@@ -69,7 +69,7 @@ def contact_state(x1, v1, x2, v2, p: float):
         raise ParameterError(f'p = {p!r} must be >= 0')
     u = np.asarray(x1, dtype=float) - np.asarray(x2, dtype=float)
     du = np.asarray(v1, dtype=float) - np.asarray(v2, dtype=float)
-    return _output((u >= 0.0) & (1.0 + p * du >= 0.0))
+    return scalar_or_array((u >= 0.0) & (1.0 + p * du >= 0.0))
 
 
 def contact_force(x1, v1, x2, v2, plant: PlantParams):
@@ -93,4 +93,4 @@ def contact_force(x1, v1, x2, v2, plant: PlantParams):
     du = np.asarray(v1, dtype=float) - np.asarray(v2, dtype=float)
     contact = np.asarray(contact_state(x1, v1, x2, v2, plant.p))
     force = hertz_force(np.maximum(u, 0.0), du, plant.H, plant.p)
-    return _output(np.where(contact, force, 0.0))
+    return scalar_or_array(np.where(contact, force, 0.0))

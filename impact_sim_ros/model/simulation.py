@@ -17,7 +17,7 @@ from impact_sim_ros.model.dynamics import contact_force
 from impact_sim_ros.model.integrate.dense_output import OutputSink
 from impact_sim_ros.model.integrate.events import ContactEvent, in_contact
 from impact_sim_ros.model.integrate.integrator import (
-    continuous_constants, Integrator, IntegratorStats)
+    continuous_constants, DEFAULT_ATOL, DEFAULT_RTOL, Integrator, IntegratorStats)
 from impact_sim_ros.model.lyapunov import lyapunov
 from impact_sim_ros.model.plant import Plant
 from impact_sim_ros.model.scenario import Scenario
@@ -130,7 +130,7 @@ def output_grid(duration: float, rate: float) -> np.ndarray:
 
 def simulate(scenario: Scenario, duration: float = 20.0, control: str = 'continuous',
              sample_rate: float = 1000.0, output_rate: Optional[float] = 1000.0,
-             rtol: float = 1e-10, atol: float = 1e-13) -> SimulationResult:
+             rtol: float = DEFAULT_RTOL, atol: float = DEFAULT_ATOL) -> SimulationResult:
     """
     Simulate the closed loop of ``scenario``.
 

@@ -6,11 +6,11 @@ sampled at the output rate and the exact contact intervals of the ``SimulationRe
 
 verdict, max_increase, t_max_increase
     Whether V decreases and the largest ``V[k+1] - V[k]``. In continuous control V' <= 0
-    holds along the solution, and ``lyapunov.check_decrease`` checks it sample by sample. In
+    holds along the solution, and ``decrease.check_decrease`` checks it sample by sample. In
     sampled control V legitimately rises by the work of the held force, so the trajectory goes
-    through the log analysis (``log_analysis.analyze``) as the lockstep log the ROS loop would
+    through the analysis of a log (``analysis.analyze``) as the lockstep log the ROS loop would
     record, which accepts exactly that work; it calls the point ``'degraded'`` when that work
-    adds up to more than ``log_analysis.DEGRADED_SHARE`` of the dissipation or V grew (the
+    adds up to more than ``loop_figures.DEGRADED_SHARE`` of the dissipation or V grew (the
     sampled loop undoes the damping: a low rate, or no damping to speak of, as in case 1).
     ``'diverged'``: the state or V left the floating point range (the integrator could not
     follow it); ``'undefined'``: k1 + Kp <= 0, so there is no Lyapunov function (13).
@@ -40,11 +40,11 @@ from dataclasses import dataclass
 import math
 from typing import Dict, Optional, Tuple
 
-from impact_sim_ros.analysis.log_analysis import analyze, contact_fraction
-from impact_sim_ros.bag.reader import (
-    CommandSamples, RecordedLog, RecordedParameters, StateSamples)
-from impact_sim_ros.model.lyapunov import check_decrease, dissipation, SETTLE_FRACTION
-from impact_sim_ros.model.lyapunov import settle_time
+from impact_sim_ros.analysis import analyze
+from impact_sim_ros.analysis.decrease import check_decrease, SETTLE_FRACTION, settle_time
+from impact_sim_ros.analysis.report import finite_or_none
+from impact_sim_ros.analysis.sampled_check import contact_fraction
+from impact_sim_ros.model.lyapunov import dissipation
 from impact_sim_ros.model.params import stability_conditions
 import numpy as np
 
@@ -145,39 +145,15 @@ def dissipated_energies(result) -> Tuple[float, float]:
     return E_contact, E_damping
 
 
-def recorded_log(result) -> RecordedLog:
-    """
-    Return a sampled-control ``result`` as the lockstep log the ROS loop would record.
-
-    One state per output sample and the command it answered (the force held from it), stamped
-    with the sample time; ``result`` must be output at the controller's ticks.
-    """
-    stamp = np.round(result.t * 1e9).astype(np.int64)
-    t = stamp / 1e9
-    states = StateSamples(stamp_ns=stamp, t=t, log_time_ns=stamp, x1=result.x1, v1=result.v1,
-                          x2=result.x2, v2=result.v2, fw=result.fw)
-    commands = CommandSamples(stamp_ns=stamp, t=t, f=result.f, log_time_ns=stamp)
-    parameters = RecordedParameters(
-        initial={'plant.mode': 'lockstep', 'plant.rate_hz': float(result.sample_rate)},
-        changes=[])
-    return RecordedLog(path='<simulation>', profile='', library='', states=states,
-                       commands=commands, parameters=parameters, counts={}, truncated=False,
-                       warnings=[])
-
-
 def _decrease(result) -> Tuple[str, Optional[float], Optional[float]]:
     """Return (verdict, largest increase, its time) of a trajectory with a finite V."""
     if result.control == 'sampled':
-        analysis = analyze(recorded_log(result), result.scenario)
+        analysis = analyze(result)
         increase = analysis.max_increase
         return analysis.verdict, increase['dV'], increase['t']
     check = check_decrease(result.t, result.V, contact=result.contact,
                            u=result.x1 - result.x2)
     return check.verdict, check.max_increase[1], check.max_increase[0]
-
-
-def _finite_or_none(value: float) -> Optional[float]:
-    return value if math.isfinite(value) else None
 
 
 def trajectory_metrics(result) -> Dict[str, object]:
@@ -212,7 +188,7 @@ def trajectory_metrics(result) -> Dict[str, object]:
         values['verdict'], values['max_increase'], values['t_max_increase'] = _decrease(result)
     if not undefined:
         V0, V_end = float(V[0]), float(V[-1])
-        values['V0'] = _finite_or_none(V0)
+        values['V0'] = finite_or_none(V0)
         values['V_end'] = V_end if not math.isnan(V_end) else None
         if V0 > 0.0 and not math.isnan(V_end):
             values['V_ratio'] = V_end / V0
@@ -220,10 +196,10 @@ def trajectory_metrics(result) -> Dict[str, object]:
     values['impacts'] = sum(1 for interval in result.contact_intervals
                             if interval.start > float(t[0]))
     values['permanent_contact_since'] = result.permanent_contact_since
-    values['peak_force'] = _finite_or_none(float(np.max(result.fw)))
+    values['peak_force'] = finite_or_none(float(np.max(result.fw)))
     E_contact, E_damping = dissipated_energies(result)
-    values['E_contact'] = _finite_or_none(E_contact)
-    values['E_damping'] = _finite_or_none(E_damping)
+    values['E_contact'] = finite_or_none(E_contact)
+    values['E_damping'] = finite_or_none(E_damping)
     total = E_contact + E_damping
     if math.isfinite(total) and total > 0.0:
         values['contact_share'] = E_contact / total
