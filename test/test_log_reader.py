@@ -4,9 +4,10 @@ import os
 import re
 import struct
 
-from impact_sim_ros.bag import reader as log_reader
+from impact_sim_ros.bag import cdr
 from impact_sim_ros.bag.msgdefs import DELIMITER, field_dependencies, full_definition
-from impact_sim_ros.bag.reader import read_log, scan_log
+from impact_sim_ros.bag.reader import read_log
+from impact_sim_ros.bag.scan import scan_log
 from impact_sim_ros.contract import (
     APPLIED_FRESH, APPLIED_NONE, APPLIED_STALE, APPLIED_TOPIC, APPLIED_TYPE)
 from impact_sim_ros.errors import DefinitionNotFoundError, LogError
@@ -274,7 +275,7 @@ def test_a_layout_byte_that_differs_splits_the_group(tmp_path, monkeypatch, bloc
     # in a word shared with values (the sequence lengths at 56 and 76 sit next to doubles):
     # none may be decoded with the regular layout.
     if block_rows is not None:
-        monkeypatch.setattr(log_reader, '_BLOCK_ROWS', block_rows)
+        monkeypatch.setattr(cdr, '_BLOCK_ROWS', block_rows)
     run = short_run(300)
     regular = state_payloads(run)
     half = 500_000

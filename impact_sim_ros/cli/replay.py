@@ -8,7 +8,7 @@ from the installed message packages). So a recorded ``/plant/state`` stream can 
 controller, or a recording be watched again with ``ros2 topic echo`` or rviz.
 
 Reading. The log is read by the log reader's record walker
-(``impact_sim_ros.bag.reader.scan_log``): a truncated log (killed recorder) is replayed
+(``impact_sim_ros.bag.scan.scan_log``): a truncated log (killed recorder) is replayed
 up to its last complete record, with a warning; chunks that are corrupt are skipped with a
 warning. The messages are replayed in log-time order.
 
@@ -59,7 +59,7 @@ from impact_sim_ros.errors import CommandError, ReplayError
 import numpy as np
 
 if TYPE_CHECKING:  # imported when a log is read: mcap and yaml are not needed for --help
-    from impact_sim_ros.bag.reader import LogRecords
+    from impact_sim_ros.bag.scan import LogRecords
 
 NAME = 'replay'
 NODE_NAME = 'impact_sim_replay'
@@ -287,7 +287,7 @@ def message_class(type_name: str):
 
 
 def _read(path: str) -> 'LogRecords':
-    from impact_sim_ros.bag.reader import scan_log
+    from impact_sim_ros.bag.scan import scan_log
     return read_log_file(path, lambda: scan_log(path))
 
 
