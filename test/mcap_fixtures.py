@@ -151,6 +151,12 @@ def case_run(case: int, duration: float, rate: float = 1000.0) -> Run:
     return run_from_result(result)
 
 
+def short_run(ticks):
+    run = case_run(3, 20.0)
+    return run.copy(**{name: getattr(run, name)[:ticks] for name in (
+        'stamp_ns', 'x1', 'v1', 'x2', 'v2', 'fw', 'force')})
+
+
 def lockstep_run(scenario, duration: float, rate: float = 1000.0,
                  changes: Sequence[Tuple[int, str, str, float]] = ()) -> Run:
     """Step the core ``Plant`` tick by tick as the plant node does, with parameter changes."""
