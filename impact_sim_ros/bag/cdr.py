@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import struct
 from typing import Callable, Dict, List, Optional, Tuple
 
-from impact_sim_ros.bag.scan import _rows
+from impact_sim_ros.bag.scan import gather_rows
 from impact_sim_ros.contract import JOINT_NAMES
 import numpy as np
 
@@ -46,7 +46,7 @@ class _Rejected(Exception):
 
 
 @dataclass(frozen=True)
-class _Layout:
+class Layout:
     """Where a message's values lie; every other byte must match the group's reference."""
 
     order: str  # '<' or '>'
@@ -58,6 +58,7 @@ class _Layout:
         return [offset + 8 * index for offset, count in self.doubles for index in range(count)]
 
     def value_mask(self) -> np.ndarray:
+        """Return the bytes of the stamp and of the float64 values, as ``size`` bools."""
         mask = np.zeros(self.size, dtype=bool)
         mask[4:12] = True  # header.stamp
         for offset, count in self.doubles:
@@ -112,7 +113,7 @@ class _CdrWalker:
         return len(self.data)
 
 
-def _joint_state_layout(payload: bytes) -> _Layout:
+def joint_state_layout(payload: bytes) -> Layout:
     """Layout of a JointState payload with columns x1 x2 v1 v2 -fw fw."""
     walker = _CdrWalker(payload)
     walker._take(8)  # stamp: sec int32, nanosec uint32 at bytes 4..12
@@ -135,30 +136,30 @@ def _joint_state_layout(payload: bytes) -> _Layout:
     if counts != [2, 2, 2]:
         raise _Rejected(f'position/velocity/effort have {counts[0]}/{counts[1]}/{counts[2]} '
                         'entries, must have 2 each')
-    return _Layout(order=walker.order, doubles=tuple(runs), size=size)
+    return Layout(order=walker.order, doubles=tuple(runs), size=size)
 
 
-def _stamped_doubles_layout(payload: bytes, count: int) -> _Layout:
+def _stamped_doubles_layout(payload: bytes, count: int) -> Layout:
     """Layout of a Header followed by ``count`` float64 (the stamped geometry messages)."""
     walker = _CdrWalker(payload)
     walker._take(8)
     walker.string()
     offset = walker.doubles(count)
-    return _Layout(order=walker.order, doubles=((offset, count),), size=walker.finish())
+    return Layout(order=walker.order, doubles=((offset, count),), size=walker.finish())
 
 
-def _wrench_layout(payload: bytes) -> _Layout:
+def wrench_layout(payload: bytes) -> Layout:
     """Layout of a WrenchStamped payload with columns force xyz, torque xyz."""
     return _stamped_doubles_layout(payload, 6)
 
 
-def _vector3_layout(payload: bytes) -> _Layout:
+def vector3_layout(payload: bytes) -> Layout:
     """Layout of a Vector3Stamped payload with columns x, y, z."""
     return _stamped_doubles_layout(payload, 3)
 
 
 @dataclass
-class _Decoded:
+class Decoded:
     """Values of the messages of one topic, in the order of the input rows."""
 
     decoded: np.ndarray  # bool per input row: decoded (else skipped)
@@ -168,7 +169,7 @@ class _Decoded:
     rejected: Dict[str, int]
 
 
-def _fixed_words(length: int, width: int, layout: Optional[_Layout]) -> np.ndarray:
+def _fixed_words(length: int, width: int, layout: Optional[Layout]) -> np.ndarray:
     """
     Return the bytes a row must share with the reference, as a mask of ``width // 8`` words.
 
@@ -183,7 +184,7 @@ def _fixed_words(length: int, width: int, layout: Optional[_Layout]) -> np.ndarr
 
 
 def _match_rows(raw: np.ndarray, starts: np.ndarray, length: int, reference: np.ndarray,
-                layout: Optional[_Layout], stamp_ns: np.ndarray, values: np.ndarray,
+                layout: Optional[Layout], stamp_ns: np.ndarray, values: np.ndarray,
                 rows: np.ndarray) -> np.ndarray:
     """
     Compare the payloads at ``starts`` with ``reference``; decode those that match.
@@ -207,7 +208,7 @@ def _match_rows(raw: np.ndarray, starts: np.ndarray, length: int, reference: np.
         columns = layout.column_offsets()
     for begin in range(0, starts.size, _BLOCK_ROWS):
         end = min(begin + _BLOCK_ROWS, starts.size)
-        block = _rows(raw, starts[begin:end], width)
+        block = gather_rows(raw, starts[begin:end], width)
         # Whole rows: a column selection would cost more than the words it leaves out.
         changed = np.bitwise_xor(block.view(np.uint64), reference_words)
         np.bitwise_and(changed, mask, out=changed)
@@ -235,8 +236,8 @@ def _column(block: np.ndarray, offset: int, dtype: np.dtype) -> np.ndarray:
                       strides=(block.shape[1],))
 
 
-def _decode_payloads(raw: np.ndarray, offsets: np.ndarray, lengths: np.ndarray,
-                     layout_of: Callable[[bytes], _Layout], columns: int) -> _Decoded:
+def decode_payloads(raw: np.ndarray, offsets: np.ndarray, lengths: np.ndarray,
+                    layout_of: Callable[[bytes], Layout], columns: int) -> Decoded:
     """Decode payloads ``raw[offsets[i]:offsets[i] + lengths[i]]`` (see the module doc)."""
     count = offsets.size
     stamp_ns = np.zeros(count, dtype=np.int64)
@@ -290,7 +291,7 @@ def _decode_payloads(raw: np.ndarray, offsets: np.ndarray, lengths: np.ndarray,
                 pending = rows[differ]
             else:
                 pending = pending[1:]
-    return _Decoded(decoded=decoded, stamp_ns=stamp_ns, values=values,
-                    stats=DecodeStats(vectorised=vectorised, single=single, skipped=skipped,
-                                      layouts=layouts),
-                    rejected=rejected)
+    return Decoded(decoded=decoded, stamp_ns=stamp_ns, values=values,
+                   stats=DecodeStats(vectorised=vectorised, single=single, skipped=skipped,
+                                     layouts=layouts),
+                   rejected=rejected)

@@ -26,8 +26,8 @@ from dataclasses import dataclass, field
 from typing import Callable, Dict, List, NamedTuple, Sequence
 
 from impact_sim_ros.bag.cdr import (
-    _decode_payloads, _Decoded, _joint_state_layout, _Layout, _vector3_layout, _wrench_layout,
-    DecodeStats)
+    decode_payloads, Decoded, DecodeStats, joint_state_layout, Layout, vector3_layout,
+    wrench_layout)
 from impact_sim_ros.bag.scan import LogMetadataRecord, LogRecords, scan_log
 from impact_sim_ros.contract import (
     APPLIED_CODES, APPLIED_FRESH, APPLIED_NONE, APPLIED_STALE, APPLIED_TOPIC, APPLIED_TYPE,
@@ -354,7 +354,7 @@ def _rosbag2_metadata(records: List[LogMetadataRecord],
     return result
 
 
-def _reject_warnings(topic: str, decoded: _Decoded, warnings: List[str]) -> None:
+def _reject_warnings(topic: str, decoded: Decoded, warnings: List[str]) -> None:
     for reason, count in decoded.rejected.items():
         warnings.append(f'{topic}: skipped {count} message(s): {reason}')
 
@@ -380,11 +380,11 @@ def _cdr_channels(records: LogRecords, topic: str, type_name: str, warnings: Lis
 
 
 def _decode_topic(records: LogRecords, raw: np.ndarray, selected: np.ndarray,
-                  layout_of: Callable[[bytes], _Layout], topic: str, warnings: List[str],
+                  layout_of: Callable[[bytes], Layout], topic: str, warnings: List[str],
                   columns: int = 6):
     """Decode the messages ``selected``; return (decoded, stamps, log times, values)."""
-    decoded = _decode_payloads(raw, records.offset[selected], records.length[selected],
-                               layout_of, columns)
+    decoded = decode_payloads(raw, records.offset[selected], records.length[selected],
+                              layout_of, columns)
     _reject_warnings(topic, decoded, warnings)
     stamp_ns, values = decoded.stamp_ns, decoded.values
     log_time = records.log_time_ns[selected]
@@ -415,7 +415,7 @@ def _applied(records: LogRecords, raw: np.ndarray, warnings: List[str],
     if selected.size == 0:
         return no_applied()
     decoded, stamp, log_time, values = _decode_topic(
-        records, raw, selected, _vector3_layout, APPLIED_TOPIC, warnings, columns=3)
+        records, raw, selected, vector3_layout, APPLIED_TOPIC, warnings, columns=3)
     decode[APPLIED_TOPIC] = decoded.stats
     force, delay, code = values
     known = np.isin(code, list(APPLIED_CODES))
@@ -481,7 +481,7 @@ def read_log(path: str) -> RecordedLog:
     if selected.size == 0:
         raise LogError(f'{path}: no {STATE_TOPIC} messages{truncated_note}')
     decoded, stamp_ns, state_log, values = _decode_topic(
-        records, raw, selected, _joint_state_layout, STATE_TOPIC, warnings)
+        records, raw, selected, joint_state_layout, STATE_TOPIC, warnings)
     if stamp_ns.size == 0:
         reasons = '; '.join(decoded.rejected) or 'none decodable'
         raise LogError(f'{path}: no usable {STATE_TOPIC} messages: {reasons}')
@@ -509,7 +509,7 @@ def read_log(path: str) -> RecordedLog:
     selected = _select(records, command_ids)
     if selected.size:
         decoded, stamp, command_log, values = _decode_topic(
-            records, raw, selected, _wrench_layout, COMMAND_TOPIC, warnings)
+            records, raw, selected, wrench_layout, COMMAND_TOPIC, warnings)
         decode[COMMAND_TOPIC] = decoded.stats
         usable = np.isfinite(values[0])
         if not np.all(usable):

@@ -433,7 +433,7 @@ class _Scanner:
             for chunk in range(len(indexed)):
                 self._walk_chunk(view, int(bases[chunk]), indexed[chunk][1])
             return
-        heads = _rows(self.buffer, offsets, 9)
+        heads = gather_rows(self.buffer, offsets, 9)
         length = np.ndarray((offsets.size,), dtype='<u8', buffer=heads, offset=1,
                             strides=(9,)).astype(np.int64)
         ends = offsets + 9 + length
@@ -541,7 +541,7 @@ class _Scanner:
         if starts.size:
             # Message record body: channel_id u16, sequence u32, log_time u64, publish_time
             # u64, data.
-            head = _rows(self.buffer, starts, 14)
+            head = gather_rows(self.buffer, starts, 14)
             channel_id = np.ndarray((starts.size,), dtype='<u2', buffer=head, offset=0,
                                     strides=(14,)).astype(np.int64)
             log_time = np.ndarray((starts.size,), dtype='<u8', buffer=head, offset=6,
@@ -578,7 +578,7 @@ def _message_index(body: memoryview) -> Optional[np.ndarray]:
     return pairs[:, 1].astype(np.int64)
 
 
-def _rows(raw: np.ndarray, starts: np.ndarray, width: int) -> np.ndarray:
+def gather_rows(raw: np.ndarray, starts: np.ndarray, width: int) -> np.ndarray:
     """Return the ``width`` bytes at each of ``starts`` as a (starts, width) uint8 matrix."""
     # A gather of one-item records is faster than one of a 2-D window view.
     records = np.ndarray((raw.size - width + 1,), dtype=f'V{width}', buffer=raw,
