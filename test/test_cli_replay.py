@@ -77,7 +77,8 @@ def test_cli_import_stays_free_of_ros():
 
 
 def test_plan_selects_topics_in_log_time_order(case3_log):
-    plan = replay.load_plan(case3_log, resolve=replay.message_class)
+    from impact_sim_ros.ros.messages import message_class
+    plan = replay.load_plan(case3_log, resolve=message_class)
     # /parameter_events has no message here, and is never replayed by default anyway.
     assert [topic.name for topic in plan.topics] == [
         STATE_TOPIC, '/clock', COMMAND_TOPIC, '/diagnostics']
@@ -171,9 +172,10 @@ def _write_unknown_type_log(path):
 
 
 def test_a_default_topic_of_unknown_type_is_left_out(folder):
+    from impact_sim_ros.ros.messages import message_class
     path = folder / 'odd.mcap'
     _write_unknown_type_log(path)
-    plan = replay.load_plan(str(path), resolve=replay.message_class)
+    plan = replay.load_plan(str(path), resolve=message_class)
     assert [topic.name for topic in plan.topics] == ['/clock']
     assert any(warning.startswith('/odd: not replayed:') for warning in plan.warnings)
 

@@ -45,7 +45,6 @@ Exit codes: 0 when every message was published, 1 when a wait timed out or the p
 
 import argparse
 from dataclasses import dataclass, field
-import importlib
 import math
 import os
 import signal
@@ -260,32 +259,6 @@ class Plan:
         return int(self.log_time[-1] - self.log_time[0]) if len(self) else 0
 
 
-def message_class(type_name: str):
-    """
-    Return the Python class of the ROS message type ``type_name`` (``pkg/msg/Type``).
-
-    Raises
-    ------
-    ValueError
-        If the name is not of that form or the class cannot be imported.
-
-    """
-    parts = type_name.split('/')
-    if len(parts) != 3 or parts[1] != 'msg' or not all(part.isidentifier() for part in parts):
-        raise ValueError(f'type {type_name!r} is not of the form package/msg/Type')
-    package, _, name = parts
-    try:
-        module = importlib.import_module(f'{package}.msg')
-    except Exception as error:  # ImportError, or a message package whose libraries are missing
-        raise ValueError(f'message type {type_name} is not available (cannot import '
-                         f'{package}.msg: {one_line(error)})') from None
-    cls = getattr(module, name, None)
-    if not isinstance(cls, type):
-        raise ValueError(f'message type {type_name} is not available (no {name} in '
-                         f'{package}.msg)')
-    return cls
-
-
 def _read(path: str) -> 'LogRecords':
     from impact_sim_ros.bag.scan import scan_log
     return read_log_file(path, lambda: scan_log(path))
@@ -481,6 +454,7 @@ class Replayer:
         self.last_answer_at = time.monotonic()
 
     def _subscribe_pace(self, type_name: str) -> None:
+        from impact_sim_ros.ros.messages import message_class
         from rclpy.qos import QoSProfile
         depth = max(QUEUE_DEPTH, 2 * self.window)
         qos = QoSProfile(history=self.qos.history, depth=depth, reliability=self.qos.reliability,
@@ -666,6 +640,7 @@ def run(args) -> int:
     if args.topics is not None and args.pace_topic in args.topics:
         raise CommandError(f'--pace-topic {args.pace_topic}: is replayed too (--topics)')
     check_domain_id()
+    from impact_sim_ros.ros.messages import message_class
     plan = load_plan(args.log, args.topics, resolve=message_class)
     if args.pace_topic is not None and args.pace_topic in [t.name for t in plan.topics]:
         raise CommandError(f'--pace-topic {args.pace_topic}: is replayed too; name the '

@@ -1,5 +1,5 @@
 """
-The loop's messages in rclpy: building and checking them, and the QoS profiles.
+The loop's messages in rclpy: building and checking them, QoS profiles, classes by type name.
 
 The names, types and fields are the contract of ``impact_sim_ros.contract``.
 
@@ -7,9 +7,10 @@ A message that breaks the contract is dropped by its receiver, counted, and repo
 ``ThrottledWarning``: at most one log line a second however many come.
 """
 
+import importlib
 import math
 import time
-from typing import NamedTuple, Optional
+from typing import NamedTuple, Optional, Sequence
 
 from builtin_interfaces.msg import Time
 from geometry_msgs.msg import WrenchStamped
@@ -144,3 +145,44 @@ class ThrottledWarning:
         self.logger.warn(f'{self.what}: {reason}{more}')
         self.quiet = 0
         self._next_at = now + self.period
+
+
+# The interface kinds of ROS 2 type names: topics of service events and actions have srv and
+# action types (``std_srvs/srv/Empty_Event``).
+INTERFACE_KINDS = ('msg', 'srv', 'action')
+
+
+def message_class(type_name: str, kinds: Sequence[str] = ('msg',)) -> type:
+    """
+    Return the rclpy class of the ROS type ``type_name`` (``package/msg/Type``).
+
+    Parameters
+    ----------
+    type_name : str
+        As a topic's type or a log's schema names it.
+    kinds : sequence of str
+        The interface kinds accepted as its middle part (``INTERFACE_KINDS`` for any topic's).
+
+    Raises
+    ------
+    MessageError
+        If the name is not of that form or the class cannot be imported (its package is not
+        installed, or its libraries are missing).
+
+    """
+    parts = type_name.split('/')
+    if len(parts) != 3 or parts[1] not in kinds or not all(part.isidentifier() for part in parts):
+        raise MessageError(f'type {type_name!r} is not of the form '
+                           f'package/{"|".join(kinds)}/Type')
+    package, kind, name = parts
+    try:
+        module = importlib.import_module(f'{package}.{kind}')
+    except Exception as error:  # ImportError, or a message package whose libraries are missing
+        reason = ' '.join(str(error).split())
+        raise MessageError(f'message type {type_name} is not available (cannot import '
+                           f'{package}.{kind}: {reason})') from None
+    cls = getattr(module, name, None)
+    if not isinstance(cls, type):
+        raise MessageError(f'message type {type_name} is not available (no {name} in '
+                           f'{package}.{kind})')
+    return cls

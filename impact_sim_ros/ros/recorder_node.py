@@ -62,6 +62,7 @@ from impact_sim_ros.contract import (
     PARAMETERS_METADATA, STATE_TOPIC, TOPIC_TYPES)
 from impact_sim_ros.errors import ImpactSimError, ParameterError, RecorderError
 from impact_sim_ros.ros.entry import stop_requested
+from impact_sim_ros.ros.messages import INTERFACE_KINDS, message_class
 from impact_sim_ros.ros.parameters import declare, ParameterSpec, validate_change
 from impact_sim_ros.ros.support import diagnostics, PolledGroup
 import rclpy
@@ -145,13 +146,6 @@ def _qos_of(info) -> Dict[str, object]:
         liveliness=name(LivelinessPolicy, qos.liveliness),
         liveliness_lease_duration_ns=qos.liveliness_lease_duration.nanoseconds,
         avoid_ros_namespace_conventions=qos.avoid_ros_namespace_conventions)
-
-
-def _message_class(type_name: str):
-    """Import the Python class of ``pkg/msg/Type``."""
-    import importlib
-    package, kind, name = type_name.split('/')
-    return getattr(importlib.import_module(f'{package}.{kind}'), name)
 
 
 def parameter_text(value) -> str:
@@ -358,7 +352,7 @@ class RecorderNode(Node):
         qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=self.depth,
                          reliability=reliability, durability=DurabilityPolicy.VOLATILE)
         subscription = self.create_subscription(
-            _message_class(type_name), name, self._never_called, qos, raw=True,
+            message_class(type_name, INTERFACE_KINDS), name, self._never_called, qos, raw=True,
             callback_group=self.polled_group)
         self.polled.append((key, subscription))
         self.types[key] = type_name
