@@ -80,6 +80,8 @@ CLOCK_QOS = QosSpec(depth=1000)
 # The MCAP metadata records the recorder writes beside rosbag2's.
 PARAMETERS_METADATA = 'impact_sim_ros.parameters'
 COUNTS_METADATA = 'impact_sim_ros.message_counts'
+# rosbag2's own metadata record (its serialized metadata.yaml), which the recorder writes too.
+ROSBAG2_METADATA = 'rosbag2'
 
 # Shared parameter defaults: the plant declares them, the analysis assumes them for a log that
 # does not carry them.

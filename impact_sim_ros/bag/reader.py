@@ -32,13 +32,12 @@ from impact_sim_ros.bag.scan import LogMetadataRecord, LogRecords, scan_log
 from impact_sim_ros.contract import (
     APPLIED_CODES, APPLIED_FRESH, APPLIED_NONE, APPLIED_STALE, APPLIED_TOPIC, APPLIED_TYPE,
     COMMAND_TOPIC, COMMAND_TYPE, PARAMETER_EVENT_TYPE, PARAMETER_EVENTS_TOPIC,
-    PARAMETERS_METADATA, STATE_TOPIC, STATE_TYPE)
+    PARAMETERS_METADATA, ROSBAG2_METADATA, STATE_TOPIC, STATE_TYPE)
 from impact_sim_ros.errors import LogError
 from mcap.records import Schema
 import numpy as np
 import yaml
 
-ROSBAG2_METADATA = 'rosbag2'
 # ParameterValue.type -> field holding the value (rcl_interfaces/msg/ParameterType).
 _PARAMETER_FIELDS = {1: 'bool_value', 2: 'integer_value', 3: 'double_value', 4: 'string_value',
                      5: 'byte_array_value', 6: 'bool_array_value', 7: 'integer_array_value',

@@ -37,7 +37,7 @@ import struct
 from typing import Dict, Iterable, List, Mapping, NamedTuple, Optional, Sequence, Tuple
 
 from impact_sim_ros.bag.msgdefs import full_definition
-from impact_sim_ros.contract import COUNTS_METADATA
+from impact_sim_ros.contract import COUNTS_METADATA, ROSBAG2_METADATA
 from impact_sim_ros.errors import ParameterError
 import mcap
 from mcap.writer import CompressionType, Writer
@@ -50,7 +50,6 @@ MESSAGE_ENCODING = 'cdr'
 STORAGE_IDENTIFIER = 'mcap'
 # rosbag2's BagMetadata version of ROS 2 Jazzy.
 BAG_METADATA_VERSION = 9
-ROSBAG2_METADATA = 'rosbag2'
 BAG_METADATA_FILE = 'metadata.yaml'
 COMPRESSIONS = {'zstd': CompressionType.ZSTD, 'lz4': CompressionType.LZ4,
                 'none': CompressionType.NONE}
