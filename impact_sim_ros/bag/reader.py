@@ -442,35 +442,10 @@ def _applied(records: LogRecords, raw: np.ndarray, warnings: List[str],
                           log_time_ns=log_time)
 
 
-def read_log(path: str) -> RecordedLog:
-    """
-    Read the log at ``path`` (see the module docstring).
-
-    Parameters
-    ----------
-    path : str
-        An MCAP file.
-
-    Returns
-    -------
-    RecordedLog
-        The decoded states, commands, applied forces, parameters, counts and warnings.
-
-    Raises
-    ------
-    LogError
-        If the file cannot be read, is empty, is not MCAP, has no ``/plant/state`` topic or no
-        usable ``/plant/state`` message (e.g. it was cut before the first chunk was complete).
-        The message is one line naming the file.
-
-    """
-    records = scan_log(path)
+def _states(records: LogRecords, raw: np.ndarray, topics: Dict[str, str],
+            warnings: List[str], decode: Dict[str, DecodeStats]) -> StateSamples:
+    """Decode ``/plant/state`` (see ``StateSamples``); raise ``LogError`` if none is usable."""
     path = records.path
-    warnings = list(records.warnings)
-    raw = records.buffer
-    counts = records.counts()
-    topics = {channel.topic: channel.schema_name for channel in records.channels.values()}
-
     truncated_note = ' (the file is truncated)' if records.truncated else ''
     if STATE_TOPIC not in topics:
         listed = ', '.join(sorted(topics)) or 'none'
@@ -498,42 +473,45 @@ def read_log(path: str) -> RecordedLog:
     if np.any(mismatch):
         warnings.append(f'{STATE_TOPIC}: {int(np.count_nonzero(mismatch))} message(s) with '
                         'effort[0] != -effort[1]; fw = effort[1] is used')
-    states = StateSamples(
+    decode[STATE_TOPIC] = decoded.stats
+    return StateSamples(
         stamp_ns=stamp_ns, t=stamp_ns / 1e9, log_time_ns=state_log, x1=values[0],
         v1=values[2], x2=values[1], v2=values[3], fw=values[5])
-    decode = {STATE_TOPIC: decoded.stats}
 
+
+def _commands(records: LogRecords, raw: np.ndarray, warnings: List[str],
+              decode: Dict[str, DecodeStats]) -> CommandSamples:
+    """Decode ``/controller/command`` (see ``CommandSamples``); empty if the log has none."""
     command_ids = _cdr_channels(records, COMMAND_TOPIC, COMMAND_TYPE, warnings,
                                 required=False)
     selected = _select(records, command_ids)
-    if selected.size:
-        decoded, stamp, command_log, values = _decode_topic(
-            records, raw, selected, wrench_layout, COMMAND_TOPIC, warnings)
-        decode[COMMAND_TOPIC] = decoded.stats
-        usable = np.isfinite(values[0])
-        if not np.all(usable):
-            warnings.append(f'{COMMAND_TOPIC}: skipped {int(np.count_nonzero(~usable))} '
-                            'command(s) with a non-finite force')
-        others = np.any(values[1:] != 0.0, axis=0) & usable
-        if np.any(others):
-            warnings.append(f'{COMMAND_TOPIC}: {int(np.count_nonzero(others))} command(s) with '
-                            'wrench components other than force.x (the plant rejects them); '
-                            'skipped')
-        usable &= ~others
-        force = values[:1]
-        if not np.all(usable):
-            stamp, command_log, force = stamp[usable], command_log[usable], force[:, usable]
-        stamp, command_log, force = _sorted_unique(stamp, command_log, force, COMMAND_TOPIC,
-                                                   warnings)
-        commands = CommandSamples(stamp_ns=stamp, t=stamp / 1e9, f=force[0].copy(),
-                                  log_time_ns=command_log)
-    else:
+    if selected.size == 0:
         empty = np.empty(0, dtype=np.int64)
-        commands = CommandSamples(stamp_ns=empty, t=np.empty(0), f=np.empty(0),
-                                  log_time_ns=empty)
+        return CommandSamples(stamp_ns=empty, t=np.empty(0), f=np.empty(0), log_time_ns=empty)
+    decoded, stamp, command_log, values = _decode_topic(
+        records, raw, selected, wrench_layout, COMMAND_TOPIC, warnings)
+    decode[COMMAND_TOPIC] = decoded.stats
+    usable = np.isfinite(values[0])
+    if not np.all(usable):
+        warnings.append(f'{COMMAND_TOPIC}: skipped {int(np.count_nonzero(~usable))} '
+                        'command(s) with a non-finite force')
+    others = np.any(values[1:] != 0.0, axis=0) & usable
+    if np.any(others):
+        warnings.append(f'{COMMAND_TOPIC}: {int(np.count_nonzero(others))} command(s) with '
+                        'wrench components other than force.x (the plant rejects them); '
+                        'skipped')
+    usable &= ~others
+    force = values[:1]
+    if not np.all(usable):
+        stamp, command_log, force = stamp[usable], command_log[usable], force[:, usable]
+    stamp, command_log, force = _sorted_unique(stamp, command_log, force, COMMAND_TOPIC,
+                                               warnings)
+    return CommandSamples(stamp_ns=stamp, t=stamp / 1e9, f=force[0].copy(),
+                          log_time_ns=command_log)
 
-    applied = _applied(records, raw, warnings, decode)
 
+def _parameters(records: LogRecords, warnings: List[str]) -> RecordedParameters:
+    """Return the parameters at the start (metadata record) and their later changes."""
     initial: Dict[str, object] = {}
     for record in records.metadata:
         if record.name == PARAMETERS_METADATA:
@@ -542,10 +520,43 @@ def read_log(path: str) -> RecordedLog:
     changes: List[ParameterChange] = []
     if selected.size:
         changes = _parameter_events(records, selected, warnings)
+    return RecordedParameters(initial=initial, changes=changes)
 
+
+def read_log(path: str) -> RecordedLog:
+    """
+    Read the log at ``path`` (see the module docstring).
+
+    Parameters
+    ----------
+    path : str
+        An MCAP file.
+
+    Returns
+    -------
+    RecordedLog
+        The decoded states, commands, applied forces, parameters, counts and warnings.
+
+    Raises
+    ------
+    LogError
+        If the file cannot be read, is empty, is not MCAP, has no ``/plant/state`` topic or no
+        usable ``/plant/state`` message (e.g. it was cut before the first chunk was complete).
+        The message is one line naming the file.
+
+    """
+    records = scan_log(path)
+    warnings = list(records.warnings)
+    raw = records.buffer
+    topics = {channel.topic: channel.schema_name for channel in records.channels.values()}
+    decode: Dict[str, DecodeStats] = {}
+    states = _states(records, raw, topics, warnings, decode)
+    commands = _commands(records, raw, warnings, decode)
+    applied = _applied(records, raw, warnings, decode)
+    parameters = _parameters(records, warnings)
     return RecordedLog(
-        path=path, profile=records.profile, library=records.library, states=states,
-        commands=commands, parameters=RecordedParameters(initial=initial, changes=changes),
-        counts=counts, truncated=records.truncated, warnings=warnings,
+        path=records.path, profile=records.profile, library=records.library, states=states,
+        commands=commands, parameters=parameters, counts=records.counts(),
+        truncated=records.truncated, warnings=warnings,
         rosbag2=_rosbag2_metadata(records.metadata, warnings), topics=topics, decode=decode,
         applied=applied)
