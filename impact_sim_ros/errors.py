@@ -11,7 +11,7 @@ so that ``except ValueError`` code keeps working.
 __all__ = [
     'AnalysisError', 'ClusterError', 'CommandError', 'DefinitionNotFoundError', 'ImpactSimError',
     'IntegrationError', 'LogError', 'MessageError', 'ParameterError', 'RecorderError',
-    'ReplayError', 'RunError', 'SweepError', 'UsageError',
+    'ReplayError', 'RunError', 'SweepError', 'UsageError', 'one_line',
 ]
 
 
@@ -80,3 +80,8 @@ class RunError(ImpactSimError):
 
 class ReplayError(ImpactSimError):
     """``impact-sim replay`` failed after it started: a wait timed out, the pacing stalled."""
+
+
+def one_line(message) -> str:
+    """Return ``message`` as a single line (error texts from YAML or OSError may wrap)."""
+    return ' '.join(str(message).split())

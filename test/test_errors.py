@@ -28,7 +28,8 @@ sys.exit(spin_node(factory, 'plant', args=[]))
 def test_every_public_error_derives_from_the_root():
     classes = [value for _, value in inspect.getmembers(errors, inspect.isclass)
                if value.__module__ == errors.__name__]
-    assert sorted(cls.__name__ for cls in classes) == sorted(errors.__all__)
+    assert sorted(cls.__name__ for cls in classes) == sorted(
+        name for name in errors.__all__ if name[0].isupper())
     for cls in classes:
         assert issubclass(cls, ImpactSimError), cls
 

@@ -20,17 +20,18 @@ ROOT = pathlib.Path(__file__).resolve().parent.parent / PACKAGE
 ALLOWED: Dict[str, Set[str]] = {
     'contract': set(),
     'errors': set(),
+    'signals': set(),
     'model': {'contract', 'errors'},
     'bag': {'contract', 'errors'},
     'analysis': {'contract', 'errors', 'model', 'bag'},
     'sweep': {'contract', 'errors', 'model', 'analysis', 'bag'},
     'plotting': {'contract', 'errors', 'model', 'analysis', 'sweep'},
-    'ros': {'contract', 'errors', 'model', 'analysis', 'bag'},
-    'orchestration': {'contract', 'errors', 'model', 'analysis', 'bag', 'ros'},
-    'cli': {'contract', 'errors', 'model', 'analysis', 'bag', 'ros', 'orchestration', 'sweep',
-            'plotting'},
+    'ros': {'contract', 'errors', 'signals', 'model', 'analysis', 'bag'},
+    'orchestration': {'contract', 'errors', 'signals', 'model', 'analysis', 'bag', 'ros'},
+    'cli': {'contract', 'errors', 'signals', 'model', 'analysis', 'bag', 'ros', 'orchestration',
+            'sweep', 'plotting'},
 }
-ROS_FREE = ('contract', 'errors', 'model', 'bag', 'analysis', 'sweep', 'plotting')
+ROS_FREE = ('contract', 'errors', 'signals', 'model', 'bag', 'analysis', 'sweep', 'plotting')
 ROS_PACKAGES = ('rclpy', 'rcl_interfaces', 'sensor_msgs', 'geometry_msgs', 'std_msgs',
                 'std_srvs', 'diagnostic_msgs', 'rosgraph_msgs', 'builtin_interfaces',
                 'launch', 'launch_ros', 'ament_index_python')

@@ -7,7 +7,7 @@ import threading
 import time
 
 from impact_sim_ros.orchestration.processes import Child, cpu_seconds, stop_children
-from impact_sim_ros.orchestration.signals import ignore, StopSignals
+from impact_sim_ros.signals import ignore, StopSignals
 import pytest
 
 

@@ -41,11 +41,6 @@ class ArgumentParser(argparse.ArgumentParser):
         raise UsageError(self.prog, message)
 
 
-def one_line(message) -> str:
-    """Return ``message`` as a single line (error texts from YAML or OSError may wrap)."""
-    return ' '.join(str(message).split())
-
-
 def _real(text: str) -> float:
     try:
         return float(text)

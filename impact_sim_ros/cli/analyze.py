@@ -14,8 +14,8 @@ import os
 import sys
 from typing import List, NamedTuple, Optional
 
-from impact_sim_ros.cli import load_scenario_file, one_line, prepare_output, read_log_file
-from impact_sim_ros.errors import CommandError
+from impact_sim_ros.cli import load_scenario_file, prepare_output, read_log_file
+from impact_sim_ros.errors import CommandError, one_line
 
 NAME = 'analyze'
 VIOLATED = 1
@@ -62,8 +62,7 @@ def _read(path):
 
 
 def _plot(analysis, path) -> None:
-    from impact_sim_ros.analysis import (
-        dvdt_curves, hold_curves, hold_note, impact_intervals)
+    from impact_sim_ros.analysis import dvdt_curves, hold_curves, hold_note, impact_intervals
     from impact_sim_ros.plotting.figures import Panel, plot_arrays
     plant = analysis.params['plant']
     gains = analysis.params['controller']

@@ -12,9 +12,8 @@ import os
 import sys
 from typing import List, Optional
 
-from impact_sim_ros.cli import (
-    analyze, ArgumentParser, one_line, replay, run, simulate, sweep, USAGE_ERROR)
-from impact_sim_ros.errors import ImpactSimError, UsageError
+from impact_sim_ros.cli import analyze, ArgumentParser, replay, run, simulate, sweep, USAGE_ERROR
+from impact_sim_ros.errors import ImpactSimError, one_line, UsageError
 
 PROG = 'impact-sim'
 # One module per verb (see impact_sim_ros.cli); `impact-sim --help` lists them in this order.

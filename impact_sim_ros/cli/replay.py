@@ -8,7 +8,7 @@ from the installed message packages). So a recorded ``/plant/state`` stream can 
 controller, or a recording be watched again with ``ros2 topic echo`` or rviz.
 
 Reading. The log is read by the log reader's record walker
-(``impact_sim_ros.bag.reader.scan_log``): a truncated log (killed recorder) is replayed
+(``impact_sim_ros.bag.scan.scan_log``): a truncated log (killed recorder) is replayed
 up to its last complete record, with a warning; chunks that are corrupt are skipped with a
 warning. The messages are replayed in log-time order.
 
@@ -51,15 +51,15 @@ import signal
 import sys
 from typing import Callable, Dict, List, Optional, Sequence, TYPE_CHECKING
 
-from impact_sim_ros.cli import check_domain_id, one_line, ProgressLine, read_log_file
+from impact_sim_ros.cli import check_domain_id, ProgressLine, read_log_file
 from impact_sim_ros.contract import PARAMETER_EVENTS_TOPIC, ROSOUT_TOPIC, STATE_TOPIC
-from impact_sim_ros.errors import CommandError, ReplayError
-from impact_sim_ros.orchestration.signals import StopSignals
-from impact_sim_ros.ros.replayer import ACK_TIMEOUT, message_class, QUEUE_DEPTH, STALL_TIMEOUT
+from impact_sim_ros.errors import CommandError, one_line, ReplayError
+from impact_sim_ros.ros.replayer import ACK_TIMEOUT, QUEUE_DEPTH, STALL_TIMEOUT
+from impact_sim_ros.signals import StopSignals
 import numpy as np
 
 if TYPE_CHECKING:  # imported when a log is read: mcap and yaml are not needed for --help
-    from impact_sim_ros.bag.reader import LogRecords
+    from impact_sim_ros.bag.scan import LogRecords
 
 NAME = 'replay'
 # Never replayed unless named with --topics: the nodes' own parameter and log traffic.
@@ -253,7 +253,7 @@ class Plan:
 
 
 def _read(path: str) -> 'LogRecords':
-    from impact_sim_ros.bag.reader import scan_log
+    from impact_sim_ros.bag.scan import scan_log
     return read_log_file(path, lambda: scan_log(path))
 
 
@@ -418,6 +418,7 @@ def run(args) -> int:
     if args.topics is not None and args.pace_topic in args.topics:
         raise CommandError(f'--pace-topic {args.pace_topic}: is replayed too (--topics)')
     check_domain_id()
+    from impact_sim_ros.ros.messages import message_class
     plan = load_plan(args.log, args.topics, resolve=message_class)
     if args.pace_topic is not None and args.pace_topic in [t.name for t in plan.topics]:
         raise CommandError(f'--pace-topic {args.pace_topic}: is replayed too; name the '

@@ -59,16 +59,16 @@ import sys
 from typing import List, Optional, Tuple
 
 from impact_sim_ros.cli import (
-    add_scenario_arguments, check_domain_id, default_run_folder,
-    one_line, positive_float, prepare_output, ProgressLine, scenario_from_args)
+    add_scenario_arguments, check_domain_id, default_run_folder, positive_float, prepare_output,
+    ProgressLine, scenario_from_args)
 from impact_sim_ros.cli.analyze import analyze_log, AnalyzeOptions
-from impact_sim_ros.errors import CommandError, RunError
+from impact_sim_ros.errors import CommandError, one_line, RunError
 from impact_sim_ros.orchestration.closed_loop import (
     follow, Interrupted, loop_processes, RECORDING_FILE, resume_plant, start_children,
     wait_until_ready)
 from impact_sim_ros.orchestration.processes import Child, find_executable, stop_children
-from impact_sim_ros.orchestration.signals import StopSignals
 from impact_sim_ros.ros.monitor import Monitor
+from impact_sim_ros.signals import StopSignals
 
 NAME = 'run'
 MODES = ('lockstep', 'realtime')

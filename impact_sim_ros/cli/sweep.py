@@ -22,8 +22,8 @@ from impact_sim_ros.cli import (
     add_scenario_arguments, default_run_folder, positive_float, prepare_output, scenario_from_args)
 from impact_sim_ros.errors import ClusterError, CommandError, SweepError
 from impact_sim_ros.model.simulation import CONTROL_MODES
-from impact_sim_ros.orchestration.signals import StopSignals
 from impact_sim_ros.plotting.heatmap import HeatmapCollector, slice_indices, write_heatmaps
+from impact_sim_ros.signals import StopSignals
 from impact_sim_ros.sweep.cluster import connect, default_workers
 from impact_sim_ros.sweep.grid import Grid, PARAMETERS, parse_axis
 from impact_sim_ros.sweep.metrics import HEATMAP_METRICS, METRICS

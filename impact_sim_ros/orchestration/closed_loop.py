@@ -16,8 +16,8 @@ from impact_sim_ros.contract import (
 from impact_sim_ros.errors import RunError
 from impact_sim_ros.orchestration.processes import (
     check_alive, Child, find_executable, stop_children)
-from impact_sim_ros.orchestration.signals import StopSignals
 from impact_sim_ros.ros.monitor import Monitor
+from impact_sim_ros.signals import StopSignals
 
 RECORDING_FILE = 'recording.mcap'
 # Wall-clock limits [s].

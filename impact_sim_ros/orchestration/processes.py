@@ -21,7 +21,7 @@ import time
 from typing import Callable, Dict, Optional, Sequence
 
 from impact_sim_ros.errors import CommandError, RunError
-from impact_sim_ros.orchestration.signals import StopSignals
+from impact_sim_ros.signals import StopSignals
 
 PACKAGE = 'impact_sim_ros'
 # The stderr lines a child keeps for its error message.

@@ -15,36 +15,29 @@ the terminal's) would kill a node that was exiting 0.
 """
 
 import importlib
-import signal
 import sys
 
-_SIGNALS = (signal.SIGINT, signal.SIGTERM)
-_stopping = []
+from impact_sim_ros import signals
 
-
-def _note(signum, frame):
-    _stopping.append(signum)
+_stop = signals.StopSignals()
 
 
 def stop_requested() -> bool:
     """Return whether SIGINT or SIGTERM came while the entry point's handlers were in place."""
-    return bool(_stopping)
+    return _stop.requested
 
 
 def _run(module: str) -> int:
-    for number in _SIGNALS:
-        signal.signal(number, _note)
+    _stop.install()
     try:
         main = importlib.import_module(module).main
-        if _stopping:
+        if _stop.requested:
             return 0
         return main()
     finally:
-        # Python gives a signal it handled its default action back as it finalizes: a second
-        # signal then (Ctrl-C under ros2 launch is two, the terminal's and the one launch
-        # forwards) would kill the interpreter that is exiting 0, with exit code -2.
-        for number in _SIGNALS:
-            signal.signal(number, signal.SIG_IGN)
+        # Ctrl-C under ros2 launch is two signals, the terminal's and the one launch forwards:
+        # the second must not kill an interpreter that is exiting 0 (signals.ignore).
+        signals.ignore()
 
 
 def plant() -> int:

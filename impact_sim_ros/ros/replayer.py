@@ -1,20 +1,15 @@
 """
 The node of ``impact-sim replay``: raw publishers of a log's topics, and the pacing subscription.
 
-rclpy and the message packages are imported when a ``Replayer`` is built (or a message class
-looked up), not with this module, so that ``impact-sim replay --help`` needs no ROS.
+rclpy and the message packages are imported when a ``Replayer`` is built, not with this
+module, so that ``impact-sim replay --help`` needs no ROS.
 """
 
-import importlib
 import time
-from typing import List, Optional, TYPE_CHECKING
+from typing import List, Optional
 
-from impact_sim_ros.cli import one_line
 from impact_sim_ros.contract import LOOP_QOS
 from impact_sim_ros.errors import ReplayError
-
-if TYPE_CHECKING:
-    from impact_sim_ros.cli.replay import Plan, Progress
 
 NODE_NAME = 'impact_sim_replay'
 # The loop's depth.
@@ -25,36 +20,12 @@ STALL_TIMEOUT = 10.0
 WAIT_POLL = 0.02
 
 
-def message_class(type_name: str):
-    """
-    Return the Python class of the ROS message type ``type_name`` (``pkg/msg/Type``).
-
-    Raises
-    ------
-    ValueError
-        If the name is not of that form or the class cannot be imported.
-
-    """
-    parts = type_name.split('/')
-    if len(parts) != 3 or parts[1] != 'msg' or not all(part.isidentifier() for part in parts):
-        raise ValueError(f'type {type_name!r} is not of the form package/msg/Type')
-    package, _, name = parts
-    try:
-        module = importlib.import_module(f'{package}.msg')
-    except Exception as error:  # ImportError, or a message package whose libraries are missing
-        raise ValueError(f'message type {type_name} is not available (cannot import '
-                         f'{package}.msg: {one_line(error)})') from None
-    cls = getattr(module, name, None)
-    if not isinstance(cls, type):
-        raise ValueError(f'message type {type_name} is not available (no {name} in '
-                         f'{package}.msg)')
-    return cls
-
-
 class Replayer:
     """This process's node: one raw publisher per topic, the optional pacing subscription."""
 
-    def __init__(self, context, plan: 'Plan', pace_topic: Optional[str], window: int):
+    # plan: the verb's Plan (topics with their message types, the messages in order); progress:
+    # its progress line. Duck-typed: this layer does not import the CLI.
+    def __init__(self, context, plan, pace_topic: Optional[str], window: int):
         from rclpy.duration import Duration
         from rclpy.executors import SingleThreadedExecutor
         from rclpy.node import Node
@@ -88,6 +59,7 @@ class Replayer:
         self.last_answer_at = time.monotonic()
 
     def _subscribe_pace(self, type_name: str) -> None:
+        from impact_sim_ros.ros.messages import message_class
         from rclpy.qos import QoSProfile
         depth = max(QUEUE_DEPTH, 2 * self.window)
         qos = QoSProfile(history=self.qos.history, depth=depth, reliability=self.qos.reliability,
@@ -182,7 +154,7 @@ class Replayer:
                     f'unanswered ({self.sent_per_topic[0]} sent, {self.answers} answers); '
                     'is the answering node running?')
 
-    def publish_all(self, scale: float, progress: 'Progress') -> float:
+    def publish_all(self, scale: float, progress) -> float:
         """Publish every message of the plan; return the wall time from the first to the last."""
         plan = self.plan
         publish = [publisher.publish for publisher in self.publishers]

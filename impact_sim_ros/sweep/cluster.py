@@ -24,7 +24,7 @@ import signal
 import threading
 from typing import Iterator, Optional
 
-from impact_sim_ros.errors import ClusterError
+from impact_sim_ros.errors import ClusterError, one_line
 
 CONNECT_TIMEOUT = 10.0
 WORKER_TIMEOUT = 30.0
@@ -139,7 +139,7 @@ def _connect_remote(address: str):
     try:
         client = Client(address, timeout=CONNECT_TIMEOUT, set_as_default=False)
     except Exception as error:  # noqa: B902 - a bad address or a dead scheduler is one line
-        reason = ' '.join(str(error).split()) or type(error).__name__
+        reason = one_line(error) or type(error).__name__
         raise ClusterError(f'cannot connect to the Dask scheduler {address}: {reason}') from None
     try:
         client.wait_for_workers(1, timeout=WORKER_TIMEOUT)
