@@ -61,7 +61,7 @@ from impact_sim_ros.errors import ImpactSimError, ParameterError, RecorderError
 from impact_sim_ros.ros.entry import stop_requested
 from impact_sim_ros.ros.messages import INTERFACE_KINDS, message_class
 from impact_sim_ros.ros.parameters import declare, ParameterSpec, validate_change
-from impact_sim_ros.ros.recording import _ChunkWriter, _ParameterFetch, _qos_of
+from impact_sim_ros.ros.recording import ChunkWriter, ParameterFetch, qos_of
 from impact_sim_ros.ros.support import diagnostics, PolledGroup
 from impact_sim_ros.signals import StopSignals
 import rclpy
@@ -156,7 +156,7 @@ class RecorderNode(Node):
                                    'is written for this recording')
             self.metadata_yaml = False
         self.lock = threading.Lock()
-        self.writer = _ChunkWriter(self.recording, self.lock)
+        self.writer = ChunkWriter(self.recording, self.lock)
         self.writer.start()
         self.add_on_set_parameters_callback(self._validate_parameters)
         self.add_post_set_parameters_callback(self._apply_parameters)
@@ -181,7 +181,7 @@ class RecorderNode(Node):
             if name in KNOWN_TYPES:
                 self._subscribe(key, KNOWN_TYPES[name])
         # After the subscriptions (see the module docstring: ready means matched).
-        self.fetches = [_ParameterFetch(self, remote, prefix) for remote, prefix in (
+        self.fetches = [ParameterFetch(self, remote, prefix) for remote, prefix in (
             (values['plant_node'], 'plant'), (values['controller_node'], 'controller'))
             if remote]
         self.diagnostics_publisher = None
@@ -310,7 +310,7 @@ class RecorderNode(Node):
             type_hash = next((str(info.topic_type_hash) for info in offers
                               if info.topic_type == self.types[key]), '')
             self.writer.items.put(('topic', key, self.names[key], self.types[key],
-                                   [_qos_of(info) for info in offers], type_hash))
+                                   [qos_of(info) for info in offers], type_hash))
             self._unregistered.discard(key)
 
     def _hand_off(self) -> None:

@@ -19,7 +19,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, LivelinessPolicy, Reliabi
 REQUEST_RESEND = 2.0
 
 
-def _qos_of(info) -> Dict[str, object]:
+def qos_of(info) -> Dict[str, object]:
     """Return a publisher's offered QoS (TopicEndpointInfo) in rosbag2's form."""
     qos = info.qos_profile
 
@@ -50,7 +50,7 @@ def parameter_text(value) -> str:
     return str(value)
 
 
-class _ChunkWriter(threading.Thread):
+class ChunkWriter(threading.Thread):
     """The writer thread: topics and batches from a queue into the recording, in order."""
 
     def __init__(self, recording: McapRecording, lock: threading.Lock):
@@ -86,7 +86,7 @@ class _ChunkWriter(threading.Thread):
         self.join()
 
 
-class _ParameterFetch:
+class ParameterFetch:
     """The full parameter set of one node through its services (resent when unanswered)."""
 
     def __init__(self, node: Node, remote: str, prefix: str):
