@@ -4,7 +4,8 @@ Walk the records of an MCAP log front to back, tolerant of truncation; decode no
 The container layer of the logs, which (like mcap's own reader) knows nothing of CDR:
 records, chunks (zstd, lz4), message indexes, schemas, channels and metadata. What the
 payloads hold is ``impact_sim_ros.bag.cdr``'s business, what they mean
-``impact_sim_ros.bag.reader``'s.
+``impact_sim_ros.bag.reader``'s. (A little over 600 lines: the scanner's record handlers and
+its truncation rules are one state machine, clearer in one module than split.)
 
 The file is read front to back, one record at a time, like mcap's non-seeking
 ``StreamReader``, but with the truncation handled: a recorder killed with SIGKILL leaves no
