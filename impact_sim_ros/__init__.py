@@ -13,7 +13,7 @@ Each name is imported on first use (PEP 562), so that importing the package stay
 the nodes' entry points need it to be. ``doc/ARCHITECTURE.md`` describes the layers below.
 """
 
-import importlib
+from impact_sim_ros.lazy import lazy_names
 
 # Public name -> the module that is its one home.
 _HOMES = {
@@ -26,15 +26,4 @@ _HOMES = {
     'analyze': 'analysis', 'Analysis': 'analysis.report', 'Trajectory': 'analysis.trajectory',
     'ImpactSimError': 'errors',
 }
-__all__ = sorted(_HOMES, key=str.lower)
-
-
-def __getattr__(name: str):
-    home = _HOMES.get(name)
-    if home is None:
-        raise AttributeError(f'module {__name__!r} has no attribute {name!r}')
-    return getattr(importlib.import_module(f'{__name__}.{home}'), name)
-
-
-def __dir__():
-    return sorted(set(globals()) | set(_HOMES))
+__getattr__, __dir__, __all__ = lazy_names(__name__, _HOMES)

@@ -21,8 +21,9 @@ ALLOWED: Dict[str, Set[str]] = {
     'contract': set(),
     'errors': set(),
     'signals': set(),
+    'lazy': set(),
     'model': {'contract', 'errors'},
-    'bag': {'contract', 'errors'},
+    'bag': {'contract', 'errors', 'lazy'},
     'analysis': {'contract', 'errors', 'model', 'bag'},
     'sweep': {'contract', 'errors', 'model', 'analysis', 'bag'},
     'plotting': {'contract', 'errors', 'model', 'analysis', 'sweep'},
@@ -31,7 +32,8 @@ ALLOWED: Dict[str, Set[str]] = {
     'cli': {'contract', 'errors', 'signals', 'model', 'analysis', 'bag', 'ros', 'orchestration',
             'sweep', 'plotting'},
 }
-ROS_FREE = ('contract', 'errors', 'signals', 'model', 'bag', 'analysis', 'sweep', 'plotting')
+ROS_FREE = ('contract', 'errors', 'signals', 'lazy', 'model', 'bag', 'analysis', 'sweep',
+            'plotting')
 ROS_PACKAGES = ('rclpy', 'rcl_interfaces', 'sensor_msgs', 'geometry_msgs', 'std_msgs',
                 'std_srvs', 'diagnostic_msgs', 'rosgraph_msgs', 'builtin_interfaces',
                 'launch', 'launch_ros', 'ament_index_python')

@@ -13,7 +13,7 @@ Beside them ``writer`` writes logs as the recorder does, with the message defini
 ``msgdefs``.
 """
 
-import importlib
+from impact_sim_ros.lazy import lazy_names
 
 # Public name -> its module. Imported on first use (PEP 562): the recorder imports the writer
 # only, which needs neither numpy nor the reader.
@@ -24,15 +24,4 @@ _HOMES = {
     'StateSamples': 'reader',
     'LogChannel': 'scan', 'LogMetadataRecord': 'scan', 'LogRecords': 'scan', 'scan_log': 'scan',
 }
-__all__ = sorted(_HOMES, key=str.lower)
-
-
-def __getattr__(name: str):
-    home = _HOMES.get(name)
-    if home is None:
-        raise AttributeError(f'module {__name__!r} has no attribute {name!r}')
-    return getattr(importlib.import_module(f'{__name__}.{home}'), name)
-
-
-def __dir__():
-    return sorted(set(globals()) | set(_HOMES))
+__getattr__, __dir__, __all__ = lazy_names(__name__, _HOMES)
