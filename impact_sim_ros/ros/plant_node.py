@@ -52,7 +52,7 @@ from impact_sim_ros.errors import MessageError, ParameterError
 from impact_sim_ros.model.loop import Applied, Command, CommandFreshness, DelayWindow, max_delay_ns
 from impact_sim_ros.model.params import InitialState
 from impact_sim_ros.model.plant import Plant
-from impact_sim_ros.ros.loop_statistics import LoopStatistics
+from impact_sim_ros.ros.loop_statistics import LoopStatistics, plant_status
 from impact_sim_ros.ros.messages import (
     CLOCK_QOS, LOOP_QOS, ns_from_stamp, parse_command, stamp_from_ns, state_message,
     ThrottledWarning)
@@ -75,10 +75,7 @@ DIAGNOSTICS_PERIOD = 1.0
 # How long a realtime tick leaves the lock to an executor callback waiting for it [s]: a tick
 # that is behind takes the lock again at once, which starved the diagnostics at 5 kHz.
 EXECUTOR_TURN = 0.0002
-# Realtime diagnostics turn WARN below this share of ticks with a fresh command in a report's
-# window, or this far behind the wall clock [s].
-FRESH_SHARE_WARN = 0.9
-BEHIND_WARN = 0.05
+LEVELS = (DiagnosticStatus.OK, DiagnosticStatus.WARN, DiagnosticStatus.ERROR)
 
 
 class _Ticker(LoopThread):
@@ -561,18 +558,8 @@ class PlantNode(DeclaredTypes, Node):
             self._publish_diagnostics_locked()
 
     def _publish_diagnostics_locked(self):
-        stats = self.stats
         now = time.monotonic()
-        elapsed = max(now - stats.window_start, 1e-9)
-        achieved = stats.window_ticks / elapsed
-        stats.window_ticks = 0
-        stats.window_start = now
-        periods = sorted(stats.periods)
-        stats.periods.clear()
-
-        def quantile(q):
-            return periods[min(len(periods) - 1, int(q * len(periods)))] if periods else 0.0
-
+        window = self.stats.take_window(now)
         silence = (self.pending_since - self.heard_at) if self.heard_at is not None else math.inf
         delays = self.delays.report()
         # How far the simulation is behind the wall clock (realtime): the ticks due and not
@@ -582,28 +569,14 @@ class PlantNode(DeclaredTypes, Node):
                 and not self.finished and self.failure is None):
             due = self.tick_at_start + int((now - self.wall_start) * self.rate_hz)
             behind = max(0, due - self.plant.tick) / self.rate_hz
-        level = DiagnosticStatus.OK
-        message = self.status
-        if self.failure is not None:
-            level = DiagnosticStatus.ERROR
-        elif self.mode == 'realtime' and self.silent and not self.paused:
-            level = DiagnosticStatus.WARN
-            message = f'{self.status}; no command for {silence:.3f} s: holding f = 0'
-        elif self.status.startswith('waiting'):
-            level = DiagnosticStatus.WARN
-        elif self.mode == 'realtime' and delays['window_ticks'] and (
-                delays['fresh_share'] < FRESH_SHARE_WARN):
-            level = DiagnosticStatus.WARN
-            message = (f'{self.status}; only {100 * delays["fresh_share"]:.0f} % of the ticks '
-                       f'held a fresh command (max_command_delay '
-                       f'{self.freshness.max_delay_ns / 1e9:g} s)')
-        elif behind > BEHIND_WARN:
-            level = DiagnosticStatus.WARN
-            message = f'{self.status}; {behind:.3f} s behind the wall clock'
+        level, message = plant_status(
+            self.status, failed=self.failure is not None,
+            realtime=self.mode == 'realtime', silent=self.silent and not self.paused,
+            silence=silence, delays=delays, max_delay=self.freshness.max_delay_ns / 1e9,
+            behind=behind)
+        stats = self.stats
         figures = {
-            'mode': self.mode, 'rate_hz': self.rate_hz, 'achieved_rate_hz': achieved,
-            'period_p50_s': quantile(0.5), 'period_p99_s': quantile(0.99),
-            'period_max_s': periods[-1] if periods else 0.0,
+            'mode': self.mode, 'rate_hz': self.rate_hz, **window,
             'late_ticks': stats.late_ticks, 'ticks': stats.ticks,
             'command_silence_s': silence, 'stale_commands': stats.stale_commands,
             'no_command_ticks': stats.no_command_ticks,
@@ -613,15 +586,9 @@ class PlantNode(DeclaredTypes, Node):
             'ignored_commands': stats.ignored_commands,
             'sim_time_s': self.plant.time, 'paused': self.paused, 'finished': self.finished,
             'contact': self.plant.contact, 'failure': self.failure or '',
-            # Cumulative over the run (from the first advanced tick): ticks - 1 steps took
-            # run_wall_time_s; the timer periods of the whole run.
-            'run_wall_time_s': stats.run_wall_time,
-            'run_period_count': stats.periods.run.count,
-            'run_period_p50_s': stats.periods.run.quantile(0.5),
-            'run_period_p99_s': stats.periods.run.quantile(0.99),
-            'run_period_max_s': stats.periods.run.max,
+            **stats.run_figures(),
         }
-        self.diagnostics_publisher.publish(diagnostics(self, level, message, figures))
+        self.diagnostics_publisher.publish(diagnostics(self, LEVELS[level], message, figures))
 
 
 def main(args=None):
