@@ -44,11 +44,11 @@ import time
 from typing import Dict, Tuple
 
 from impact_sim_ros.model.scenario import preset
-from impact_sim_ros.sweep.cluster import connect
-from impact_sim_ros.sweep.grid import Grid, parse_axis
-from impact_sim_ros.sweep.points import evaluate_batch, Settings, SweepSpec
-from impact_sim_ros.sweep.runner import BatchRunner, serial_batches
-from impact_sim_ros.sweep.table import TableWriter
+from impact_sim_ros.sweeps.cluster import connect
+from impact_sim_ros.sweeps.grid import Grid, parse_axis
+from impact_sim_ros.sweeps.points import evaluate_batch, Settings, SweepSpec
+from impact_sim_ros.sweeps.runner import BatchRunner, serial_batches
+from impact_sim_ros.sweeps.table import TableWriter
 
 AXES = ('Kv=0:6:20', 'p=0:1:20')
 DURATION = 20.0

@@ -24,14 +24,14 @@ ALLOWED: Dict[str, Set[str]] = {
     'model': {'contract', 'errors'},
     'bag': {'contract', 'errors'},
     'analysis': {'contract', 'errors', 'model', 'bag'},
-    'sweep': {'contract', 'errors', 'model', 'analysis', 'bag'},
-    'plotting': {'contract', 'errors', 'model', 'analysis', 'sweep'},
+    'sweeps': {'contract', 'errors', 'model', 'analysis', 'bag'},
+    'plotting': {'contract', 'errors', 'model', 'analysis', 'sweeps'},
     'ros': {'contract', 'errors', 'signals', 'model', 'analysis', 'bag'},
     'orchestration': {'contract', 'errors', 'signals', 'model', 'analysis', 'bag', 'ros'},
     'cli': {'contract', 'errors', 'signals', 'model', 'analysis', 'bag', 'ros', 'orchestration',
-            'sweep', 'plotting'},
+            'sweeps', 'plotting'},
 }
-ROS_FREE = ('contract', 'errors', 'signals', 'model', 'bag', 'analysis', 'sweep', 'plotting')
+ROS_FREE = ('contract', 'errors', 'signals', 'model', 'bag', 'analysis', 'sweeps', 'plotting')
 ROS_PACKAGES = ('rclpy', 'rcl_interfaces', 'sensor_msgs', 'geometry_msgs', 'std_msgs',
                 'std_srvs', 'diagnostic_msgs', 'rosgraph_msgs', 'builtin_interfaces',
                 'launch', 'launch_ros', 'ament_index_python')

@@ -9,14 +9,14 @@ from impact_sim_ros.analysis.decrease import check_decrease, settle_time
 from impact_sim_ros.model.scenario import preset
 from impact_sim_ros.model.simulation import simulate
 from impact_sim_ros.plotting.heatmap import draw_heatmap, HeatmapCollector, slice_indices
-from impact_sim_ros.sweep import points as points_module
-from impact_sim_ros.sweep.grid import apply, Axis, base_value, Grid, PARAMETERS, parse_axis
-from impact_sim_ros.sweep.metrics import metric, METRIC_NAMES
-from impact_sim_ros.sweep.metrics import trajectory_metrics
-from impact_sim_ros.sweep.points import evaluate_batch, evaluate_point, Settings, SweepSpec
-from impact_sim_ros.sweep.runner import BatchSizer, serial_batches
-from impact_sim_ros.sweep.summary import SummaryCollector, write_summary
-from impact_sim_ros.sweep.table import format_cell, read_table, TableWriter
+from impact_sim_ros.sweeps import points as points_module
+from impact_sim_ros.sweeps.grid import apply, Axis, base_value, Grid, PARAMETERS, parse_axis
+from impact_sim_ros.sweeps.metrics import metric, METRIC_NAMES
+from impact_sim_ros.sweeps.metrics import trajectory_metrics
+from impact_sim_ros.sweeps.points import evaluate_batch, evaluate_point, Settings, SweepSpec
+from impact_sim_ros.sweeps.runner import BatchSizer, serial_batches
+from impact_sim_ros.sweeps.summary import SummaryCollector, write_summary
+from impact_sim_ros.sweeps.table import format_cell, read_table, TableWriter
 import numpy as np
 from PIL import Image
 import pytest

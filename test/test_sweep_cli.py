@@ -9,9 +9,9 @@ import re
 
 from impact_sim_ros.cli.main import main
 from impact_sim_ros.model.scenario import preset
-from impact_sim_ros.sweep.grid import apply
-from impact_sim_ros.sweep.metrics import HEATMAP_METRICS
-from impact_sim_ros.sweep.table import read_table
+from impact_sim_ros.sweeps.grid import apply
+from impact_sim_ros.sweeps.metrics import HEATMAP_METRICS
+from impact_sim_ros.sweeps.table import read_table
 from PIL import Image
 import pytest
 

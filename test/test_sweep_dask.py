@@ -21,11 +21,11 @@ from distributed import Client, LocalCluster
 from impact_sim_ros.cli.main import main
 from impact_sim_ros.errors import SweepError
 from impact_sim_ros.model.scenario import preset
-from impact_sim_ros.sweep import cluster as cluster_module
-from impact_sim_ros.sweep.grid import Grid, parse_axis
-from impact_sim_ros.sweep.points import evaluate_batch, Settings, SweepSpec
-from impact_sim_ros.sweep.runner import BatchRunner, serial_batches
-from impact_sim_ros.sweep.table import read_table, TableWriter
+from impact_sim_ros.sweeps import cluster as cluster_module
+from impact_sim_ros.sweeps.grid import Grid, parse_axis
+from impact_sim_ros.sweeps.points import evaluate_batch, Settings, SweepSpec
+from impact_sim_ros.sweeps.runner import BatchRunner, serial_batches
+from impact_sim_ros.sweeps.table import read_table, TableWriter
 import pytest
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))

@@ -2,7 +2,7 @@
 ``impact-sim sweep``: a parameter study over a grid, each point simulated offline, on Dask.
 
 The grid is the cartesian product of the ``--grid NAME=START:STOP:COUNT`` axes over the
-scenario's parameters (``impact_sim_ros.sweep.grid``). The points run in batches on a Dask
+scenario's parameters (``impact_sim_ros.sweeps.grid``). The points run in batches on a Dask
 cluster: by default a ``LocalCluster`` of one worker process per core that this command starts
 and stops, with ``--scheduler ADDRESS`` an existing cluster of any size (the same code). Rows
 stream into ``DIR/sweep.csv`` in point order as batches finish; at the end come one heatmap
@@ -24,13 +24,13 @@ from impact_sim_ros.errors import ClusterError, CommandError, SweepError
 from impact_sim_ros.model.simulation import CONTROL_MODES
 from impact_sim_ros.plotting.heatmap import HeatmapCollector, slice_indices, write_heatmaps
 from impact_sim_ros.signals import StopSignals
-from impact_sim_ros.sweep.cluster import connect, default_workers
-from impact_sim_ros.sweep.grid import Grid, PARAMETERS, parse_axis
-from impact_sim_ros.sweep.metrics import HEATMAP_METRICS, METRICS
-from impact_sim_ros.sweep.points import DEFAULT_DURATION, DEFAULT_RATE, Settings, SweepSpec
-from impact_sim_ros.sweep.runner import BatchRunner
-from impact_sim_ros.sweep.summary import best_lines, SummaryCollector, write_summary
-from impact_sim_ros.sweep.table import TableWriter
+from impact_sim_ros.sweeps.cluster import connect, default_workers
+from impact_sim_ros.sweeps.grid import Grid, PARAMETERS, parse_axis
+from impact_sim_ros.sweeps.metrics import HEATMAP_METRICS, METRICS
+from impact_sim_ros.sweeps.points import DEFAULT_DURATION, DEFAULT_RATE, Settings, SweepSpec
+from impact_sim_ros.sweeps.runner import BatchRunner
+from impact_sim_ros.sweeps.summary import best_lines, SummaryCollector, write_summary
+from impact_sim_ros.sweeps.table import TableWriter
 
 NAME = 'sweep'
 TABLE_FILE = 'sweep.csv'

@@ -23,8 +23,8 @@ import math
 import os
 from typing import Dict, List, Mapping, Optional, Sequence, Tuple
 
-from impact_sim_ros.sweep.grid import Axis, Grid
-from impact_sim_ros.sweep.metrics import Metric, metric
+from impact_sim_ros.sweeps.grid import Axis, Grid
+from impact_sim_ros.sweeps.metrics import Metric, metric
 import numpy as np
 
 DPI = 100

@@ -18,8 +18,8 @@ from typing import Tuple
 
 from impact_sim_ros.model.scenario import Scenario
 from impact_sim_ros.model.simulation import CONTROL_MODES, simulate
-from impact_sim_ros.sweep.grid import apply, Grid
-from impact_sim_ros.sweep.metrics import METRIC_NAMES, trajectory_metrics
+from impact_sim_ros.sweeps.grid import apply, Grid
+from impact_sim_ros.sweeps.metrics import METRIC_NAMES, trajectory_metrics
 import numpy as np
 
 STATUSES = ('ok', 'invalid', 'failed')

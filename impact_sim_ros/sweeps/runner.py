@@ -32,7 +32,7 @@ from typing import Callable, Dict, Iterator, Optional, Tuple
 import uuid
 
 from impact_sim_ros.errors import SweepError
-from impact_sim_ros.sweep.points import Batch, evaluate_batch, SweepSpec
+from impact_sim_ros.sweeps.points import Batch, evaluate_batch, SweepSpec
 
 TARGET_SECONDS = 1.0
 MAX_BATCH = 1000

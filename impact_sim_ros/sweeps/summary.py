@@ -15,9 +15,9 @@ import json
 import math
 from typing import Dict, List, Optional, Sequence
 
-from impact_sim_ros.sweep.grid import base_value
-from impact_sim_ros.sweep.metrics import METRICS
-from impact_sim_ros.sweep.points import STATUSES, SweepSpec
+from impact_sim_ros.sweeps.grid import base_value
+from impact_sim_ros.sweeps.metrics import METRICS
+from impact_sim_ros.sweeps.points import STATUSES, SweepSpec
 
 
 def _json_number(value):
