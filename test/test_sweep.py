@@ -8,13 +8,14 @@ from hypothesis import given, settings, strategies
 from impact_sim_ros.analysis.decrease import check_decrease, settle_time
 from impact_sim_ros.model.scenario import preset
 from impact_sim_ros.model.simulation import simulate
-from impact_sim_ros.plotting.heatmap import draw_heatmap, HeatmapCollector, slice_indices
+from impact_sim_ros.plotting.heatmap import draw_heatmap
 from impact_sim_ros.sweeps import points as points_module
 from impact_sim_ros.sweeps.grid import apply, Axis, base_value, Grid, PARAMETERS, parse_axis
 from impact_sim_ros.sweeps.metrics import metric, METRIC_NAMES
 from impact_sim_ros.sweeps.metrics import trajectory_metrics
 from impact_sim_ros.sweeps.points import evaluate_batch, evaluate_point, Settings, SweepSpec
 from impact_sim_ros.sweeps.runner import BatchSizer, serial_batches
+from impact_sim_ros.sweeps.slices import HeatmapCollector, slice_indices
 from impact_sim_ros.sweeps.summary import SummaryCollector, write_summary
 from impact_sim_ros.sweeps.table import format_cell, read_table, TableWriter
 import numpy as np

@@ -22,13 +22,14 @@ from impact_sim_ros.cli import (
     add_scenario_arguments, default_run_folder, positive_float, prepare_output, scenario_from_args)
 from impact_sim_ros.errors import ClusterError, CommandError, SweepError
 from impact_sim_ros.model.simulation import CONTROL_MODES
-from impact_sim_ros.plotting.heatmap import HeatmapCollector, slice_indices, write_heatmaps
+from impact_sim_ros.plotting.heatmap import write_heatmaps
 from impact_sim_ros.signals import StopSignals
 from impact_sim_ros.sweeps.cluster import connect, default_workers
 from impact_sim_ros.sweeps.grid import Grid, PARAMETERS, parse_axis
 from impact_sim_ros.sweeps.metrics import HEATMAP_METRICS, METRICS
 from impact_sim_ros.sweeps.points import DEFAULT_DURATION, DEFAULT_RATE, Settings, SweepSpec
 from impact_sim_ros.sweeps.runner import BatchRunner
+from impact_sim_ros.sweeps.slices import HeatmapCollector, slice_indices
 from impact_sim_ros.sweeps.summary import best_lines, SummaryCollector, write_summary
 from impact_sim_ros.sweeps.table import TableWriter
 

@@ -19,8 +19,9 @@ The engine is pure Python (no rclpy) and runs without Dask except in ``runner`` 
     back in index order.
 ``cluster``
     The Dask client: a ``LocalCluster`` started and stopped here, or an existing scheduler.
-``heatmap``
-    One PNG per metric and pair of axes, the other axes held at a slice.
+``slices``
+    The cells of the heatmaps: for every pair of axes, the other axes held at a slice (the
+    drawing is ``impact_sim_ros.plotting.heatmap``'s).
 ``summary``
     The JSON summary: grid, counts, wall time, best points, files.
 """
