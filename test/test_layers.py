@@ -24,7 +24,7 @@ ALLOWED: Dict[str, Set[str]] = {
     'model': {'contract', 'errors'},
     'bag': {'contract', 'errors'},
     'analysis': {'contract', 'errors', 'model', 'bag'},
-    'sweeps': {'contract', 'errors', 'model', 'analysis', 'bag'},
+    'sweeps': {'contract', 'errors', 'signals', 'model', 'analysis', 'bag'},
     'plotting': {'contract', 'errors', 'model', 'analysis', 'sweeps'},
     'ros': {'contract', 'errors', 'signals', 'model', 'analysis', 'bag'},
     'orchestration': {'contract', 'errors', 'signals', 'model', 'analysis', 'bag', 'ros'},

@@ -8,34 +8,31 @@ and stops, with ``--scheduler ADDRESS`` an existing cluster of any size (the sam
 stream into ``DIR/sweep.csv`` in point order as batches finish; at the end come one heatmap
 per metric and pair of axes and ``DIR/summary.json``. Ctrl-C (or SIGTERM) cancels the
 batches, stops the cluster, keeps the rows written and writes the summary (which counts exactly
-the rows the table has); exit code 130.
+the rows the table has); exit code 130. The study itself is
+``impact_sim_ros.sweeps.study.sweep``: this verb turns the arguments into its options and
+prints its result.
 """
 
 import argparse
-from contextlib import closing
 import os
 import sys
-import time
-from typing import List
+from typing import Dict, List
 
 from impact_sim_ros.cli import (
     add_scenario_arguments, default_run_folder, positive_float, prepare_output, scenario_from_args)
-from impact_sim_ros.errors import ClusterError, CommandError, SweepError
+from impact_sim_ros.errors import ClusterError, CommandError, ParameterError
 from impact_sim_ros.model.simulation import CONTROL_MODES
 from impact_sim_ros.plotting.heatmap import write_heatmaps
-from impact_sim_ros.signals import StopSignals
-from impact_sim_ros.sweeps.cluster import connect, default_workers
+from impact_sim_ros.sweeps.cluster import default_workers
 from impact_sim_ros.sweeps.grid import Grid, PARAMETERS, parse_axis
 from impact_sim_ros.sweeps.metrics import HEATMAP_METRICS, METRICS
 from impact_sim_ros.sweeps.points import DEFAULT_DURATION, DEFAULT_RATE, Settings, SweepSpec
-from impact_sim_ros.sweeps.runner import BatchRunner
-from impact_sim_ros.sweeps.slices import HeatmapCollector, slice_indices
-from impact_sim_ros.sweeps.summary import best_lines, SummaryCollector, write_summary
-from impact_sim_ros.sweeps.table import TableWriter
+from impact_sim_ros.sweeps.slices import slice_indices
+from impact_sim_ros.sweeps.study import check_folder, heatmap_metrics, SUMMARY_FILE, sweep
+from impact_sim_ros.sweeps.study import SweepResult, TABLE_FILE
+from impact_sim_ros.sweeps.summary import best_lines
 
 NAME = 'sweep'
-TABLE_FILE = 'sweep.csv'
-SUMMARY_FILE = 'summary.json'
 NO_HEATMAPS = 'none'
 INTERRUPTED = 130
 FAILED = 1
@@ -86,12 +83,11 @@ def _metric_list(text: str) -> List[str]:
     names = [name.strip() for name in text.split(',') if name.strip()]
     if names == [NO_HEATMAPS]:
         return []
-    unknown = [name for name in names if name not in HEATMAP_METRICS]
-    if unknown or not names:
-        raise argparse.ArgumentTypeError(
-            f'{text!r}: unknown metric(s) {", ".join(unknown) or "(none given)"}; valid: '
-            f'{", ".join(HEATMAP_METRICS)} or {NO_HEATMAPS}')
-    return names
+    try:
+        # To the library no names means no heatmaps; here it is a typo: an empty name.
+        return heatmap_metrics(names or [''])
+    except ParameterError as error:
+        raise argparse.ArgumentTypeError(f'{text!r}: {error} or {NO_HEATMAPS}') from None
 
 
 _metric_list.__name__ = 'NAME[,NAME...]'
@@ -169,33 +165,29 @@ def _grid(args) -> Grid:
         raise CommandError(f'--grid: {error}') from None
 
 
-def _held(args, grid: Grid):
+def _held(args, grid: Grid) -> Dict[str, float]:
     slices = {}
     for name, value in args.slice:
         if name in slices:
             raise CommandError(f'--slice {name}: given more than once')
         slices[name] = value
     try:
-        return slice_indices(grid, slices)
+        slice_indices(grid, slices)
     except ValueError as error:
         raise CommandError(f'--slice: {error}') from None
+    return slices
 
 
 def _folder(args, name: str) -> str:
     folder = args.out if args.out is not None else default_run_folder(f'sweep-{name}')
     if not folder:
         raise CommandError('--out: empty folder name')
-    for used in (TABLE_FILE, SUMMARY_FILE):
-        if os.path.isdir(folder) and os.path.lexists(os.path.join(folder, used)):
-            raise CommandError(f'--out {folder}: holds a sweep already ({used}); choose a new '
-                               'folder')
+    try:
+        check_folder(folder)
+    except ParameterError as error:
+        raise CommandError(f'--out {error}') from None
     prepare_output(os.path.join(folder, TABLE_FILE), '--out')
     return folder
-
-
-def _interrupt(number: int) -> KeyboardInterrupt:
-    # Every signal: a second Ctrl-C also cuts the cluster's shutdown short.
-    return KeyboardInterrupt()
 
 
 def _progress_bar(args, total: int):
@@ -219,96 +211,50 @@ def run(args) -> int:
     """Carry out ``impact-sim sweep`` (see the module docstring) and return the exit code."""
     grid = _grid(args)
     held = _held(args, grid)
-    metrics = HEATMAP_METRICS if args.metrics is None else args.metrics
     settings = Settings(duration=args.duration, control=args.control, rate=args.rate)
     scenario = scenario_from_args(args)
-    spec = SweepSpec(base=scenario, grid=grid, settings=settings)
     folder = _folder(args, scenario.name)
-    table_path = os.path.join(folder, TABLE_FILE)
-    summary = SummaryCollector(spec)
-    heatmaps = HeatmapCollector(grid, spec.columns, metrics, held)
-    status, error, description = 'complete', None, 'not started'
-    started = time.perf_counter()
-    began = None
-    writer = runner = None
-    bar = _progress_bar(args, spec.size)
+    bar = _progress_bar(args, grid.size)
     try:
-        with StopSignals(raise_as=_interrupt, every=True) as interrupts, connect(
-                workers=args.workers, scheduler=args.scheduler) as connection:
-            description = connection.description
-            writer = TableWriter(table_path, spec.columns)
-            began = time.perf_counter()
-            runner = BatchRunner(connection.client, spec, connection.threads,
-                                 batch_size=args.batch_size, on_finished=bar.update)
-            with closing(runner.batches()) as batches:
-                for batch in batches:
-                    with interrupts.deferred():
-                        writer.write(batch.rows)
-                        for row in batch.rows:
-                            summary.add(row)
-                            heatmaps.add(row)
-    except KeyboardInterrupt:
-        status = 'interrupted'
+        result = sweep(scenario, grid, folder=folder, settings=settings, workers=args.workers,
+                       scheduler=args.scheduler, batch_size=args.batch_size,
+                       metrics=args.metrics, held=held, draw=write_heatmaps,
+                       on_progress=bar.update)
     except ClusterError as failure:
-        if args.scheduler is not None:
-            raise CommandError(f'--scheduler {args.scheduler}: {failure}') from None
-        status, error = 'failed', str(failure)
-    except SweepError as failure:
-        status, error = 'failed', str(failure)
+        raise CommandError(f'--scheduler {args.scheduler}: {failure}') from None
     finally:
         bar.close()
-        if writer is not None:
-            writer.close()
-    ended = time.perf_counter()
-    wall_time = ended - began if began is not None else 0.0
-    files = [table_path] if writer is not None else []
-    if status == 'complete':
-        files += write_heatmaps(heatmaps, folder)
-    summary_path = os.path.join(folder, SUMMARY_FILE)
-    extra = {
-        'total_seconds': ended - started,
-        'startup_seconds': (began - started) if began is not None else None,
-        'batches': runner.submitted if runner is not None else 0,
-        'retried_batches': runner.retries if runner is not None else 0,
-        'compute_seconds': runner.compute_seconds if runner is not None else 0.0,
-        'heatmap_slice': {name: grid.axis(name).values[index] for name, index in held.items()},
-    }
-    result = summary.to_json(status=status, wall_time=wall_time, cluster=description,
-                             files=files + [summary_path], error=error, extra=extra)
-    write_summary(summary_path, result)
-    files.append(summary_path)
-    prog = args.handler_prog
-    kept = (f'{summary.rows} of {spec.size} points written to {table_path}'
-            if writer is not None else 'no point computed')
-    if status == 'interrupted':
-        print(f'{prog}: interrupted: {kept}; summary in {summary_path}', file=sys.stderr)
+    return _report(args.handler_prog, result)
+
+
+def _report(prog: str, result: SweepResult) -> int:
+    """Print how the sweep ended (stderr unless complete) and return the exit code."""
+    kept = (f'{result.rows} of {result.spec.size} points written to {result.table}'
+            if result.table is not None else 'no point computed')
+    if result.status == 'interrupted':
+        print(f'{prog}: interrupted: {kept}; summary in {result.summary_path}', file=sys.stderr)
         return INTERRUPTED
-    if status == 'failed':
-        print(f'{prog}: error: {error}; {kept}', file=sys.stderr)
+    if result.status == 'failed':
+        print(f'{prog}: error: {result.error}; {kept}', file=sys.stderr)
         return FAILED
-    _report(spec, summary, result, description, wall_time, began - started, files)
-    return 0
-
-
-def _report(spec, summary, result, description, wall_time, startup, files) -> None:
-    counts = summary.counts
-    rate = summary.rows / wall_time if wall_time > 0.0 else float('inf')
-    verdicts = ', '.join(f'{name} {count}' for name, count in result['verdicts'].items())
+    counts = result.summary['counts']
+    wall_time = result.wall_time
+    rate = result.rows / wall_time if wall_time > 0.0 else float('inf')
+    verdicts = ', '.join(f'{name} {count}' for name, count in result.summary['verdicts'].items())
     lines = [
-        f'sweep:          {_describe(spec)}',
-        f'cluster:        {description} (started in {startup:.3g} s)',
-        f'points:         {summary.rows} done: {counts["ok"]} ok, {counts["invalid"]} '
+        f'sweep:          {_describe(result.spec)}',
+        f'cluster:        {result.cluster} (started in {result.startup_seconds:.3g} s)',
+        f'points:         {result.rows} done: {counts["ok"]} ok, {counts["invalid"]} '
         f'invalid, {counts["failed"]} failed',
         f'verdicts:       {verdicts or "none"}',
         f'wall time:      {wall_time:.3g} s ({rate:.3g} points/s)',
     ]
-    lines += [f'                {line}' for line in best_lines(result)]
-    heatmaps = [path for path in files if os.path.basename(path).startswith('heatmap-')]
-    for path in files:
-        if path not in heatmaps:
-            lines.append(f'wrote:          {path}')
+    lines += [f'                {line}' for line in best_lines(result.summary)]
+    heatmaps = result.heatmaps
+    lines += [f'wrote:          {path}' for path in result.files if path not in heatmaps]
     if heatmaps:
         folder = os.path.dirname(heatmaps[0])
         lines.append(f'wrote:          {len(heatmaps)} heatmap(s) '
                      f'{os.path.join(folder, "heatmap-*.png")}')
     print('\n'.join(lines))
+    return 0

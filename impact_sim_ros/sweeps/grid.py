@@ -198,6 +198,21 @@ class Grid:
             raise ValueError(f'the grid has {self.size} points '
                              f'({" x ".join(map(str, self.shape))}); at most {MAX_POINTS}')
 
+    @classmethod
+    def parse(cls, texts: Sequence[str]) -> 'Grid':
+        """
+        Return the grid of the axes ``texts``, each ``NAME=START:STOP:COUNT`` (``--grid``).
+
+        E.g. ``Grid.parse(['Kv=0:6:13', 'p=0:1:11'])``: 13 x 11 points, p varying fastest.
+
+        Raises
+        ------
+        ValueError
+            From ``parse_axis`` or for fewer than ``MIN_AXES`` axes or a repeated name.
+
+        """
+        return cls(tuple(parse_axis(text) for text in texts))
+
     @property
     def names(self) -> Tuple[str, ...]:
         return tuple(axis.name for axis in self.axes)
