@@ -24,6 +24,8 @@ _HOMES = {
     'InitialState': 'model.params',
     'read_log': 'bag.reader', 'RecordedLog': 'bag.reader',
     'analyze': 'analysis', 'Analysis': 'analysis.report', 'Trajectory': 'analysis.trajectory',
+    'sweep': 'sweeps.study', 'SweepResult': 'sweeps.study', 'Grid': 'sweeps.grid',
+    'Axis': 'sweeps.grid', 'Settings': 'sweeps.points',
     'ImpactSimError': 'errors',
 }
 __getattr__, __dir__, __all__ = lazy_names(__name__, _HOMES)

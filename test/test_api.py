@@ -50,3 +50,20 @@ def test_bad_input_raises_the_root_error():
 
     with pytest.raises(ImpactSimError, match='case = 9 must be one of'):
         preset(9)
+
+
+def test_sweep_is_the_library_call(tmp_path):
+    from impact_sim_ros import Grid, preset, Settings, sweep
+
+    study = sweep(preset(3), Grid.parse(['Kv=1:10:2', 'p=0:1:2']), folder=str(tmp_path / 'kv'),
+                  settings=Settings(duration=0.5), workers=1)
+    assert study.status == 'complete' and study.rows == 4
+    assert study.summary['verdicts'] == {'decrease': 4}
+
+
+def test_a_bad_grid_raises_the_parameter_error():
+    from impact_sim_ros import Grid
+    from impact_sim_ros.errors import ParameterError
+
+    with pytest.raises(ParameterError, match='a sweep needs at least 2 axes'):
+        Grid.parse(['Kv=1:10:2'])

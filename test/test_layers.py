@@ -25,14 +25,14 @@ ALLOWED: Dict[str, Set[str]] = {
     'model': {'contract', 'errors'},
     'bag': {'contract', 'errors', 'lazy'},
     'analysis': {'contract', 'errors', 'model', 'bag'},
-    'sweep': {'contract', 'errors', 'model', 'analysis', 'bag'},
-    'plotting': {'contract', 'errors', 'model', 'analysis', 'sweep'},
+    'sweeps': {'contract', 'errors', 'signals', 'model', 'analysis', 'bag'},
+    'plotting': {'contract', 'errors', 'model', 'analysis', 'sweeps'},
     'ros': {'contract', 'errors', 'signals', 'model', 'analysis', 'bag'},
     'orchestration': {'contract', 'errors', 'signals', 'model', 'analysis', 'bag', 'ros'},
     'cli': {'contract', 'errors', 'signals', 'model', 'analysis', 'bag', 'ros', 'orchestration',
-            'sweep', 'plotting'},
+            'sweeps', 'plotting'},
 }
-ROS_FREE = ('contract', 'errors', 'signals', 'lazy', 'model', 'bag', 'analysis', 'sweep',
+ROS_FREE = ('contract', 'errors', 'signals', 'lazy', 'model', 'bag', 'analysis', 'sweeps',
             'plotting')
 ROS_PACKAGES = ('rclpy', 'rcl_interfaces', 'sensor_msgs', 'geometry_msgs', 'std_msgs',
                 'std_srvs', 'diagnostic_msgs', 'rosgraph_msgs', 'builtin_interfaces',

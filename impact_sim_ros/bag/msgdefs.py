@@ -37,7 +37,7 @@ import re
 import sys
 from typing import Dict, Iterable, List, Optional, Sequence, Set, Tuple
 
-from impact_sim_ros.errors import DefinitionNotFoundError
+from impact_sim_ros.errors import DefinitionNotFoundError, ParameterError
 
 DELIMITER = '=' * 80 + '\n'
 PRIMITIVE_TYPES = frozenset({
@@ -77,7 +77,7 @@ def split_type_name(type_name: str) -> Tuple[str, str]:
     """
     match = _TYPE_NAME.match(type_name)
     if match is None:
-        raise ValueError(f'message type {type_name!r} is not of the form pkg/msg/Type')
+        raise ParameterError(f'message type {type_name!r} is not of the form pkg/msg/Type')
     return match.group(1), match.group(2)
 
 

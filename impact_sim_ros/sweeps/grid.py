@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 import math
 from typing import Dict, Mapping, Sequence, Tuple
 
+from impact_sim_ros.errors import ParameterError
 from impact_sim_ros.model.params import ControllerGains, PlantParams
 from impact_sim_ros.model.scenario import INITIAL_STATE_NAMES, Scenario
 import numpy as np
@@ -59,9 +60,9 @@ def _number(text: str, what: str, spec: str) -> float:
     try:
         value = float(text)
     except ValueError:
-        raise ValueError(f'{spec}: {what} {text!r} is not a number') from None
+        raise ParameterError(f'{spec}: {what} {text!r} is not a number') from None
     if not math.isfinite(value):
-        raise ValueError(f'{spec}: {what} {text!r} must be finite')
+        raise ParameterError(f'{spec}: {what} {text!r} must be finite')
     return value
 
 
@@ -91,17 +92,17 @@ class Axis:
 
     def __post_init__(self):
         if self.name not in PARAMETERS:
-            raise ValueError(f'unknown parameter {self.name!r}; valid: '
-                             f'{", ".join(PARAMETERS)}')
+            raise ParameterError(f'unknown parameter {self.name!r}; valid: '
+                                 f'{", ".join(PARAMETERS)}')
         for what in ('start', 'stop'):
             value = getattr(self, what)
             if isinstance(value, bool) or not isinstance(value, (int, float)) or (
                     not math.isfinite(value)):
-                raise ValueError(f'{self.name}: {what} = {value!r} must be a finite number')
+                raise ParameterError(f'{self.name}: {what} = {value!r} must be a finite number')
             object.__setattr__(self, what, float(value))
         if isinstance(self.count, bool) or not isinstance(self.count, (int, np.integer)) or (
                 self.count < 1):
-            raise ValueError(f'{self.name}: count = {self.count!r} must be an integer >= 1')
+            raise ParameterError(f'{self.name}: count = {self.count!r} must be an integer >= 1')
         object.__setattr__(self, 'count', int(self.count))
         values = np.linspace(self.start, self.stop, self.count)
         object.__setattr__(self, 'values', tuple(float(value) for value in values))
@@ -143,8 +144,8 @@ class Axis:
         if abs(values[index] - value) > tolerance:
             listed = ', '.join(f'{item:g}' for item in self.values[:20])
             more = ', ...' if self.count > 20 else ''
-            raise ValueError(f'{self.name} = {value!r} is not on the axis; its values are '
-                             f'{listed}{more}')
+            raise ParameterError(f'{self.name} = {value!r} is not on the axis; its values are '
+                                 f'{listed}{more}')
         return index
 
 
@@ -161,20 +162,20 @@ def parse_axis(text: str) -> Axis:
     name, equals, rest = text.partition('=')
     name = name.strip()
     if not equals or not name:
-        raise ValueError(f'{text!r}: expected NAME=START:STOP:COUNT')
+        raise ParameterError(f'{text!r}: expected NAME=START:STOP:COUNT')
     parts = rest.split(':')
     if len(parts) != 3:
-        raise ValueError(f'{text}: expected NAME=START:STOP:COUNT (three fields after =)')
+        raise ParameterError(f'{text}: expected NAME=START:STOP:COUNT (three fields after =)')
     if name not in PARAMETERS:
-        raise ValueError(f'{text}: unknown parameter {name!r}; valid: {", ".join(PARAMETERS)}')
+        raise ParameterError(f'{text}: unknown parameter {name!r}; valid: {", ".join(PARAMETERS)}')
     start = _number(parts[0], 'START', text)
     stop = _number(parts[1], 'STOP', text)
     try:
         count = int(parts[2])
     except ValueError:
-        raise ValueError(f'{text}: COUNT {parts[2]!r} must be an integer >= 1') from None
+        raise ParameterError(f'{text}: COUNT {parts[2]!r} must be an integer >= 1') from None
     if count < 1:
-        raise ValueError(f'{text}: COUNT {count} must be an integer >= 1')
+        raise ParameterError(f'{text}: COUNT {count} must be an integer >= 1')
     return Axis(name, start, stop, count)
 
 
@@ -188,15 +189,30 @@ class Grid:
         axes = tuple(self.axes)
         object.__setattr__(self, 'axes', axes)
         if len(axes) < MIN_AXES:
-            raise ValueError(f'a sweep needs at least {MIN_AXES} axes (--grid given '
-                             f'{len(axes)} time(s))')
+            raise ParameterError(f'a sweep needs at least {MIN_AXES} axes (--grid given '
+                                 f'{len(axes)} time(s))')
         names = [axis.name for axis in axes]
         repeated = sorted({name for name in names if names.count(name) > 1})
         if repeated:
-            raise ValueError(f'parameter(s) {", ".join(repeated)} given as more than one axis')
+            raise ParameterError(f'parameter(s) {", ".join(repeated)} given as more than one axis')
         if self.size > MAX_POINTS:
-            raise ValueError(f'the grid has {self.size} points '
-                             f'({" x ".join(map(str, self.shape))}); at most {MAX_POINTS}')
+            raise ParameterError(f'the grid has {self.size} points '
+                                 f'({" x ".join(map(str, self.shape))}); at most {MAX_POINTS}')
+
+    @classmethod
+    def parse(cls, texts: Sequence[str]) -> 'Grid':
+        """
+        Return the grid of the axes ``texts``, each ``NAME=START:STOP:COUNT`` (``--grid``).
+
+        E.g. ``Grid.parse(['Kv=0:6:13', 'p=0:1:11'])``: 13 x 11 points, p varying fastest.
+
+        Raises
+        ------
+        ValueError
+            From ``parse_axis`` or for fewer than ``MIN_AXES`` axes or a repeated name.
+
+        """
+        return cls(tuple(parse_axis(text) for text in texts))
 
     @property
     def names(self) -> Tuple[str, ...]:
@@ -214,7 +230,7 @@ class Grid:
         for axis in self.axes:
             if axis.name == name:
                 return axis
-        raise ValueError(f'{name!r} is no axis of the grid (axes: {", ".join(self.names)})')
+        raise ParameterError(f'{name!r} is no axis of the grid (axes: {", ".join(self.names)})')
 
     def indices(self, index: int) -> Tuple[int, ...]:
         """Return the per-axis indices of point ``index`` (row-major, last axis fastest)."""

@@ -44,6 +44,7 @@ from impact_sim_ros.analysis import analyze
 from impact_sim_ros.analysis.decrease import check_decrease, SETTLE_FRACTION, settle_time
 from impact_sim_ros.analysis.report import finite_or_none
 from impact_sim_ros.analysis.sampled_check import contact_fraction
+from impact_sim_ros.errors import ParameterError
 from impact_sim_ros.model.lyapunov import dissipation
 from impact_sim_ros.model.params import stability_conditions
 import numpy as np
@@ -124,7 +125,7 @@ def metric(name: str) -> Metric:
     for entry in METRICS:
         if entry.name == name:
             return entry
-    raise ValueError(f'unknown metric {name!r}; valid: {", ".join(METRIC_NAMES)}')
+    raise ParameterError(f'unknown metric {name!r}; valid: {", ".join(METRIC_NAMES)}')
 
 
 def dissipated_energies(result) -> Tuple[float, float]:

@@ -24,7 +24,7 @@ import signal
 import threading
 from typing import Iterator, Optional
 
-from impact_sim_ros.errors import ClusterError, one_line
+from impact_sim_ros.errors import ClusterError, one_line, ParameterError
 
 CONNECT_TIMEOUT = 10.0
 WORKER_TIMEOUT = 30.0
@@ -171,12 +171,12 @@ def connect(workers: Optional[int] = None, scheduler: Optional[str] = None
 
     """
     if workers is not None and scheduler is not None:
-        raise ValueError('give workers or scheduler, not both')
+        raise ParameterError('give workers or scheduler, not both')
     with _quiet_logs():
         if scheduler is None:
             count = default_workers() if workers is None else workers
             if count < 1:
-                raise ValueError(f'workers = {count!r} must be >= 1')
+                raise ParameterError(f'workers = {count!r} must be >= 1')
             cluster, client = _start_local(count)
             connection = Connection(client=client, threads=_threads(client) or count,
                                     description=f'local cluster, {count} worker(s)',

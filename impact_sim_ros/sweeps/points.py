@@ -16,10 +16,11 @@ import math
 import time
 from typing import Tuple
 
+from impact_sim_ros.errors import ParameterError
 from impact_sim_ros.model.scenario import Scenario
 from impact_sim_ros.model.simulation import CONTROL_MODES, simulate
-from impact_sim_ros.sweep.grid import apply, Grid
-from impact_sim_ros.sweep.metrics import METRIC_NAMES, trajectory_metrics
+from impact_sim_ros.sweeps.grid import apply, Grid
+from impact_sim_ros.sweeps.metrics import METRIC_NAMES, trajectory_metrics
 import numpy as np
 
 STATUSES = ('ok', 'invalid', 'failed')
@@ -53,11 +54,11 @@ class Settings:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not (
                     math.isfinite(value) and value > 0.0):
-                raise ValueError(f'{name} = {value!r} must be a finite number > 0')
+                raise ParameterError(f'{name} = {value!r} must be a finite number > 0')
             object.__setattr__(self, name, float(value))
         if self.control not in CONTROL_MODES:
-            raise ValueError(f'control = {self.control!r} must be one of '
-                             f'{", ".join(CONTROL_MODES)}')
+            raise ParameterError(f'control = {self.control!r} must be one of '
+                                 f'{", ".join(CONTROL_MODES)}')
 
 
 @dataclass(frozen=True)

@@ -31,8 +31,8 @@ import math
 from typing import Callable, Dict, Iterator, Optional, Tuple
 import uuid
 
-from impact_sim_ros.errors import SweepError
-from impact_sim_ros.sweep.points import Batch, evaluate_batch, SweepSpec
+from impact_sim_ros.errors import ParameterError, SweepError
+from impact_sim_ros.sweeps.points import Batch, evaluate_batch, SweepSpec
 
 TARGET_SECONDS = 1.0
 MAX_BATCH = 1000
@@ -58,7 +58,7 @@ class BatchSizer:
 
     def __init__(self, threads: int, batch_size: Optional[int] = None):
         if batch_size is not None and batch_size < 1:
-            raise ValueError(f'batch_size = {batch_size!r} must be >= 1')
+            raise ParameterError(f'batch_size = {batch_size!r} must be >= 1')
         self.threads = max(int(threads), 1)
         self.fixed = batch_size
         self.seconds_per_point: Optional[float] = None
