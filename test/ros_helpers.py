@@ -109,13 +109,14 @@ class NodeProcess(Child):
     """A node started as a subprocess (``orchestration.processes.Child``), its output in a log."""
 
     def __init__(self, name: str, argv: Sequence[str], env: Dict[str, str], log_dir: str,
-                 new_session: bool = False):
+                 new_session: bool = False, cwd: Optional[str] = None):
         # A launcher such as `ros2 run` does not pass a signal on to the node it started: like
         # a terminal's Ctrl-C, the signals then go to the process group it leads.
         log_path = os.path.join(log_dir, f'{name}.log')
         # A new log: a test that clears its processes starts the same names again.
         open(log_path, 'wb').close()
-        super().__init__(name, argv, log_path, env=env, own_group=False, session=new_session)
+        super().__init__(name, argv, log_path, env=env, own_group=False, session=new_session,
+                         cwd=cwd)
         self.expected_running = True
 
     @property

@@ -63,19 +63,13 @@ class Launch(NodeProcess):
     """``ros2 launch`` of the package's launch file in a session (process group) of its own."""
 
     def __init__(self, directory: str, arguments: List[str], name: str = 'launch'):
-        self.name = name
-        self.argv = [ROS2, 'launch', PACKAGE, LAUNCH_FILE, *arguments]
-        self.log_path = os.path.join(directory, f'{name}.log')
-        self.expected_running = True
         env = node_environment()
         prefixes = [sys.prefix] + [entry for entry in env.get('AMENT_PREFIX_PATH', '').split(
             os.pathsep) if entry and entry != sys.prefix]
         env['AMENT_PREFIX_PATH'] = os.pathsep.join(prefixes)
-        with open(self.log_path, 'wb') as log:
-            self.process = subprocess.Popen(
-                self.argv, cwd=directory, env=env, stdout=log, stderr=subprocess.STDOUT,
-                stdin=subprocess.DEVNULL, start_new_session=True)
-        self.pgid = self.process.pid
+        super().__init__(name, [ROS2, 'launch', PACKAGE, LAUNCH_FILE, *arguments], env,
+                         directory, new_session=True, cwd=directory)
+        self.pgid = self.pid
 
     def ctrl_c(self) -> None:
         """SIGINT to the process group, as Ctrl-C in a terminal: launch and the nodes."""
@@ -93,7 +87,7 @@ class Launch(NodeProcess):
             self.ctrl_c()
         self.expected_running = False
 
-    def stop(self, timeout: float = STOP_TIMEOUT) -> Optional[int]:
+    def stop(self, timeout: float = STOP_TIMEOUT, urgent=None) -> Optional[int]:
         """Ctrl-C if not signalled yet, wait, SIGKILL what is left; return the exit code."""
         self.interrupt()
         try:

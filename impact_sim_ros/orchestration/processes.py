@@ -118,6 +118,8 @@ class Child:
     session : bool
         Start it in a session of its own, and send the signals to its process group: for a
         launcher such as ``ros2 run``, which does not pass a signal on to the node it started.
+    cwd : str, optional
+        Its working directory (default: this process's).
 
     Raises
     ------
@@ -128,7 +130,8 @@ class Child:
 
     def __init__(self, name: str, command: Sequence[str], log_path: str, *,
                  env: Optional[Dict[str, str]] = None, tee: bool = False,
-                 verbose: bool = False, own_group: bool = True, session: bool = False):
+                 verbose: bool = False, own_group: bool = True, session: bool = False,
+                 cwd: Optional[str] = None):
         self.name = name
         self.command = list(command)
         self.log_path = log_path
@@ -144,7 +147,7 @@ class Child:
                 self.command, stdin=subprocess.DEVNULL, stdout=self.log_file,
                 stderr=subprocess.PIPE if tee else subprocess.STDOUT,
                 env=env if env is not None else dict(os.environ, PYTHONUNBUFFERED='1'),
-                preexec_fn=die_with_parent(), **group)
+                cwd=cwd, preexec_fn=die_with_parent(), **group)
         except OSError as error:
             self.log_file.close()
             raise RunError(f'cannot start {self.name} ({self.command[0]}): '
