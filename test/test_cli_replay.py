@@ -16,9 +16,9 @@ import sys
 
 from impact_sim_ros.bag.msgdefs import full_definition
 from impact_sim_ros.bag.reader import read_log
-from impact_sim_ros.cli import replay
 from impact_sim_ros.cli.main import main
 from impact_sim_ros.contract import COMMAND_TOPIC, STATE_TOPIC
+from impact_sim_ros.orchestration import replay
 from mcap.writer import CompressionType, Writer
 from mcap_fixtures import case_run, log_bytes, write_log
 import pytest

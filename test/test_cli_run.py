@@ -20,10 +20,12 @@ import sys
 import threading
 import time
 
-from impact_sim_ros.cli import run as run_verb
 from impact_sim_ros.cli.main import default_ament_prefix, main
+from impact_sim_ros.errors import CommandError
 from impact_sim_ros.model.scenario import load_scenario, preset
 from impact_sim_ros.model.simulation import simulate
+from impact_sim_ros.orchestration import run as run_library
+from impact_sim_ros.orchestration.processes import find_executable
 import numpy as np
 import pytest
 
@@ -263,26 +265,26 @@ def test_find_executable_as_ros2_run(tmp_path, monkeypatch):
     _fake_prefix(prefix, {'plant': 0o755, 'sub/controller': 0o755, '.hidden/recorder': 0o755,
                           'notes': 0o644})
     monkeypatch.setenv('AMENT_PREFIX_PATH', str(prefix))
-    assert run_verb.find_executable('plant') == str(prefix / 'lib' / 'impact_sim_ros' / 'plant')
-    assert run_verb.find_executable('controller').endswith('/sub/controller')
+    assert find_executable('plant') == str(prefix / 'lib' / 'impact_sim_ros' / 'plant')
+    assert find_executable('controller').endswith('/sub/controller')
     for name, reason in (('recorder', 'no executable'), ('notes', 'no executable')):
-        with pytest.raises(run_verb.CommandError, match=reason):
-            run_verb.find_executable(name)
+        with pytest.raises(CommandError, match=reason):
+            find_executable(name)
     twice = tmp_path / 'twice'
     _fake_prefix(twice, {'plant': 0o755, 'a/plant': 0o755})
     monkeypatch.setenv('AMENT_PREFIX_PATH', str(twice))
-    with pytest.raises(run_verb.CommandError, match='several executables'):
-        run_verb.find_executable('plant')
+    with pytest.raises(CommandError, match='several executables'):
+        find_executable('plant')
 
 
 def test_contact_intervals_and_csv(tmp_path):
     rows = [(0.0, 0, 0, 0, 0, 0.0), (0.1, 0, 0, 0, 0, 2.5), (0.2, 0, 0, 0, 0, 1.0),
             (0.3, 0, 0, 0, 0, 0.0), (0.4, 0, 0, 0, 0, 3.0)]
-    assert run_verb.state_contact_spans(rows) == [(0.1, 0.3), (0.4, None)]
-    assert run_verb.state_contact_spans(rows[:1]) == []
+    assert run_library.state_contact_spans(rows) == [(0.1, 0.3), (0.4, None)]
+    assert run_library.state_contact_spans(rows[:1]) == []
     path = tmp_path / 'states.csv'
     exact = (0.1, -0.09999875008437074, 1 / 3, 1e-300, -0.0, 5e-324)
-    run_verb.write_csv(str(path), [exact])
+    run_library.write_csv(str(path), [exact])
     header, data = read_csv(path)
     assert header == HEADER
     assert tuple(data[0]) == exact
