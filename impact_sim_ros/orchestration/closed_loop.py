@@ -16,10 +16,12 @@ from impact_sim_ros.contract import (
 from impact_sim_ros.errors import RunError
 from impact_sim_ros.orchestration.processes import (
     check_alive, Child, find_executable, stop_children)
-from impact_sim_ros.ros.monitor import Monitor
+from impact_sim_ros.ros.monitor import Monitor, NODE_NAME
 from impact_sim_ros.signals import StopSignals
 
 RECORDING_FILE = 'recording.mcap'
+# The graph's name for the node of an endpoint whose node is not known yet (rmw_dds_common).
+UNKNOWN_NODE = '_NODE_NAME_UNKNOWN_'
 # Wall-clock limits [s].
 READY_TIMEOUT = 30.0
 STALL_TIMEOUT = 10.0
@@ -135,6 +137,42 @@ def start_children(processes: List[Process], folder: str, verbose: bool) -> List
     return children
 
 
+def missing_endpoints(monitor: Monitor, processes) -> List[str]:
+    """
+    Return what is not ready yet (empty once the loop can start).
+
+    An endpoint is found by its node's name. The name of a node reaches the graph in a
+    message of its own (ros_discovery_info), at times seconds after the endpoint itself;
+    until then the endpoint's node is '_NODE_NAME_UNKNOWN_', and each such endpoint stands
+    in for one expected endpoint of the same topic and kind.
+    """
+    node = monitor.node
+    missing = []
+    found = {}
+    for process in processes:
+        for endpoint in process.ready:
+            key = (endpoint.topic, endpoint.kind)
+            if key not in found:
+                if endpoint.kind == 'publisher':
+                    infos = node.get_publishers_info_by_topic(endpoint.topic)
+                else:
+                    infos = node.get_subscriptions_info_by_topic(endpoint.topic)
+                names = [info.node_name for info in infos]
+                found[key] = (set(names), [names.count(UNKNOWN_NODE)])
+            names, unknown = found[key]
+            if endpoint.node in names:
+                continue
+            if unknown[0] > 0:
+                unknown[0] -= 1
+                continue
+            missing.append(str(endpoint))
+    if monitor.subscription.get_publisher_count() < 1:
+        missing.append(f'this node ({NODE_NAME}) matched to the plant on {STATE_TOPIC}')
+    if not monitor.pause_client.service_is_ready():
+        missing.append(f'service {PAUSE_SERVICE}')
+    return missing
+
+
 class Interrupted(Exception):
     """SIGINT or SIGTERM arrived while waiting."""
 
@@ -145,7 +183,7 @@ def wait_until_ready(monitor: Monitor, processes, children, signals: StopSignals
         if signals.first is not None:
             raise Interrupted()
         check_alive(children)
-        missing = monitor.missing_endpoints(processes)
+        missing = missing_endpoints(monitor, processes)
         if not missing:
             intruders = monitor.intruders()
             if intruders:

@@ -18,7 +18,7 @@ Start sequence (``impact_sim_ros.orchestration``: ``start_children``, ``wait_unt
    (``start_paused:=true``) and, in lockstep, with ``min_subscribers`` = every
    ``/plant/state`` subscriber of the run, this node and the recorder included.
 4. Ready: every process is alive, the endpoints each one lists in ``ready`` are in the ROS
-   graph (see ``Monitor.missing_endpoints``, ``impact_sim_ros.ros.monitor``), this node's
+   graph (see ``missing_endpoints``, ``impact_sim_ros.orchestration.closed_loop``), this node's
    subscription is matched to the plant, ``/plant/pause`` is served, and no second plant or
    controller is in the domain. The recorder creates its ``/diagnostics`` publisher only once
    it has stored the plant's and the controller's parameters and its subscriptions have matched

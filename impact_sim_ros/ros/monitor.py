@@ -10,8 +10,6 @@ from typing import List, Optional, Tuple
 from impact_sim_ros.contract import COMMAND_TOPIC, PAUSE_SERVICE, STATE_TOPIC
 
 NODE_NAME = 'impact_sim_run'
-# The graph's name for the node of an endpoint whose node is not known yet (rmw_dds_common).
-UNKNOWN_NODE = '_NODE_NAME_UNKNOWN_'
 # The executor's wait: the longest a signal or a dead process goes unnoticed [s].
 SPIN_PERIOD = 0.05
 # The verb's own receive queue: deep enough for 10 s at 1 kHz, should printing stall it.
@@ -79,41 +77,6 @@ class Monitor:
         self.executor.spin_once(timeout_sec=SPIN_PERIOD)
         for message, _ in self._take_waiting(self.subscription):
             self._on_state(message)
-
-    def missing_endpoints(self, processes) -> List[str]:
-        """
-        Return what is not ready yet (empty once the loop can start).
-
-        An endpoint is found by its node's name. The name of a node reaches the graph in a
-        message of its own (ros_discovery_info), at times seconds after the endpoint itself;
-        until then the endpoint's node is '_NODE_NAME_UNKNOWN_', and each such endpoint stands
-        in for one expected endpoint of the same topic and kind.
-        """
-        node = self.node
-        missing = []
-        found = {}
-        for process in processes:
-            for endpoint in process.ready:
-                key = (endpoint.topic, endpoint.kind)
-                if key not in found:
-                    if endpoint.kind == 'publisher':
-                        infos = node.get_publishers_info_by_topic(endpoint.topic)
-                    else:
-                        infos = node.get_subscriptions_info_by_topic(endpoint.topic)
-                    names = [info.node_name for info in infos]
-                    found[key] = (set(names), [names.count(UNKNOWN_NODE)])
-                names, unknown = found[key]
-                if endpoint.node in names:
-                    continue
-                if unknown[0] > 0:
-                    unknown[0] -= 1
-                    continue
-                missing.append(str(endpoint))
-        if self.subscription.get_publisher_count() < 1:
-            missing.append(f'this node ({NODE_NAME}) matched to the plant on {STATE_TOPIC}')
-        if not self.pause_client.service_is_ready():
-            missing.append(f'service {PAUSE_SERVICE}')
-        return missing
 
     def intruders(self) -> List[str]:
         """Return nodes other than ours that would take part in the loop."""
