@@ -9,21 +9,12 @@ import argparse
 import os
 import signal
 import sys
-from typing import List
 
 from impact_sim_ros.cli import add_scenario_arguments, positive_float, scenario_from_args
 from impact_sim_ros.cli.analyze import analyze_log, AnalyzeOptions
-from impact_sim_ros.errors import CommandError, one_line, RunError
-from impact_sim_ros.orchestration.closed_loop import (
-    follow, Interrupted, loop_processes, RECORDING_FILE, resume_plant, start_children,
-    wait_until_ready)
-from impact_sim_ros.orchestration.inputs import check_domain_id
-from impact_sim_ros.orchestration.processes import Child, find_executable, stop_children
+from impact_sim_ros.errors import CommandError, one_line
 from impact_sim_ros.orchestration.run import (
-    _run_folder, _write_params, ANALYSIS_JSON, ANALYSIS_PLOT, EXECUTABLES, Progress,
-    STATES_FILE, summary, write_csv)
-from impact_sim_ros.ros.monitor import Monitor
-from impact_sim_ros.signals import StopSignals
+    ANALYSIS_JSON, ANALYSIS_PLOT, run_closed_loop, RunOptions, RunResult, summary)
 
 NAME = 'run'
 MODES = ('lockstep', 'realtime')
@@ -101,85 +92,42 @@ def _prog(args) -> str:
 
 # -- the verb -----------------------------------------------------------------------------
 
+def run_options(args) -> RunOptions:
+    """Return the options of the run that the parsed arguments ``args`` ask for."""
+    return RunOptions(
+        scenario=scenario_from_args(args), params_file=args.params_file, out=args.out,
+        duration=args.duration, mode=args.mode, rate=args.rate,
+        realtime_priority=args.realtime_priority, max_command_delay=args.max_command_delay,
+        verbose=args.verbose)
+
+
 def run(args) -> int:
-    """Carry out ``impact-sim run`` (see the module docstring) and return the exit code."""
-    scenario = scenario_from_args(args)
-    check_domain_id()
-    # Every executable before anything is written or started: a wrong environment fails here.
-    for executable in EXECUTABLES:
-        find_executable(executable)
-    folder = _run_folder(args, scenario.name)
-    params_path = _write_params(args, scenario, folder)
-    processes = loop_processes(args, scenario, os.path.abspath(params_path))
-    print(f'run folder:     {folder}', file=sys.stderr, flush=True)
+    """Carry out ``impact-sim run`` (see ``impact_sim_ros.orchestration.run``); return the code."""
+    options = run_options(args)
+    result = run_closed_loop(options)
+    return _report(result, options, _prog(args))
 
-    failure = None
-    completed = False
-    with StopSignals() as signals:
-        import rclpy
-        from rclpy.signals import SignalHandlerOptions
 
-        context = rclpy.Context()
-        try:
-            rclpy.init(context=context, signal_handler_options=SignalHandlerOptions.NO)
-        except Exception as error:  # rclpy's RCLError, e.g. a bad ROS environment variable
-            raise CommandError(f'cannot initialize ROS: {error}') from None
-        monitor = None
-        children: List[Child] = []
-        progress = None
-        try:
-            monitor = Monitor(context, args.rate)
-            children = start_children(processes, folder, args.verbose)
-            waited = wait_until_ready(monitor, processes, children, signals)
-            resume_plant(monitor, children, signals)
-            print(f'started:        {", ".join(child.name for child in children)} ready '
-                  f'after {waited:.2f} s; loop running ({args.mode}, {args.rate:g} Hz)',
-                  file=sys.stderr, flush=True)
-            progress = Progress(args.duration)
-            follow(monitor, children, signals, progress, args.duration, args.rate)
-            completed = True
-            progress.update(monitor, force=True)
-        except Interrupted:
-            pass
-        except RunError as error:
-            failure = str(error)
-        finally:
-            if progress is not None:
-                progress.end()
-            stop_children(children, signals, verbose=args.verbose)
-            if monitor is not None:
-                monitor.destroy()
-            rclpy.try_shutdown(context=context)
-        # A signal during the stop after a complete run does not spoil the result.
-        interrupted = None if completed else signals.first
-
-    rows = monitor.rows
-    states_path = os.path.join(folder, STATES_FILE)
-    wrote = False
-    if rows or (failure is None and interrupted is None):
-        try:
-            write_csv(states_path, rows)
-            wrote = True
-        except OSError as error:
-            raise CommandError(f'--out {folder}: cannot write {STATES_FILE}: '
-                               f'{error.strerror or error}') from None
-    if failure is not None or interrupted is not None:
-        kept = (f'; wrote {states_path} ({len(rows)} states, up to t = {rows[-1][0]:.6g} s)'
-                if wrote else '')
-        if failure is not None:
-            print(f'{_prog(args)}: error: {one_line(failure)}{kept}', file=sys.stderr)
+def _report(result: RunResult, options: RunOptions, prog: str) -> int:
+    """Print how the run ended and return the exit code; analyse the log of a complete run."""
+    rows = result.monitor.rows
+    if not result.complete:
+        kept = (f'; wrote {result.states_path} ({len(rows)} states, up to t = '
+                f'{rows[-1][0]:.6g} s)' if result.states_path is not None else '')
+        if result.failure is not None:
+            print(f'{prog}: error: {one_line(result.failure)}{kept}', file=sys.stderr)
             return 1
         reached = f'at t = {rows[-1][0]:.6g} s' if rows else 'before the first state'
-        print(f'{_prog(args)}: interrupted by {signal.Signals(interrupted).name} {reached}'
+        print(f'{prog}: interrupted by {signal.Signals(result.interrupted).name} {reached}'
               f'{kept}', file=sys.stderr)
         # 130 for SIGINT, as main returns on KeyboardInterrupt; 143 for SIGTERM.
-        return 128 + int(interrupted)
-    print(summary(monitor, scenario, args))
-    print(f'wrote:          {states_path}', flush=True)
-    return _analyze_recording(children, folder, args)
+        return 128 + int(result.interrupted)
+    print(summary(result.monitor, options.scenario, options))
+    print(f'wrote:          {result.states_path}', flush=True)
+    return _analyze_recording(result, prog)
 
 
-def _analyze_recording(children, folder: str, args) -> int:
+def _analyze_recording(result: RunResult, prog: str) -> int:
     """
     Analyse the recording of a complete run as ``impact-sim analyze`` does; return 0 or 1.
 
@@ -187,19 +135,18 @@ def _analyze_recording(children, folder: str, args) -> int:
     analysis.png). Any verdict (decrease, degraded, violated) gives 0; a recorder that failed
     or a log that cannot be analysed is an error (1).
     """
-    log_path = os.path.join(folder, RECORDING_FILE)
-    recorder = next((child for child in children if child.name == 'recorder'), None)
+    recorder = result.recorder
     if recorder is not None and recorder.popen.returncode != 0:
-        print(f'{_prog(args)}: error: recorder {recorder.exit_text()}: {recorder.last_line()} '
+        print(f'{prog}: error: recorder {recorder.exit_text()}: {recorder.last_line()} '
               f'(see {recorder.log_path})', file=sys.stderr)
         return 1
-    options = AnalyzeOptions(json=os.path.join(folder, ANALYSIS_JSON),
-                             plot=os.path.join(folder, ANALYSIS_PLOT))
-    print(f'wrote:          {log_path}', flush=True)
+    options = AnalyzeOptions(json=os.path.join(result.folder, ANALYSIS_JSON),
+                             plot=os.path.join(result.folder, ANALYSIS_PLOT))
+    print(f'wrote:          {result.log_path}', flush=True)
     try:
-        analyze_log(log_path, options, _prog(args))
+        analyze_log(result.log_path, options, prog)
         return 0
     except CommandError as error:
-        print(f'{_prog(args)}: error: analysis of {log_path}: {one_line(error)}',
+        print(f'{prog}: error: analysis of {result.log_path}: {one_line(error)}',
               file=sys.stderr)
         return 1

@@ -3,10 +3,10 @@ The run of ``impact-sim run``: the ROS 2 closed loop, recorded, as three process
 
 The processes are the executables that ``ros2 run impact_sim_ros <exe>`` starts, found the
 same way: ``<prefix>/lib/impact_sim_ros/<exe>``, the prefix from the ament index (so
-AMENT_PREFIX_PATH must name the install or venv prefix). The verb itself is an rclpy node in
-this process: it receives ``/plant/state``, shows the progress, and stops the processes when
-the plant has reached ``duration``. rclpy is imported only when the verb runs, so that
-``impact-sim simulate`` stays free of ROS. The ROS environment (ROS_DOMAIN_ID,
+AMENT_PREFIX_PATH must name the install or venv prefix). ``run_closed_loop`` makes this process
+an rclpy node too (``Monitor``): it receives ``/plant/state``, shows the progress, and stops the
+processes when the plant has reached ``duration``. rclpy is imported only when a run starts, so
+that ``impact-sim simulate`` stays free of ROS. The ROS environment (ROS_DOMAIN_ID,
 ROS_AUTOMATIC_DISCOVERY_RANGE, RMW_IMPLEMENTATION, ...) is passed on unchanged.
 
 Start sequence (``impact_sim_ros.orchestration``: ``start_children``, ``wait_until_ready``):
@@ -53,13 +53,19 @@ much as on the code. A recording that is missing or cannot be analysed is an err
 
 import os
 import shutil
-from typing import List, Optional, Tuple
+import sys
+from typing import List, NamedTuple, Optional, Tuple
 
-from impact_sim_ros.errors import CommandError
-from impact_sim_ros.orchestration.closed_loop import RECORDING_FILE
-from impact_sim_ros.orchestration.inputs import default_run_folder, prepare_output
+from impact_sim_ros.errors import CommandError, RunError
+from impact_sim_ros.model.scenario import Scenario
+from impact_sim_ros.orchestration.closed_loop import (
+    follow, Interrupted, loop_processes, RECORDING_FILE, resume_plant, start_children,
+    wait_until_ready)
+from impact_sim_ros.orchestration.inputs import check_domain_id, default_run_folder, prepare_output
+from impact_sim_ros.orchestration.processes import Child, find_executable, stop_children
 from impact_sim_ros.orchestration.progress import ProgressLine
 from impact_sim_ros.ros.monitor import Monitor
+from impact_sim_ros.signals import StopSignals
 
 PARAMS_FILE = 'params.yaml'
 STATES_FILE = 'states.csv'
@@ -69,12 +75,88 @@ EXECUTABLES = ('recorder', 'plant', 'controller')
 CSV_HEADER = ('t', 'x1', 'v1', 'x2', 'v2', 'fw')
 
 
+class RunOptions(NamedTuple):
+    """
+    Everything that decides a run (the arguments of ``impact-sim run``).
+
+    Attributes
+    ----------
+    scenario : Scenario
+        The plant and the gains.
+    params_file : str or None
+        The parameter file the scenario came from, copied into the run folder as it is; None:
+        the scenario is written there.
+    out : str or None
+        The run folder; None: a new folder ``runs/YYYYmmdd-HHMMSS-NAME``.
+    duration, rate : float
+        Simulated time [s] and the plant's tick rate [Hz].
+    mode : str
+        ``'lockstep'`` or ``'realtime'``.
+    realtime_priority : int
+        SCHED_FIFO priority of the loop threads, 0 for normal scheduling.
+    max_command_delay : float or None
+        The plant's freshness limit [s]; None: the plant parameter's default.
+    verbose : bool
+        Print the processes' command lines and PIDs and echo their output.
+
+    """
+
+    scenario: Scenario
+    params_file: Optional[str]
+    out: Optional[str]
+    duration: float
+    mode: str
+    rate: float
+    realtime_priority: int = 0
+    max_command_delay: Optional[float] = None
+    verbose: bool = False
+
+
+class RunResult(NamedTuple):
+    """
+    How a run ended, and what it left in its folder.
+
+    Attributes
+    ----------
+    folder : str
+        The run folder.
+    monitor : Monitor
+        This process's node (destroyed): the states it received and their counts.
+    states_path : str or None
+        ``states.csv``, None if it was not written (a failed run without a state).
+    failure : str or None
+        Why the run failed (a process died, a wait timed out), None otherwise.
+    interrupted : int or None
+        The signal that stopped the run before its end, None otherwise.
+    recorder : Child or None
+        The recorder's process, stopped.
+
+    """
+
+    folder: str
+    monitor: Monitor
+    states_path: Optional[str]
+    failure: Optional[str]
+    interrupted: Optional[int]
+    recorder: Optional[Child]
+
+    @property
+    def complete(self) -> bool:
+        """Return whether the plant reached the duration (and no process failed)."""
+        return self.failure is None and self.interrupted is None
+
+    @property
+    def log_path(self) -> str:
+        """Return the path of the recording."""
+        return os.path.join(self.folder, RECORDING_FILE)
+
+
 # -- preparation (no ROS) -----------------------------------------------------------------
 
 
-def _run_folder(args, name: str) -> str:
+def _run_folder(options: RunOptions, name: str) -> str:
     """Return the run folder, created (with its parents) and checked writable and unused."""
-    folder = args.out if args.out is not None else default_run_folder(name)
+    folder = options.out if options.out is not None else default_run_folder(name)
     if not folder:
         raise CommandError('--out: empty folder name')
     for used in (PARAMS_FILE, STATES_FILE, RECORDING_FILE):
@@ -86,11 +168,11 @@ def _run_folder(args, name: str) -> str:
     return folder
 
 
-def _write_params(args, scenario, folder: str) -> str:
+def _write_params(options: RunOptions, scenario, folder: str) -> str:
     path = os.path.join(folder, PARAMS_FILE)
     try:
-        if args.params_file is not None:
-            shutil.copyfile(args.params_file, path)
+        if options.params_file is not None:
+            shutil.copyfile(options.params_file, path)
         else:
             with open(path, 'w', encoding='utf-8') as stream:
                 stream.write(scenario.to_yaml())
@@ -147,12 +229,12 @@ def write_csv(path: str, rows) -> None:
             stream.write(','.join(repr(float(value)) for value in row) + '\n')
 
 
-def summary(monitor: Monitor, scenario, args) -> str:
-    """Return the summary of a finished run printed by ``run``."""
+def summary(monitor: Monitor, scenario, options: RunOptions) -> str:
+    """Return the summary of a complete run, ``options`` its ``RunOptions``."""
     rows = monitor.rows
     lines = [
         f'scenario:       {scenario.name}',
-        f'mode:           {args.mode} at {args.rate:g} Hz, duration {args.duration:g} s',
+        f'mode:           {options.mode} at {options.rate:g} Hz, duration {options.duration:g} s',
     ]
     count = f'states:         {len(rows)} received'
     if rows:
@@ -180,3 +262,85 @@ def summary(monitor: Monitor, scenario, args) -> str:
         lines.append(f"final state:    t = {t:.6g} s: x1 = {x1:.6g} m, x1' = {v1:.6g} m/s, "
                      f"x2 = {x2:.6g} m, x2' = {v2:.6g} m/s, fw = {fw:.6g} N")
     return '\n'.join(lines)
+
+
+# -- the run ------------------------------------------------------------------------------
+
+def run_closed_loop(options: RunOptions) -> RunResult:
+    """
+    Run the closed loop as the module docstring describes; return how it ended.
+
+    The run folder's name and the start are written to stderr, and the progress while the
+    loop runs; what the result shows is the caller's to print.
+
+    Raises
+    ------
+    CommandError
+        For a ROS_DOMAIN_ID, an executable, a run folder or a file that cannot be used,
+        before any process starts (or, for ``states.csv``, after they stopped).
+
+    """
+    check_domain_id()
+    # Every executable before anything is written or started: a wrong environment fails here.
+    for executable in EXECUTABLES:
+        find_executable(executable)
+    folder = _run_folder(options, options.scenario.name)
+    params_path = _write_params(options, options.scenario, folder)
+    processes = loop_processes(options, options.scenario, os.path.abspath(params_path))
+    print(f'run folder:     {folder}', file=sys.stderr, flush=True)
+    monitor, children, failure, interrupted = _supervise(options, processes, folder)
+    states_path = os.path.join(folder, STATES_FILE)
+    if monitor.rows or (failure is None and interrupted is None):
+        try:
+            write_csv(states_path, monitor.rows)
+        except OSError as error:
+            raise CommandError(f'--out {folder}: cannot write {STATES_FILE}: '
+                               f'{error.strerror or error}') from None
+    else:
+        states_path = None
+    recorder = next((child for child in children if child.name == 'recorder'), None)
+    return RunResult(folder, monitor, states_path, failure, interrupted, recorder)
+
+
+def _supervise(options: RunOptions, processes, folder: str) -> tuple:
+    """Start, follow and stop the processes; return (monitor, children, failure, signal)."""
+    failure = None
+    completed = False
+    with StopSignals() as signals:
+        import rclpy
+        from rclpy.signals import SignalHandlerOptions
+
+        context = rclpy.Context()
+        try:
+            rclpy.init(context=context, signal_handler_options=SignalHandlerOptions.NO)
+        except Exception as error:  # rclpy's RCLError, e.g. a bad ROS environment variable
+            raise CommandError(f'cannot initialize ROS: {error}') from None
+        monitor = None
+        children: List[Child] = []
+        progress = None
+        try:
+            monitor = Monitor(context, options.rate)
+            children = start_children(processes, folder, options.verbose)
+            waited = wait_until_ready(monitor, processes, children, signals)
+            resume_plant(monitor, children, signals)
+            print(f'started:        {", ".join(child.name for child in children)} ready '
+                  f'after {waited:.2f} s; loop running ({options.mode}, {options.rate:g} Hz)',
+                  file=sys.stderr, flush=True)
+            progress = Progress(options.duration)
+            follow(monitor, children, signals, progress, options.duration, options.rate)
+            completed = True
+            progress.update(monitor, force=True)
+        except Interrupted:
+            pass
+        except RunError as error:
+            failure = str(error)
+        finally:
+            if progress is not None:
+                progress.end()
+            stop_children(children, signals, verbose=options.verbose)
+            if monitor is not None:
+                monitor.destroy()
+            rclpy.try_shutdown(context=context)
+        # A signal during the stop after a complete run does not spoil the result.
+        interrupted = None if completed else signals.first
+    return monitor, children, failure, interrupted
