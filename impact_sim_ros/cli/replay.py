@@ -10,12 +10,10 @@ import math
 import signal
 import sys
 
-from impact_sim_ros.errors import CommandError, one_line, ReplayError
-from impact_sim_ros.orchestration.inputs import check_domain_id
+from impact_sim_ros.errors import one_line
 from impact_sim_ros.orchestration.replay import (
-    DEFAULT_WINDOW, EXCLUDED_TOPICS, load_plan, Progress, Stopped, summary)
+    DEFAULT_WINDOW, EXCLUDED_TOPICS, replay_log, ReplayOptions, ReplayResult, summary)
 from impact_sim_ros.ros.replayer import ACK_TIMEOUT, QUEUE_DEPTH, STALL_TIMEOUT
-from impact_sim_ros.signals import StopSignals
 
 NAME = 'replay'
 
@@ -132,87 +130,35 @@ def add_parser(subparsers):
     return parser
 
 
+def replay_options(args) -> ReplayOptions:
+    """Return the options of the replay that the parsed arguments ``args`` ask for."""
+    return ReplayOptions(
+        log=args.log, topics=args.topics, rate_scale=args.rate_scale, wait_for=args.wait_for,
+        wait_timeout=args.wait_timeout, pace_topic=args.pace_topic, window=args.window)
+
+
 def run(args) -> int:
-    """Carry out ``impact-sim replay`` (see the module docstring) and return the exit code."""
+    """Carry out ``impact-sim replay`` (see ``impact_sim_ros.orchestration.replay``)."""
     prog = getattr(args, 'handler_prog', None) or f'impact-sim {NAME}'
-    scale = args.rate_scale
-    wait_for = args.wait_for if args.wait_for is not None else (1 if scale == 0.0 else 0)
-    if args.window is not None and args.pace_topic is None:
-        raise CommandError('--window needs --pace-topic')
-    window = args.window if args.window is not None else DEFAULT_WINDOW
-    if window > QUEUE_DEPTH:
-        raise CommandError(f'--window {window}: at most the queue depth {QUEUE_DEPTH}')
-    if args.topics is not None and args.pace_topic in args.topics:
-        raise CommandError(f'--pace-topic {args.pace_topic}: is replayed too (--topics)')
-    check_domain_id()
-    from impact_sim_ros.ros.messages import message_class
-    plan = load_plan(args.log, args.topics, resolve=message_class)
-    if args.pace_topic is not None and args.pace_topic in [t.name for t in plan.topics]:
-        raise CommandError(f'--pace-topic {args.pace_topic}: is replayed too; name the '
-                           'replayed topics with --topics')
-    for warning in plan.warnings:
-        print(f'{prog}: warning: {one_line(warning)}', file=sys.stderr)
-    topics = ', '.join(topic.name for topic in plan.topics)
-    timing = ('as fast as possible' if scale == 0.0
-              else f'at {scale:g} x the log timing ({plan.span_ns / 1e9 / scale:.3g} s)')
-    print(f'replaying:      {len(plan)} messages on {topics} from {plan.path}, {timing}',
-          file=sys.stderr, flush=True)
+    options = replay_options(args)
+    result = replay_log(options, warn=lambda text: print(
+        f'{prog}: warning: {one_line(text)}', file=sys.stderr))
+    return _report(result, options, prog)
 
-    failure = None
-    stopped = None
-    wall = None
-    replayer = None
-    progress = None
-    with StopSignals(raise_as=Stopped):
-        try:
-            import rclpy
-            from rclpy.signals import SignalHandlerOptions
 
-            context = rclpy.Context()
-            try:
-                rclpy.init(context=context, signal_handler_options=SignalHandlerOptions.NO)
-            except Exception as error:  # rclpy's RCLError, e.g. a bad ROS environment variable
-                raise CommandError(f'cannot initialize ROS: {one_line(error)}') from None
-            from impact_sim_ros.ros.replayer import Replayer
-
-            try:
-                replayer = Replayer(context, plan, args.pace_topic, window)
-                waited = replayer.wait_until_ready(wait_for, args.wait_timeout, sys.stderr)
-                others = replayer.other_publishers()
-                if others:
-                    print(f'{prog}: warning: other nodes publish on {", ".join(others)}: '
-                          'subscribers get both streams', file=sys.stderr)
-                print(f'started:        after {waited:.2f} s; '
-                      f'{replayer.publishers[0].get_subscription_count()} subscriber(s) on '
-                      f'{plan.primary.name}', file=sys.stderr, flush=True)
-                progress = Progress(plan)
-                wall = replayer.publish_all(scale, progress)
-                progress.update(replayer.sent, force=True)
-                replayer.flush()
-            except ReplayError as error:
-                failure = str(error)
-            finally:
-                if progress is not None:
-                    progress.end()
-                if replayer is not None:
-                    replayer.destroy()
-                rclpy.try_shutdown(context=context)
-        except Stopped as stop:
-            stopped = stop.number
-            if progress is not None:
-                progress.end()
-    if stopped is not None:
-        sent = replayer.sent if replayer is not None else 0
-        print(f'{prog}: interrupted by {signal.Signals(stopped).name} after {sent} of '
-              f'{len(plan)} messages', file=sys.stderr)
-        return 128 + int(stopped)
-    if failure is not None:
-        sent = replayer.sent if replayer is not None else 0
-        print(f'{prog}: error: {one_line(failure)} ({sent} of {len(plan)} messages '
-              'published)', file=sys.stderr)
+def _report(result: ReplayResult, options: ReplayOptions, prog: str) -> int:
+    """Print how the replay ended and return the exit code."""
+    plan = result.plan
+    if result.stopped is not None:
+        print(f'{prog}: interrupted by {signal.Signals(result.stopped).name} after '
+              f'{result.sent} of {len(plan)} messages', file=sys.stderr)
+        return 128 + int(result.stopped)
+    if result.failure is not None:
+        print(f'{prog}: error: {one_line(result.failure)} ({result.sent} of {len(plan)} '
+              'messages published)', file=sys.stderr)
         return 1
-    for name in replayer.unacked:
+    for name in result.replayer.unacked:
         print(f'{prog}: warning: {name}: not every subscriber acknowledged every message '
               f'within {ACK_TIMEOUT:g} s', file=sys.stderr)
-    print(summary(plan, replayer, wall, scale))
+    print(summary(plan, result.replayer, result.wall, options.rate_scale))
     return 0

@@ -45,12 +45,15 @@ Exit codes: 0 when every message was published, 1 when a wait timed out or the p
 
 from dataclasses import dataclass, field
 import os
-from typing import Callable, Dict, List, Optional, Sequence, TYPE_CHECKING
+import sys
+from typing import Callable, Dict, List, NamedTuple, Optional, Sequence, TYPE_CHECKING
 
 from impact_sim_ros.contract import PARAMETER_EVENTS_TOPIC, ROSOUT_TOPIC, STATE_TOPIC
-from impact_sim_ros.errors import CommandError
-from impact_sim_ros.orchestration.inputs import read_log_file
+from impact_sim_ros.errors import CommandError, one_line, ReplayError
+from impact_sim_ros.orchestration.inputs import check_domain_id, read_log_file
 from impact_sim_ros.orchestration.progress import ProgressLine
+from impact_sim_ros.ros.replayer import QUEUE_DEPTH
+from impact_sim_ros.signals import StopSignals
 import numpy as np
 
 if TYPE_CHECKING:  # imported when a log is read: mcap and yaml are not needed for --help
@@ -59,6 +62,41 @@ if TYPE_CHECKING:  # imported when a log is read: mcap and yaml are not needed f
 # Never replayed unless named with --topics: the nodes' own parameter and log traffic.
 EXCLUDED_TOPICS = (PARAMETER_EVENTS_TOPIC, ROSOUT_TOPIC)
 DEFAULT_WINDOW = 500
+
+
+class ReplayOptions(NamedTuple):
+    """
+    Everything that decides a replay (the arguments of ``impact-sim replay``).
+
+    Attributes
+    ----------
+    log : str
+        The MCAP file.
+    topics : sequence of str or None
+        Replay only these, the first the primary topic; None: every topic of the log except
+        ``EXCLUDED_TOPICS``.
+    rate_scale : float
+        Speed factor on the log time; 0: as fast as possible.
+    wait_for : int or None
+        Matched subscriptions of the primary topic to wait for; None: 1 as fast as possible,
+        else 0.
+    wait_timeout : float or None
+        The longest wait for them [s]; None: until a signal.
+    pace_topic : str or None
+        The topic whose messages pace the primary topic's, None for no pacing.
+    window : int or None
+        With ``pace_topic``: the primary topic's messages that may be unanswered; None:
+        ``DEFAULT_WINDOW``.
+
+    """
+
+    log: str
+    topics: Optional[Sequence[str]] = None
+    rate_scale: float = 1.0
+    wait_for: Optional[int] = None
+    wait_timeout: Optional[float] = None
+    pace_topic: Optional[str] = None
+    window: Optional[int] = None
 
 
 class Stopped(Exception):
@@ -266,7 +304,7 @@ class Progress(ProgressLine):
                   f'time {at:.3f} s of {plan.span_ns / 1e9:.3f} s, {rate:.0f} messages/s')
 
 
-# -- the verb -----------------------------------------------------------------------------
+# -- the replay ---------------------------------------------------------------------------
 
 def summary(plan: Plan, replayer, wall: float, scale: float) -> str:
     """Return the summary printed when every message was published."""
@@ -285,3 +323,130 @@ def summary(plan: Plan, replayer, wall: float, scale: float) -> str:
         lines.append(f'paced by:       {replayer.pace_topic} ({replayer.pace_type}), '
                      f'{replayer.answers} messages received, window {replayer.window}')
     return '\n'.join(lines)
+
+
+class ReplayResult(NamedTuple):
+    """
+    How a replay ended.
+
+    Attributes
+    ----------
+    plan : Plan
+        What was to be published.
+    replayer : Replayer or None
+        The node (destroyed): what it sent, the answers it received, the topics not
+        acknowledged; None if it could not be made.
+    wall : float or None
+        Wall time of the publishing [s], None if it did not end.
+    failure : str or None
+        Why the replay failed (a wait timed out, the pacing stalled), None otherwise.
+    stopped : int or None
+        The signal that stopped it, None otherwise.
+
+    """
+
+    plan: Plan
+    replayer: object
+    wall: Optional[float]
+    failure: Optional[str]
+    stopped: Optional[int]
+
+    @property
+    def sent(self) -> int:
+        """Return the number of messages published."""
+        return self.replayer.sent if self.replayer is not None else 0
+
+
+def _checked(options: ReplayOptions) -> tuple:
+    """Return (wait_for, window) of ``options``, their defaults resolved; check the options."""
+    wait_for = options.wait_for
+    if wait_for is None:
+        wait_for = 1 if options.rate_scale == 0.0 else 0
+    if options.window is not None and options.pace_topic is None:
+        raise CommandError('--window needs --pace-topic')
+    window = options.window if options.window is not None else DEFAULT_WINDOW
+    if window > QUEUE_DEPTH:
+        raise CommandError(f'--window {window}: at most the queue depth {QUEUE_DEPTH}')
+    if options.topics is not None and options.pace_topic in options.topics:
+        raise CommandError(f'--pace-topic {options.pace_topic}: is replayed too (--topics)')
+    return wait_for, window
+
+
+def replay_log(options: ReplayOptions, warn: Callable[[str], None]) -> ReplayResult:
+    """
+    Replay the log of ``options`` as the module docstring describes; return how it ended.
+
+    ``warn`` receives each warning (a truncated log, topics left out, other publishers). The
+    start is written to stderr, and the progress while the messages go out.
+
+    Raises
+    ------
+    CommandError
+        For an option, a ROS_DOMAIN_ID or a log that cannot be used, before anything is sent.
+
+    """
+    wait_for, window = _checked(options)
+    check_domain_id()
+    from impact_sim_ros.ros.messages import message_class
+    plan = load_plan(options.log, options.topics, resolve=message_class)
+    pace_topic = options.pace_topic
+    if pace_topic is not None and pace_topic in [topic.name for topic in plan.topics]:
+        raise CommandError(f'--pace-topic {pace_topic}: is replayed too; name the '
+                           'replayed topics with --topics')
+    for warning in plan.warnings:
+        warn(warning)
+    scale = options.rate_scale
+    topics = ', '.join(topic.name for topic in plan.topics)
+    timing = ('as fast as possible' if scale == 0.0
+              else f'at {scale:g} x the log timing ({plan.span_ns / 1e9 / scale:.3g} s)')
+    print(f'replaying:      {len(plan)} messages on {topics} from {plan.path}, {timing}',
+          file=sys.stderr, flush=True)
+    return _publish(plan, options, wait_for, window, warn)
+
+
+def _publish(plan: Plan, options: ReplayOptions, wait_for: int, window: int, warn):
+    """Make the node, wait for the subscribers, publish ``plan``; return the result."""
+    failure = None
+    stopped = None
+    wall = None
+    replayer = None
+    progress = None
+    with StopSignals(raise_as=Stopped):
+        try:
+            import rclpy
+            from rclpy.signals import SignalHandlerOptions
+
+            context = rclpy.Context()
+            try:
+                rclpy.init(context=context, signal_handler_options=SignalHandlerOptions.NO)
+            except Exception as error:  # rclpy's RCLError, e.g. a bad ROS environment variable
+                raise CommandError(f'cannot initialize ROS: {one_line(error)}') from None
+            from impact_sim_ros.ros.replayer import Replayer
+
+            try:
+                replayer = Replayer(context, plan, options.pace_topic, window)
+                waited = replayer.wait_until_ready(wait_for, options.wait_timeout, sys.stderr)
+                others = replayer.other_publishers()
+                if others:
+                    warn(f'other nodes publish on {", ".join(others)}: subscribers get both '
+                         'streams')
+                print(f'started:        after {waited:.2f} s; '
+                      f'{replayer.publishers[0].get_subscription_count()} subscriber(s) on '
+                      f'{plan.primary.name}', file=sys.stderr, flush=True)
+                progress = Progress(plan)
+                wall = replayer.publish_all(options.rate_scale, progress)
+                progress.update(replayer.sent, force=True)
+                replayer.flush()
+            except ReplayError as error:
+                failure = str(error)
+            finally:
+                if progress is not None:
+                    progress.end()
+                if replayer is not None:
+                    replayer.destroy()
+                rclpy.try_shutdown(context=context)
+        except Stopped as stop:
+            stopped = stop.number
+            if progress is not None:
+                progress.end()
+    return ReplayResult(plan, replayer, wall, failure, stopped)
