@@ -30,10 +30,10 @@ ROS benchmark: the closed loop as real processes over DDS, against a bare rclpy 
   of each process (plant, controller, this one) tells how busy the machine was.
 
 Every process runs in a ROS domain of its own (a random ``ROS_DOMAIN_ID``,
-``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST``), discovery is awaited by matched endpoint counts
-and service responses, and every child process is stopped at the end of its part (SIGINT, then
-SIGKILL), also on an error. Run alone with ``.venv/bin/python benchmarks/run_all.py --only
-ros``; it takes about two and a half minutes.
+``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST``), discovery is awaited by the closed loop's rule
+(``missing_endpoints``, as ``impact-sim run``) and service responses, and every child process
+is stopped at the end of its part (SIGINT, then SIGKILL), also on an error. Run alone with
+``.venv/bin/python benchmarks/run_all.py --only ros``; it takes about two and a half minutes.
 """
 
 import contextlib
@@ -46,8 +46,10 @@ import tempfile
 import time
 from typing import Callable, Dict, List, Optional, Sequence
 
-from impact_sim_ros.contract import COMMAND_TOPIC, DIAGNOSTICS_TOPIC, PAUSE_SERVICE, STATE_TOPIC
+from impact_sim_ros.contract import DIAGNOSTICS_TOPIC, PAUSE_SERVICE, STATE_TOPIC
 from impact_sim_ros.errors import CommandError
+from impact_sim_ros.orchestration.closed_loop import (
+    CONTROLLER_ENDPOINTS, missing_endpoints, PLANT_ENDPOINTS)
 from impact_sim_ros.orchestration.processes import (
     Child, cpu_seconds, find_executable, stop_children)
 
@@ -222,12 +224,13 @@ class Probe:
                                  f'waiting for {what}\n{self.children.describe()}')
             self.executor.spin_once(timeout_sec=SPIN_PERIOD)
 
-    def wait_for_graph(self, topic: str, publishers: int, subscribers: int) -> None:
-        node = self.node
-        self.wait_until(lambda: (node.count_publishers(topic) >= publishers
-                                 and node.count_subscribers(topic) >= subscribers),
-                        READY_TIMEOUT,
-                        f'{publishers} publisher(s) and {subscribers} subscriber(s) on {topic}')
+    def wait_until_loop_ready(self, matched=()) -> None:
+        """Wait until the plant and the controller are ready by ``impact-sim run``'s rule."""
+        endpoints = (*PLANT_ENDPOINTS, *CONTROLLER_ENDPOINTS)
+        services = [(PAUSE_SERVICE, self.pause_client)]
+        matched = [(f'this node matched on {DIAGNOSTICS_TOPIC}', self.diagnostics), *matched]
+        self.wait_until(lambda: not missing_endpoints(self.node, endpoints, matched, services),
+                        READY_TIMEOUT, 'the closed loop ready (missing_endpoints)')
 
     def set_paused(self, paused: bool) -> None:
         """Call ``/plant/pause``; a response also shows the plant matched this node's readers."""
@@ -344,10 +347,7 @@ def lockstep(context, log_dir: str, name: str, plant_sim_time: bool,
             controller = children.start('controller', _controller_argv(controller_sim_time))
             plant = children.start('plant', _plant_argv(
                 'lockstep', LOCKSTEP_RATE, LOCKSTEP_DURATION, plant_sim_time))
-            probe.wait_until(lambda: probe.diagnostics.get_publisher_count() >= 2,
-                             READY_TIMEOUT, 'the diagnostics of the plant and the controller')
-            probe.wait_for_graph(STATE_TOPIC, 1, 1)
-            probe.wait_for_graph(COMMAND_TOPIC, 1, 1)
+            probe.wait_until_loop_ready()
             probe.set_paused(True)
             probe.check_state_subscribers(1)
             cpu_before = [cpu_seconds(process.pid) for process in (plant, controller)]
@@ -442,11 +442,8 @@ def realtime(context, log_dir: str, name: str, rate: float, priority: int) -> Di
             probe.create_pause_client()
             controller = children.start('controller', _controller_argv(False, priority))
             plant = children.start('plant', _plant_argv('realtime', rate, 0.0, False, priority))
-            probe.wait_until(lambda: (states.get_publisher_count() >= 1
-                                      and probe.diagnostics.get_publisher_count() >= 2),
-                             READY_TIMEOUT, 'the plant publishing states and diagnostics')
-            probe.wait_for_graph(STATE_TOPIC, 1, 2)
-            probe.wait_for_graph(COMMAND_TOPIC, 1, 1)
+            probe.wait_until_loop_ready(
+                [(f'this node matched to the plant on {STATE_TOPIC}', states)])
             probe.set_paused(True)
             probe.check_state_subscribers(2)
             processes = (plant, controller)

@@ -28,6 +28,8 @@ import sys
 import time
 from typing import Callable, Dict, List, NamedTuple, Optional, Sequence
 
+from impact_sim_ros.orchestration.closed_loop import (
+    CONTROLLER_ENDPOINTS, missing_endpoints, PLANT_ENDPOINTS)
 # cpu_seconds: the tests take it from here.
 from impact_sim_ros.orchestration.processes import (  # noqa: F401
     Child, cpu_seconds, find_executable, stop_children, STOP_TIMEOUT)
@@ -267,8 +269,12 @@ class Harness:
         while time.monotonic() < end:
             self.executor.spin_once(timeout_sec=min(0.02, max(0.0, end - time.monotonic())))
 
-    def wait_until(self, predicate: Callable[[], object], timeout: float, what: str):
-        """Spin until ``predicate()`` is truthy and return its value; fail after ``timeout``."""
+    def wait_until(self, predicate: Callable[[], object], timeout: float, what):
+        """
+        Spin until ``predicate()`` is truthy and return its value; fail after ``timeout``.
+
+        ``what`` names what is awaited: a string, or a callable returning one when it fails.
+        """
         deadline = time.monotonic() + timeout
         while True:
             value = predicate()
@@ -276,6 +282,7 @@ class Harness:
                 return value
             self.check_processes()
             if time.monotonic() > deadline:
+                what = what() if callable(what) else what
                 raise AssertionError(f'timed out after {timeout:g} s waiting for {what}\n'
                                      + self.logs())
             self.executor.spin_once(timeout_sec=0.02)
@@ -287,6 +294,15 @@ class Harness:
             lambda: (self.node.count_publishers(topic) >= publishers
                      and self.node.count_subscribers(topic) >= subscribers),
             timeout, f'{publishers} publisher(s) and {subscribers} subscriber(s) on {topic}')
+
+    def wait_until_loop_ready(self, endpoints, matched=(), timeout: float = 20.0) -> None:
+        """Wait until the closed loop's readiness rule (``missing_endpoints``) misses nothing."""
+        missing = ['the first look at the graph']
+
+        def ready():
+            missing[:] = missing_endpoints(self.node, endpoints, matched)
+            return not missing
+        self.wait_until(ready, timeout, lambda: 'the closed loop ready: ' + ', '.join(missing))
 
     def wait_future(self, future, timeout: float, what: str):
         self.wait_until(future.done, timeout, what)
@@ -468,11 +484,13 @@ def start_closed_loop(harness: Harness, params_file: str, *, mode: str = 'lockst
 
     The probe records /plant/state and /controller/command from before the first state: the
     plant starts paused and with ``min_subscribers`` 2 (the controller and the probe); the
-    probe resumes it by ``~/pause`` once the graph shows every endpoint of the loop, the
-    controller has answered a service call and ``ready()`` (if given: another node ready) is
-    true. ``programs`` and ``new_session`` are ``Harness.start``'s, per node. ``argv``
-    replaces a node's arguments (params file and settings) as a whole: they must still start
-    the plant paused and waiting for 2 subscribers.
+    probe resumes it by ``~/pause`` once the loop is ready by the rule of ``impact-sim run``
+    (``missing_endpoints``: every endpoint of the plant and the controller by node name, the
+    probe's subscriptions matched), the controller has answered a service call and ``ready()``
+    (if given: another node ready) is true. ``programs`` and ``new_session`` are
+    ``Harness.start``'s, per node. ``argv`` replaces a node's arguments (params file and
+    settings) as a whole: they must still start the plant paused and waiting for 2
+    subscribers.
     """
     from geometry_msgs.msg import WrenchStamped
     from impact_sim_ros.contract import COMMAND_TOPIC, STATE_TOPIC
@@ -495,11 +513,11 @@ def start_closed_loop(harness: Harness, params_file: str, *, mode: str = 'lockst
                                new_session=new_session)
     plant = harness.start('plant', arguments['plant'], program=programs['plant'], env=env,
                           new_session=new_session)
-    # The probe's own subscriptions count in the graph: controller + probe on both topics.
-    harness.wait_until(lambda: states.publisher_count() >= 1 and commands.publisher_count() >= 1,
-                       timeout, 'the plant and the controller publishing (matched by the probe)')
-    harness.wait_for_graph(STATE_TOPIC, publishers=1, subscribers=2, timeout=timeout)
-    harness.wait_for_graph(COMMAND_TOPIC, publishers=1, subscribers=2, timeout=timeout)
+    # The rule impact-sim run waits by: the nodes' endpoints by name, the probe's matched.
+    harness.wait_until_loop_ready((*PLANT_ENDPOINTS, *CONTROLLER_ENDPOINTS), [
+        (f'the probe matched to the plant on {STATE_TOPIC}', states.subscription),
+        (f'the probe matched to the controller on {COMMAND_TOPIC}', commands.subscription)],
+        timeout)
     # The probe matching the controller's command writer does not mean that writer matched the
     # probe's reader yet (a command sent before would be lost to the probe). A response from the
     # controller does: its response writer matched a reader the probe created after the command

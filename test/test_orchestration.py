@@ -1,4 +1,9 @@
-"""The ROS-free orchestration pieces: stop signals, child processes and their stop sequence."""
+"""
+The ROS-free orchestration pieces: signals, child processes, the readiness rule, the options.
+
+The stop signals, child processes and their stop sequence, the closed loop's readiness rule
+(on a fake graph) and the options the verbs make of their arguments.
+"""
 
 import os
 import signal
@@ -6,7 +11,14 @@ import sys
 import threading
 import time
 
+from impact_sim_ros.cli.main import build_parser
+from impact_sim_ros.cli.replay import replay_options
+from impact_sim_ros.cli.run import run_options
+from impact_sim_ros.errors import CommandError
+from impact_sim_ros.orchestration.closed_loop import (
+    CONTROLLER_ENDPOINTS, Endpoint, missing_endpoints, PLANT_ENDPOINTS, UNKNOWN_NODE)
 from impact_sim_ros.orchestration.processes import Child, cpu_seconds, stop_children
+from impact_sim_ros.orchestration.replay import _checked, DEFAULT_WINDOW
 from impact_sim_ros.signals import ignore, StopSignals
 import pytest
 
@@ -133,3 +145,107 @@ def test_cpu_seconds_of_a_busy_child_grows(tmp_path):
         child.stop(timeout=0.1)
         child.close()
     assert cpu_seconds(child.pid) != cpu_seconds(child.pid)  # nan once it is gone
+
+
+# -- the readiness rule ------------------------------------------------------------------
+
+class Info:
+    def __init__(self, node_name):
+        self.node_name = node_name
+
+
+class FakeGraph:
+    """What ``missing_endpoints`` asks of a node: the endpoints' node names per topic."""
+
+    def __init__(self, publishers=None, subscriptions=None):
+        self.publishers = publishers or {}
+        self.subscriptions = subscriptions or {}
+
+    def get_publishers_info_by_topic(self, topic):
+        return [Info(name) for name in self.publishers.get(topic, ())]
+
+    def get_subscriptions_info_by_topic(self, topic):
+        return [Info(name) for name in self.subscriptions.get(topic, ())]
+
+
+class Matched:
+    def __init__(self, count):
+        self.count = count
+
+    def get_publisher_count(self):
+        return self.count
+
+
+class Client:
+    def __init__(self, ready):
+        self.ready = ready
+
+    def service_is_ready(self):
+        return self.ready
+
+
+def _loop_graph(**replace):
+    publishers = {'/plant/state': ['plant'], '/plant/applied': ['plant'],
+                  '/controller/command': ['controller'], '/diagnostics': ['plant', 'controller']}
+    subscriptions = {'/plant/state': ['controller']}
+    for topic, names in replace.items():
+        publishers[topic.replace('_', '/')] = names
+    return FakeGraph(publishers, subscriptions)
+
+
+def test_the_loop_is_ready_when_every_endpoint_shows_by_node_name():
+    endpoints = (*PLANT_ENDPOINTS, *CONTROLLER_ENDPOINTS)
+    assert missing_endpoints(_loop_graph(), endpoints) == []
+    assert missing_endpoints(_loop_graph(), endpoints, [('matched', Matched(1))],
+                             [('/plant/pause', Client(True))]) == []
+    assert missing_endpoints(FakeGraph(), endpoints) == [str(endpoint) for endpoint in endpoints]
+
+
+def test_what_is_missing_is_named_in_order():
+    graph = _loop_graph(_diagnostics=['plant'])
+    missing = missing_endpoints(graph, (*PLANT_ENDPOINTS, *CONTROLLER_ENDPOINTS),
+                                [('this node matched', Matched(0)), ('other', Matched(2))],
+                                [('/plant/pause', Client(False))])
+    assert missing == ['publisher of /controller on /diagnostics', 'this node matched',
+                       'service /plant/pause']
+
+
+def test_an_endpoint_of_an_unnamed_node_stands_in_for_one_expected_endpoint():
+    expected = (Endpoint('/diagnostics', 'publisher', 'plant'),
+                Endpoint('/diagnostics', 'publisher', 'controller'),
+                Endpoint('/diagnostics', 'publisher', 'recorder'))
+    graph = FakeGraph({'/diagnostics': ['plant', UNKNOWN_NODE]})
+    assert missing_endpoints(graph, expected) == ['publisher of /recorder on /diagnostics']
+    # Another node's endpoint stands in for none.
+    graph = FakeGraph({'/diagnostics': ['plant', 'probe', 'other']})
+    assert len(missing_endpoints(graph, expected)) == 2
+
+
+# -- the verbs' options ------------------------------------------------------------------
+
+def test_run_options_are_the_arguments():
+    args = build_parser().parse_args(['run', '--case', '3', '--duration', '2', '--mode',
+                                      'realtime', '--rate', '500', '--out', 'here', '-v'])
+    options = run_options(args)
+    assert options.scenario.name == 'case3' and options.params_file is None
+    assert (options.out, options.duration, options.mode, options.rate) == (
+        'here', 2.0, 'realtime', 500.0)
+    assert (options.realtime_priority, options.max_command_delay, options.verbose) == (
+        0, None, True)
+
+
+def test_replay_options_and_their_defaults():
+    parse = build_parser().parse_args
+    options = replay_options(parse(['replay', 'log.mcap', '--fast']))
+    assert options.log == 'log.mcap' and options.rate_scale == 0.0
+    assert _checked(options) == (1, DEFAULT_WINDOW)
+    assert _checked(replay_options(parse(['replay', 'log.mcap']))) == (0, DEFAULT_WINDOW)
+    paced = replay_options(parse(['replay', 'log.mcap', '--topics', '/plant/state',
+                                  '--pace-topic', '/controller/command', '--window', '7',
+                                  '--wait-for', '3']))
+    assert _checked(paced) == (3, 7)
+    for argv, message in ((['--window', '7'], '--window needs --pace-topic'),
+                          (['--pace-topic', '/a', '--window', '100000'], 'at most the queue'),
+                          (['--topics', '/a', '--pace-topic', '/a'], 'is replayed too')):
+        with pytest.raises(CommandError, match=message):
+            _checked(replay_options(parse(['replay', 'log.mcap', *argv])))

@@ -8,7 +8,7 @@ plant is resumed and the run followed to its end.
 import os
 import sys
 import time
-from typing import Dict, List, NamedTuple, Tuple
+from typing import Dict, Iterable, List, NamedTuple, Sequence, Tuple
 
 from impact_sim_ros.contract import (
     APPLIED_TOPIC, CLOCK_TOPIC, COMMAND_TOPIC, DIAGNOSTICS_TOPIC, PARAMETER_EVENTS_TOPIC,
@@ -47,6 +47,21 @@ class Process(NamedTuple):
     ready: Tuple[Endpoint, ...]
 
 
+# What each node of the loop shows in the ROS graph once it is up, by its node's name.
+PLANT_ENDPOINTS = (Endpoint(STATE_TOPIC, 'publisher', 'plant'),
+                   Endpoint(APPLIED_TOPIC, 'publisher', 'plant'),
+                   Endpoint(DIAGNOSTICS_TOPIC, 'publisher', 'plant'))
+CONTROLLER_ENDPOINTS = (Endpoint(STATE_TOPIC, 'subscription', 'controller'),
+                        Endpoint(COMMAND_TOPIC, 'publisher', 'controller'),
+                        Endpoint(DIAGNOSTICS_TOPIC, 'publisher', 'controller'))
+RECORDER_ENDPOINTS = (
+    *(Endpoint(topic, 'subscription', 'recorder') for topic in (
+        STATE_TOPIC, COMMAND_TOPIC, APPLIED_TOPIC, CLOCK_TOPIC, DIAGNOSTICS_TOPIC,
+        PARAMETER_EVENTS_TOPIC)),
+    # Created once the start parameters are stored (see impact_sim_ros.ros.recorder_node).
+    Endpoint(DIAGNOSTICS_TOPIC, 'publisher', 'recorder'))
+
+
 def _value(value) -> str:
     """Return ``value`` as a ``-p name:=value`` literal of the parameter's declared type."""
     if isinstance(value, bool):
@@ -76,12 +91,7 @@ def loop_processes(args, scenario, params_path: str) -> List[Process]:
     recorder = Process(
         'recorder', 'recorder',
         # No use_sim_time: a time source would deserialize every /clock message as well.
-        ros_arguments(params_path, {'output': recording}),
-        (*(Endpoint(topic, 'subscription', 'recorder') for topic in (
-            STATE_TOPIC, COMMAND_TOPIC, APPLIED_TOPIC, CLOCK_TOPIC, DIAGNOSTICS_TOPIC,
-            PARAMETER_EVENTS_TOPIC)),
-         # Created once the start parameters are stored (see the module docstring).
-         Endpoint(DIAGNOSTICS_TOPIC, 'publisher', 'recorder')))
+        ros_arguments(params_path, {'output': recording}), RECORDER_ENDPOINTS)
     before_plant: List[Process] = [recorder]
     controller = Process(
         'controller', 'controller',
@@ -93,9 +103,7 @@ def loop_processes(args, scenario, params_path: str) -> List[Process]:
             # The plant's k1 and c1, for the controller's check of the stability conditions.
             'k1': float(scenario.plant.k1), 'c1': float(scenario.plant.c1),
             'realtime_priority': args.realtime_priority}),
-        (Endpoint(STATE_TOPIC, 'subscription', 'controller'),
-         Endpoint(COMMAND_TOPIC, 'publisher', 'controller'),
-         Endpoint(DIAGNOSTICS_TOPIC, 'publisher', 'controller')))
+        CONTROLLER_ENDPOINTS)
     after_plant = [controller]
     state_subscribers = 1 + sum(  # 1: this node
         1 for process in before_plant + after_plant for endpoint in process.ready
@@ -113,9 +121,7 @@ def loop_processes(args, scenario, params_path: str) -> List[Process]:
             # step in lockstep, benchmarks/bench_ros.py). Its timers run on the steady clock.
             'start_paused': True,
             'min_subscribers': state_subscribers}),
-        (Endpoint(STATE_TOPIC, 'publisher', 'plant'),
-         Endpoint(APPLIED_TOPIC, 'publisher', 'plant'),
-         Endpoint(DIAGNOSTICS_TOPIC, 'publisher', 'plant')))
+        PLANT_ENDPOINTS)
     return [*before_plant, plant, *after_plant]
 
 
@@ -137,39 +143,59 @@ def start_children(processes: List[Process], folder: str, verbose: bool) -> List
     return children
 
 
-def missing_endpoints(monitor: Monitor, processes) -> List[str]:
+def missing_endpoints(graph, endpoints: Iterable[Endpoint],
+                      matched: Sequence[Tuple[str, object]] = (),
+                      services: Sequence[Tuple[str, object]] = ()) -> List[str]:
     """
-    Return what is not ready yet (empty once the loop can start).
+    Return what of the closed loop is not ready yet: empty once it can start.
 
-    An endpoint is found by its node's name. The name of a node reaches the graph in a
-    message of its own (ros_discovery_info), at times seconds after the endpoint itself;
-    until then the endpoint's node is '_NODE_NAME_UNKNOWN_', and each such endpoint stands
-    in for one expected endpoint of the same topic and kind.
+    The one rule of ``impact-sim run``, the tests' ``start_closed_loop`` and the benchmarks.
+    An endpoint is found by its node's name. The name of a node reaches the graph in a message
+    of its own (ros_discovery_info), at times seconds after the endpoint itself; until then
+    the endpoint's node is '_NODE_NAME_UNKNOWN_', and each such endpoint stands in for one
+    expected endpoint of the same topic and kind.
+
+    Parameters
+    ----------
+    graph : rclpy.node.Node
+        The node whose view of the ROS graph is asked (``get_publishers_info_by_topic``,
+        ``get_subscriptions_info_by_topic``).
+    endpoints : iterable of Endpoint
+        What the processes must show, e.g. ``PLANT_ENDPOINTS``.
+    matched : sequence of (str, subscription)
+        Subscriptions of ``graph`` that must have matched a publisher, each with what it is
+        called while it has not.
+    services : sequence of (str, client)
+        Clients of ``graph`` whose service must be served, each with the service's name.
+
+    Returns
+    -------
+    list of str
+        What is missing, in the order given.
+
     """
-    node = monitor.node
     missing = []
     found = {}
-    for process in processes:
-        for endpoint in process.ready:
-            key = (endpoint.topic, endpoint.kind)
-            if key not in found:
-                if endpoint.kind == 'publisher':
-                    infos = node.get_publishers_info_by_topic(endpoint.topic)
-                else:
-                    infos = node.get_subscriptions_info_by_topic(endpoint.topic)
-                names = [info.node_name for info in infos]
-                found[key] = (set(names), [names.count(UNKNOWN_NODE)])
-            names, unknown = found[key]
-            if endpoint.node in names:
-                continue
-            if unknown[0] > 0:
-                unknown[0] -= 1
-                continue
-            missing.append(str(endpoint))
-    if monitor.subscription.get_publisher_count() < 1:
-        missing.append(f'this node ({NODE_NAME}) matched to the plant on {STATE_TOPIC}')
-    if not monitor.pause_client.service_is_ready():
-        missing.append(f'service {PAUSE_SERVICE}')
+    for endpoint in endpoints:
+        key = (endpoint.topic, endpoint.kind)
+        if key not in found:
+            if endpoint.kind == 'publisher':
+                infos = graph.get_publishers_info_by_topic(endpoint.topic)
+            else:
+                infos = graph.get_subscriptions_info_by_topic(endpoint.topic)
+            names = [info.node_name for info in infos]
+            found[key] = (set(names), [names.count(UNKNOWN_NODE)])
+        names, unknown = found[key]
+        if endpoint.node in names:
+            continue
+        if unknown[0] > 0:
+            unknown[0] -= 1
+            continue
+        missing.append(str(endpoint))
+    missing.extend(what for what, subscription in matched
+                   if subscription.get_publisher_count() < 1)
+    missing.extend(f'service {name}' for name, client in services
+                   if not client.service_is_ready())
     return missing
 
 
@@ -183,7 +209,11 @@ def wait_until_ready(monitor: Monitor, processes, children, signals: StopSignals
         if signals.first is not None:
             raise Interrupted()
         check_alive(children)
-        missing = missing_endpoints(monitor, processes)
+        missing = missing_endpoints(
+            monitor.node, [endpoint for process in processes for endpoint in process.ready],
+            matched=[(f'this node ({NODE_NAME}) matched to the plant on {STATE_TOPIC}',
+                      monitor.subscription)],
+            services=[(PAUSE_SERVICE, monitor.pause_client)])
         if not missing:
             intruders = monitor.intruders()
             if intruders:
