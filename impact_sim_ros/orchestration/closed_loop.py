@@ -1,7 +1,8 @@
 """
 The closed loop of ``impact-sim run``: its processes, the wait until ready, the start.
 
-Which processes (``loop_processes``), when they are ready (``wait_until_ready``), how the
+Which processes (``loop_processes``), when they are ready (``missing_endpoints``: the one rule
+by which ``impact-sim run``, the tests and the benchmarks wait; ``wait_until_ready``), how the
 plant is resumed and the run followed to its end.
 """
 
