@@ -397,29 +397,19 @@ class Harness:
 # -- the state and command streams ---------------------------------------------------------
 
 
-class StateSample(NamedTuple):
-    stamp_ns: int
-    x1: float
-    v1: float
-    x2: float
-    v2: float
-    fw: float
-
-    @property
-    def x(self):
-        return (self.x1, self.v1, self.x2, self.v2)
-
-
 def stamp_ns(message) -> int:
-    return message.header.stamp.sec * 1_000_000_000 + message.header.stamp.nanosec
+    from impact_sim_ros.ros.messages import ns_from_stamp
+    return ns_from_stamp(message.header.stamp)
 
 
-def state_sample(message) -> StateSample:
-    return StateSample(stamp_ns(message), message.position[0], message.velocity[0],
+def state_sample(message):
+    """Return the ``ros.messages.PlantSample`` of a state message, unchecked."""
+    from impact_sim_ros.ros.messages import PlantSample
+    return PlantSample(stamp_ns(message), message.position[0], message.velocity[0],
                        message.position[1], message.velocity[1], message.effort[1])
 
 
-def states_of(recorder: Recorder, start: int = 0) -> List[StateSample]:
+def states_of(recorder: Recorder, start: int = 0) -> list:
     return [state_sample(message) for message in recorder.since(start)]
 
 
@@ -556,7 +546,7 @@ def offline_simulation(params_file: str, duration: float, rate_hz: float = 1000.
 
 
 def check_lockstep_run(loop: ClosedLoop, params_file: str, duration: float,
-                       rate_hz: float = 1000.0, tolerance: float = 0.0) -> List[StateSample]:
+                       rate_hz: float = 1000.0, tolerance: float = 0.0) -> list:
     """
     Check a finished lockstep run against the offline sampled simulation.
 

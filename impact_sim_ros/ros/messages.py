@@ -68,6 +68,11 @@ class PlantSample(NamedTuple):
     v2: float
     fw: float
 
+    @property
+    def x(self):
+        """Return the state (x1, x1', x2, x2')."""
+        return (self.x1, self.v1, self.x2, self.v2)
+
 
 def parse_state(message: JointState) -> PlantSample:
     """
