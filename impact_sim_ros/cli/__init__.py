@@ -18,6 +18,7 @@ cleanly.
 
 import argparse
 import math
+from typing import Callable
 
 from impact_sim_ros.errors import CommandError, UsageError
 from impact_sim_ros.model.scenario import CASES, load_scenario, preset
@@ -105,3 +106,16 @@ def load_scenario_file(path: str):
         raise CommandError(f'{path}: not a UTF-8 text file') from None
     except ValueError as error:
         raise CommandError(error) from None
+
+
+def write_file(option: str, path: str, write: Callable[[str], object]) -> str:
+    """
+    Write ``path`` with ``write(path)`` and return the path.
+
+    An ``OSError`` becomes a ``CommandError`` that names the option and the file.
+    """
+    try:
+        write(path)
+    except OSError as error:
+        raise CommandError(f'{option} {path}: {error.strerror or error}') from None
+    return path

@@ -14,7 +14,7 @@ import os
 import sys
 from typing import List, NamedTuple, Optional
 
-from impact_sim_ros.cli import load_scenario_file, prepare_output, read_log_file
+from impact_sim_ros.cli import load_scenario_file, prepare_output, read_log_file, write_file
 from impact_sim_ros.errors import CommandError, one_line
 
 NAME = 'analyze'
@@ -133,19 +133,14 @@ def analyze_log(path: str, options: AnalyzeOptions, prog: str) -> int:
 
 
 def _write(analysis, options: AnalyzeOptions) -> List[str]:
+    def json_file(path: str) -> None:
+        with open(path, 'w', encoding='utf-8') as stream:
+            json.dump(analysis.to_json(), stream, indent=2, allow_nan=False)
+            stream.write('\n')
+
     written = []
     if options.json is not None:
-        try:
-            with open(options.json, 'w', encoding='utf-8') as stream:
-                json.dump(analysis.to_json(), stream, indent=2, allow_nan=False)
-                stream.write('\n')
-        except OSError as error:
-            raise CommandError(f'--json {options.json}: {error.strerror or error}') from None
-        written.append(options.json)
+        written.append(write_file('--json', options.json, json_file))
     if options.plot is not None:
-        try:
-            _plot(analysis, options.plot)
-        except OSError as error:
-            raise CommandError(f'--plot {options.plot}: {error.strerror or error}') from None
-        written.append(options.plot)
+        written.append(write_file('--plot', options.plot, lambda path: _plot(analysis, path)))
     return written

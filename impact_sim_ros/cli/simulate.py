@@ -9,7 +9,7 @@ import os
 import time
 
 from impact_sim_ros.cli import (
-    add_scenario_arguments, positive_float, prepare_output, scenario_from_args)
+    add_scenario_arguments, positive_float, prepare_output, scenario_from_args, write_file)
 from impact_sim_ros.errors import CommandError
 from impact_sim_ros.model.params import stability_conditions
 from impact_sim_ros.model.simulation import simulate
@@ -127,19 +127,11 @@ def run(args) -> int:
     # Files before the summary: a closed stdout (`| head`) must not lose them.
     written = []
     if args.out is not None:
-        try:
-            result.to_csv(args.out)
-        except OSError as error:
-            raise CommandError(f'--out {args.out}: {error.strerror or error}') from None
-        written.append(args.out)
+        written.append(write_file('--out', args.out, result.to_csv))
     if args.plot is not None:
         # matplotlib is imported only when a figure is wanted: it dominates the start-up time.
         from impact_sim_ros.plotting.figures import plot_result
-        try:
-            plot_result(result, args.plot)
-        except OSError as error:
-            raise CommandError(f'--plot {args.plot}: {error.strerror or error}') from None
-        written.append(args.plot)
+        written.append(write_file('--plot', args.plot, lambda path: plot_result(result, path)))
     print(summary(result, args.duration, args.rate))
     print(f'computed in:    {elapsed:.3g} s')
     for path in written:
