@@ -249,3 +249,16 @@ def test_replay_options_and_their_defaults():
                           (['--topics', '/a', '--pace-topic', '/a'], 'is replayed too')):
         with pytest.raises(CommandError, match=message):
             _checked(replay_options(parse(['replay', 'log.mcap', *argv])))
+
+
+def test_two_outputs_naming_one_file_are_refused(tmp_path):
+    from impact_sim_ros.errors import CommandError
+    from impact_sim_ros.orchestration.inputs import prepare_outputs
+
+    same = str(tmp_path / 'a.png')
+    with pytest.raises(CommandError, match=f'--out and --plot name the same file {same}'):
+        prepare_outputs([('--out', same, None), ('--plot', same, '.png')])
+    prepare_outputs([('--out', str(tmp_path / 'a.csv'), None), ('--plot', same, '.png'),
+                     ('--json', None, None)])
+    with pytest.raises(CommandError, match='must end in .png'):
+        prepare_outputs([('--plot', str(tmp_path / 'a.csv'), '.png')])

@@ -23,7 +23,7 @@ from typing import Callable
 from impact_sim_ros.errors import CommandError, UsageError
 from impact_sim_ros.model.scenario import CASES, load_scenario, preset
 from impact_sim_ros.orchestration.inputs import (  # noqa: F401 - the verbs' shared checks
-    default_run_folder, prepare_output, read_log_file)
+    default_run_folder, prepare_output, prepare_outputs, read_log_file)
 
 # argparse's exit code for a usage error; file and value errors use it too.
 USAGE_ERROR = 2

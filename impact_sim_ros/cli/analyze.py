@@ -14,7 +14,7 @@ import os
 import sys
 from typing import List, NamedTuple, Optional
 
-from impact_sim_ros.cli import load_scenario_file, prepare_output, read_log_file, write_file
+from impact_sim_ros.cli import load_scenario_file, prepare_outputs, read_log_file, write_file
 from impact_sim_ros.errors import CommandError, one_line
 
 NAME = 'analyze'
@@ -104,13 +104,7 @@ def analyze_log(path: str, options: AnalyzeOptions, prog: str) -> int:
         For an option or a log that cannot be used (one line).
 
     """
-    if options.json is not None:
-        prepare_output(options.json, '--json')
-    if options.plot is not None:
-        prepare_output(options.plot, '--plot', suffix='.png')
-    if options.json is not None and options.plot is not None and (
-            os.path.abspath(options.json) == os.path.abspath(options.plot)):
-        raise CommandError(f'--json and --plot name the same file {options.json}')
+    prepare_outputs([('--json', options.json, None), ('--plot', options.plot, '.png')])
     scenario = _scenario(options.params_file)
     log = _read(path)
     from impact_sim_ros.analysis import analyze

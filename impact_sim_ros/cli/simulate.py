@@ -5,11 +5,10 @@ The scenario is a Table 1 preset (``--case``) or a ROS 2 parameter file (``--par
 the format of ``impact_sim_ros.model.scenario``).
 """
 
-import os
 import time
 
 from impact_sim_ros.cli import (
-    add_scenario_arguments, positive_float, prepare_output, scenario_from_args, write_file)
+    add_scenario_arguments, positive_float, prepare_outputs, scenario_from_args, write_file)
 from impact_sim_ros.errors import CommandError
 from impact_sim_ros.model.params import stability_conditions
 from impact_sim_ros.model.simulation import simulate
@@ -59,16 +58,6 @@ def add_parser(subparsers):
     return parser
 
 
-def _check_outputs(args) -> None:
-    if args.out is not None:
-        prepare_output(args.out, '--out')
-    if args.plot is not None:
-        prepare_output(args.plot, '--plot', suffix='.png')
-    if args.out is not None and args.plot is not None and (
-            os.path.abspath(args.out) == os.path.abspath(args.plot)):
-        raise CommandError(f'--out and --plot name the same file {args.out}')
-
-
 def _contact_lines(result):
     intervals = result.contact_intervals
     t0 = float(result.t[0])
@@ -115,7 +104,7 @@ def summary(result, duration: float, rate: float) -> str:
 def run(args) -> int:
     """Carry out ``impact-sim simulate`` (see ``add_parser``) and return the exit code."""
     # Output paths first: a typo there should not cost a whole simulation.
-    _check_outputs(args)
+    prepare_outputs([('--out', args.out, None), ('--plot', args.plot, '.png')])
     scenario = scenario_from_args(args)
     started = time.perf_counter()
     try:

@@ -61,6 +61,31 @@ def prepare_output(path: str, option: str, suffix: str = None) -> str:
     return path
 
 
+def prepare_outputs(outputs) -> None:
+    """
+    ``prepare_output`` each given output, then check that no two name the same file.
+
+    Parameters
+    ----------
+    outputs : sequence of (option, path or None, suffix or None)
+        The output options in the order the messages name them; a path of None is skipped.
+
+    Raises
+    ------
+    CommandError
+        As ``prepare_output``, or if two options name the same file.
+
+    """
+    given = []
+    for option, path, suffix in outputs:
+        if path is not None:
+            given.append((option, prepare_output(path, option, suffix=suffix)))
+    for index, (option, path) in enumerate(given):
+        for other, other_path in given[index + 1:]:
+            if os.path.abspath(path) == os.path.abspath(other_path):
+                raise CommandError(f'{option} and {other} name the same file {path}')
+
+
 def read_log_file(path: str, read):
     """
     Call ``read()`` to read the log at ``path``; unusable input becomes a ``CommandError``.
