@@ -165,12 +165,18 @@ def simulate(scenario: Scenario, duration: float = 20.0, control: str = 'continu
     x0 = scenario.initial.as_tuple()
     contact0 = in_contact(x0, plant.p)
     events: List[ContactEvent] = []
-    sink = trace = None
-    if output_rate is not None:
-        times = output_grid(duration, output_rate)
-        sink = OutputSink(times[1:])
-    else:
+    sink = trace = tick_states = None
+    if output_rate is None:
         trace = []
+    else:
+        times = output_grid(duration, output_rate)
+        if control == 'sampled' and output_rate == sample_rate:
+            # At the loop's own rate the output is the ticks' end states themselves, as the
+            # plant node publishes them: a lockstep run then reproduces this bit for bit (the
+            # dense output at the same times may differ in the last bit).
+            tick_states = TickStates()
+        else:
+            sink = OutputSink(times[1:])
     if control == 'continuous':
         integrator = Integrator(rtol=rtol, atol=atol)
         stats = integrator.stats
@@ -178,16 +184,13 @@ def simulate(scenario: Scenario, duration: float = 20.0, control: str = 'continu
                            sink, events, trace)
         forces = None
     else:
-        # At the loop's own rate the output is the tick's end states themselves, as the plant
-        # node publishes them: a lockstep run then reproduces this bit for bit (the dense
-        # output at the same times may differ in the last bit).
-        ticks = TickStates() if output_rate == sample_rate else None
-        stats, forces = _run_sampled(scenario, duration, sample_rate, rtol, atol,
-                                     None if ticks else sink, events, trace, ticks)
-        if ticks is not None and len(ticks.states) == len(times) - 1:
-            sink = ticks
-        elif ticks is not None:
-            raise AssertionError(f'{len(ticks.states)} ticks for {len(times) - 1} outputs')
+        stats, forces = _run_sampled(scenario, duration, sample_rate, rtol, atol, sink, events,
+                                     trace, tick_states)
+        if tick_states is not None:
+            if len(tick_states.states) != len(times) - 1:
+                raise AssertionError(f'{len(tick_states.states)} ticks for {len(times) - 1} '
+                                     'outputs')
+            sink = tick_states
 
     if sink is not None:
         states = np.vstack([np.asarray(x0)[None, :], np.asarray(sink.states).reshape(-1, 4)])
