@@ -262,3 +262,34 @@ def test_two_outputs_naming_one_file_are_refused(tmp_path):
                      ('--json', None, None)])
     with pytest.raises(CommandError, match='must end in .png'):
         prepare_outputs([('--plot', str(tmp_path / 'a.csv'), '.png')])
+
+
+def test_an_unanswered_resume_is_sent_again(monkeypatch):
+    """A lost service response must not end the run: the resume is re-sent."""
+    from types import SimpleNamespace
+
+    from impact_sim_ros.orchestration import closed_loop
+    from impact_sim_ros.signals import StopSignals
+
+    class Future:
+        def __init__(self, answered):
+            self.answered = answered
+
+        def done(self):
+            return self.answered
+
+        def result(self):
+            return SimpleNamespace(success=True, message='running at t = 0 s')
+
+    sent = []
+
+    def call_async(request):
+        sent.append(request)
+        return Future(answered=len(sent) > 1)  # the first response is lost
+
+    monitor = SimpleNamespace(
+        _set_bool=SimpleNamespace(Request=lambda data: ('SetBool', data)),
+        pause_client=SimpleNamespace(call_async=call_async), spin_once=lambda: None)
+    monkeypatch.setattr(closed_loop, 'RESUME_RESEND', 0.01)
+    closed_loop.resume_plant(monitor, [], StopSignals())
+    assert sent == [('SetBool', False), ('SetBool', False)]

@@ -25,6 +25,8 @@ RECORDING_FILE = 'recording.mcap'
 UNKNOWN_NODE = '_NODE_NAME_UNKNOWN_'
 # Wall-clock limits [s].
 READY_TIMEOUT = 30.0
+# An unanswered resume request is sent again after this long [s].
+RESUME_RESEND = 2.0
 STALL_TIMEOUT = 10.0
 
 
@@ -230,16 +232,23 @@ def wait_until_ready(monitor: Monitor, processes, children, signals: StopSignals
 
 def resume_plant(monitor: Monitor, children, signals: StopSignals) -> None:
     request = monitor._set_bool.Request(data=False)
-    future = monitor.pause_client.call_async(request)
-    started = time.monotonic()
-    while not future.done():
+    futures = [monitor.pause_client.call_async(request)]
+    started = sent_at = time.monotonic()
+    while not any(future.done() for future in futures):
         if signals.first is not None:
             raise Interrupted()
         check_alive(children)
-        if time.monotonic() - started > READY_TIMEOUT:
+        now = time.monotonic()
+        if now - started > READY_TIMEOUT:
             raise RunError(f'no answer from {PAUSE_SERVICE} after {READY_TIMEOUT:g} s')
+        if now - sent_at > RESUME_RESEND:
+            # A response can be lost while the plant's response writer is still matching the
+            # client's reader ("failed to send response (timeout)" in the plant's log); a
+            # second resume is harmless, the plant answers it like the first.
+            futures.append(monitor.pause_client.call_async(request))
+            sent_at = now
         monitor.spin_once()
-    response = future.result()
+    response = next(future for future in futures if future.done()).result()
     if response is None or not response.success:
         message = response.message if response is not None else 'no response'
         raise RunError(f'{PAUSE_SERVICE} refused to start the plant: {message}')
