@@ -26,7 +26,7 @@ import signal
 import subprocess
 import sys
 import time
-from typing import Callable, Dict, List, NamedTuple, Optional, Sequence
+from typing import Callable, Dict, List, NamedTuple, Optional, Sequence, Set
 
 from impact_sim_ros.orchestration.closed_loop import (
     CONTROLLER_ENDPOINTS, missing_endpoints, PLANT_ENDPOINTS)
@@ -160,6 +160,8 @@ class Recorder:
 
     def __init__(self, node, message_type, topic: str, qos):
         self.messages: List[RecordedMessage] = []
+        self._stamps: Set[int] = set()
+        self._stamped = 0
         self.subscription = node.create_subscription(message_type, topic, self._on_message, qos)
 
     def _on_message(self, message):
@@ -170,6 +172,19 @@ class Recorder:
 
     def since(self, index: int) -> List[object]:
         return [entry.message for entry in self.messages[index:]]
+
+    def stamps(self) -> Set[int]:
+        """
+        Return the header stamps [ns] of the messages so far.
+
+        Updated from the last call on: a wait loop may poll it at every message. A predicate
+        that decodes every message at each spin falls behind a 1 kHz stream, and the
+        subscription's queue then drops states the test looks for.
+        """
+        for entry in self.messages[self._stamped:]:
+            self._stamps.add(stamp_ns(entry.message))
+        self._stamped = len(self.messages)
+        return self._stamps
 
     def publisher_count(self) -> int:
         return self.subscription.get_publisher_count()

@@ -94,7 +94,7 @@ def test_lockstep_rejects_bad_commands_and_runs_as_with_good_ones_alone(ros):
     started = time.monotonic()
     resume(ros)
     final = tick_ns(int(round(duration * RATE)))
-    ros.wait_until(lambda: any(state.stamp_ns == final for state in states_of(states)), 60.0,
+    ros.wait_until(lambda: final in states.stamps(), 60.0,
                    f'the state at {duration} s')
     elapsed = time.monotonic() - started
     ticks = int(round(duration * RATE))
@@ -248,7 +248,7 @@ def test_controller_ignores_bad_states_with_a_throttled_warning(ros):
     burst = time.monotonic() - started
     assert bad >= 1000
     last_good = max(good)
-    ros.wait_until(lambda: last_good in {stamp for stamp, _, _ in commands_of(commands)}, 20.0,
+    ros.wait_until(lambda: last_good in commands.stamps(), 20.0,
                    'the answer to the last good state')
 
     def accounted():

@@ -234,7 +234,7 @@ def assert_law_switch(loop: Loop, start: int, at_response: int, old: ControllerG
                        '100 commands after the change')
     answered = [stamp for stamp, _, _ in commands_of(closed.commands, start)]
     harness.wait_until(
-        lambda: set(answered) <= {state.stamp_ns for state in states_of(closed.states)},
+        lambda: set(answered) <= closed.states.stamps(),
         20.0, 'the states of the recorded commands')
     by_stamp = {state.stamp_ns: state for state in states_of(closed.states)}
     laws = []

@@ -23,8 +23,8 @@ from impact_sim_ros.bag.reader import read_log
 from impact_sim_ros.contract import COMMAND_TOPIC, DIAGNOSTICS_TOPIC, STATE_TOPIC
 import pytest
 from ros_helpers import (
-    commands_of, config_file, cpu_seconds, diagnostics_of, loop_closed, offline_simulation,
-    states_of, tick_ns)
+    commands_of, config_file, cpu_seconds, diagnostics_of, last_stamp, loop_closed,
+    offline_simulation, states_of, tick_ns)
 from sensor_msgs.msg import JointState
 from std_srvs.srv import SetBool
 
@@ -177,7 +177,7 @@ def test_lockstep_waits_for_a_controller_without_spinning(ros):
 
     ros.start('controller', ['--ros-args', '--params-file', params])
     final = tick_ns(int(round(duration * RATE)))
-    ros.wait_until(lambda: states_of(states)[-1].stamp_ns >= final, 30.0,
+    ros.wait_until(lambda: (last_stamp(states) or -1) >= final, 30.0,
                    f'the state stamped {final} ns')
 
     # The plant re-sent the state it waited on: keep one per stamp, all equal.

@@ -199,7 +199,7 @@ def test_parameters_at_run_time(ros):
     # The probe's two subscriptions are taken independently: wait until every state that
     # a recorded command answers has arrived too.
     answered = [stamp for stamp, _, _ in commands_of(loop.commands, before)]
-    ros.wait_until(lambda: set(answered) <= {state.stamp_ns for state in states_of(loop.states)},
+    ros.wait_until(lambda: set(answered) <= loop.states.stamps(),
                    20.0, 'the states of the recorded commands')
     by_stamp = {state.stamp_ns: state for state in states_of(loop.states)}
     laws = []

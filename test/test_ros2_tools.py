@@ -15,7 +15,7 @@ import sys
 
 import pytest
 from ros_helpers import (
-    config_file, node_environment, ROS2_MISSING, start_closed_loop, states_of, tick_ns)
+    config_file, last_stamp, node_environment, ROS2_MISSING, start_closed_loop, states_of, tick_ns)
 
 ROS2 = shutil.which('ros2')
 pytestmark = pytest.mark.skipif(ROS2 is None, reason=ROS2_MISSING)
@@ -169,7 +169,7 @@ def test_ros2_service_call_resets_the_plant_to_the_initial_state(ros):
     resumed = ros2_spinning(ros, 'service', 'call', '/plant/pause', 'std_srvs/srv/SetBool',
                             '{data: false}')
     assert 'running at t = ' in resumed.stdout, resumed.stdout
-    ros.wait_until(lambda: states_of(loop.states)[-1].stamp_ns >= reset_ns + tick_ns(200),
+    ros.wait_until(lambda: last_stamp(loop.states) >= reset_ns + tick_ns(200),
                    TIMEOUT, '200 states after the reset')
     after = [state for state in states_of(loop.states) if state.stamp_ns >= reset_ns]
     assert after[0].stamp_ns == reset_ns
