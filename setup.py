@@ -51,6 +51,10 @@ setup(
         'dask',
         'distributed',
         'tqdm',
+        # The compiled integrator kernel.
+        'numba',
+        # The Foxglove WebSocket bridge of the live view.
+        'foxglove-sdk',
     ],
     zip_safe=True,
     maintainer='impact_sim_ros maintainers',
