@@ -36,7 +36,7 @@ ROS_FREE = ('contract', 'errors', 'signals', 'lazy', 'model', 'bag', 'analysis',
             'plotting')
 ROS_PACKAGES = ('rclpy', 'rcl_interfaces', 'sensor_msgs', 'geometry_msgs', 'std_msgs',
                 'std_srvs', 'diagnostic_msgs', 'rosgraph_msgs', 'builtin_interfaces',
-                'launch', 'launch_ros', 'ament_index_python')
+                'visualization_msgs', 'launch', 'launch_ros', 'ament_index_python')
 BLOCKER = """
 import importlib.abc, sys
 BLOCKED = {blocked!r}
