@@ -17,8 +17,8 @@ data_files = [
     ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
     ('share/' + package_name, ['package.xml']),
 ]
-for directory, pattern in (('config', '*.yaml'), ('launch', '*')):
-    files = _share_files(directory, pattern)
+for directory, patterns in (('config', ('*.yaml', '*.json')), ('launch', ('*',))):
+    files = sorted(path for pattern in patterns for path in _share_files(directory, pattern))
     if files:
         data_files.append((os.path.join('share', package_name, directory), files))
 
@@ -29,6 +29,7 @@ console_scripts = [
     'plant = impact_sim_ros.ros.entry:plant',
     'controller = impact_sim_ros.ros.entry:controller',
     'recorder = impact_sim_ros.ros.entry:recorder',
+    'scene = impact_sim_ros.ros.entry:scene',
 ]
 
 setup(

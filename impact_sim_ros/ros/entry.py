@@ -1,5 +1,5 @@
 """
-The console entry points of the nodes (``plant``, ``controller``, ``recorder``).
+The console entry points of the nodes (``plant``, ``controller``, ``recorder``, ``scene``).
 
 A node takes a second or so to import rclpy, NumPy and the core, and to build itself. A Ctrl-C
 or SIGTERM in that time (a launch stopped at once, a test's stop at a random moment) must end
@@ -53,6 +53,11 @@ def controller() -> int:
 def recorder() -> int:
     """Run the recorder node."""
     return _run('impact_sim_ros.ros.recorder_node')
+
+
+def scene() -> int:
+    """Run the scene node (the live view's markers and energy)."""
+    return _run('impact_sim_ros.ros.scene_node')
 
 
 if __name__ == '__main__':
