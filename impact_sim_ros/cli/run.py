@@ -71,6 +71,10 @@ def add_parser(subparsers):
              'new folder runs/YYYYmmdd-HHMMSS-NAME under the current directory, NAME the case '
              'or the parameter file)')
     parser.add_argument(
+        '--scene', action='store_true',
+        help='also run the scene node and record its /plant/markers and /plant/energy, so '
+             'that the recording opens in Foxglove with config/foxglove_layout.json')
+    parser.add_argument(
         '-v', '--verbose', action='store_true',
         help="print the processes' command lines and PIDs, and echo their output")
     return parser
@@ -98,7 +102,7 @@ def run_options(args) -> RunOptions:
         scenario=scenario_from_args(args), params_file=args.params_file, out=args.out,
         duration=args.duration, mode=args.mode, rate=args.rate,
         realtime_priority=args.realtime_priority, max_command_delay=args.max_command_delay,
-        verbose=args.verbose)
+        verbose=args.verbose, scene=args.scene)
 
 
 def run(args) -> int:

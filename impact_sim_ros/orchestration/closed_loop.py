@@ -12,8 +12,8 @@ import time
 from typing import Dict, Iterable, List, NamedTuple, Sequence, Tuple
 
 from impact_sim_ros.contract import (
-    APPLIED_TOPIC, CLOCK_TOPIC, COMMAND_TOPIC, DIAGNOSTICS_TOPIC, PARAMETER_EVENTS_TOPIC,
-    PAUSE_SERVICE, STATE_TOPIC)
+    APPLIED_TOPIC, CLOCK_TOPIC, COMMAND_TOPIC, DIAGNOSTICS_TOPIC, ENERGY_TOPIC, MARKERS_TOPIC,
+    PARAMETER_EVENTS_TOPIC, PAUSE_SERVICE, STATE_TOPIC)
 from impact_sim_ros.errors import RunError
 from impact_sim_ros.orchestration.processes import (
     check_alive, Child, find_executable, stop_children)
@@ -63,6 +63,14 @@ RECORDER_ENDPOINTS = (
         PARAMETER_EVENTS_TOPIC)),
     # Created once the start parameters are stored (see impact_sim_ros.ros.recorder_node).
     Endpoint(DIAGNOSTICS_TOPIC, 'publisher', 'recorder'))
+# The scene node creates its publishers once it has the plant's and the controller's
+# parameters (see impact_sim_ros.ros.scene_node).
+SCENE_ENDPOINTS = (Endpoint(STATE_TOPIC, 'subscription', 'scene'),
+                   Endpoint(MARKERS_TOPIC, 'publisher', 'scene'),
+                   Endpoint(ENERGY_TOPIC, 'publisher', 'scene'))
+# What the recorder records when the run has a scene node (``--scene``).
+SCENE_RECORDED_TOPICS = (STATE_TOPIC, COMMAND_TOPIC, APPLIED_TOPIC, CLOCK_TOPIC,
+                         DIAGNOSTICS_TOPIC, PARAMETER_EVENTS_TOPIC, MARKERS_TOPIC, ENERGY_TOPIC)
 
 
 def _value(value) -> str:
@@ -72,6 +80,9 @@ def _value(value) -> str:
     if isinstance(value, float):
         # repr keeps a '.' or an exponent: '1000.0', not '1000', which ROS reads as integer.
         return repr(value)
+    if isinstance(value, (list, tuple)):
+        # A YAML flow sequence; the items here are topic names, which need no quotes.
+        return '[' + ', '.join(_value(item) for item in value) + ']'
     return str(value)
 
 
@@ -88,14 +99,22 @@ def loop_processes(args, scenario, params_path: str) -> List[Process]:
 
     A recorder goes before the plant, so that it is stopped after it, with its
     ``/plant/state`` subscription in ``ready``: ``min_subscribers`` of the plant counts the
-    ``ready`` subscriptions on ``/plant/state`` of every other process, plus this node.
+    ``ready`` subscriptions on ``/plant/state`` of every other process, plus this node. With
+    ``args.scene`` the scene node goes between them and the recorder records its topics too,
+    ready only once it has matched the scene's publishers (``wait_for_scene``).
     """
     recording = os.path.join(os.path.dirname(params_path), RECORDING_FILE)
+    scene = getattr(args, 'scene', False)
+    recorded = {'topics': list(SCENE_RECORDED_TOPICS), 'wait_for_scene': True} if scene else {}
     recorder = Process(
         'recorder', 'recorder',
         # No use_sim_time: a time source would deserialize every /clock message as well.
-        ros_arguments(params_path, {'output': recording}), RECORDER_ENDPOINTS)
+        ros_arguments(params_path, {'output': recording, **recorded}), RECORDER_ENDPOINTS)
     before_plant: List[Process] = [recorder]
+    if scene:
+        # The plant's and the controller's parameters come from the nodes themselves.
+        before_plant.append(Process('scene', 'scene', ros_arguments(params_path, {}),
+                                    SCENE_ENDPOINTS))
     controller = Process(
         'controller', 'controller',
         ros_arguments(params_path, {

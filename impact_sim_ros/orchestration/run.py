@@ -98,6 +98,8 @@ class RunOptions(NamedTuple):
         The plant's freshness limit [s]; None: the plant parameter's default.
     verbose : bool
         Print the processes' command lines and PIDs and echo their output.
+    scene : bool
+        Also run the scene node and record its ``/plant/markers`` and ``/plant/energy``.
 
     """
 
@@ -110,6 +112,7 @@ class RunOptions(NamedTuple):
     realtime_priority: int = 0
     max_command_delay: Optional[float] = None
     verbose: bool = False
+    scene: bool = False
 
 
 class RunResult(NamedTuple):
@@ -282,7 +285,7 @@ def run_closed_loop(options: RunOptions) -> RunResult:
     """
     check_domain_id()
     # Every executable before anything is written or started: a wrong environment fails here.
-    for executable in EXECUTABLES:
+    for executable in EXECUTABLES + (('scene',) if options.scene else ()):
         find_executable(executable)
     folder = _run_folder(options, options.scenario.name)
     params_path = _write_params(options, options.scenario, folder)

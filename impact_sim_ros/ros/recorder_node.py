@@ -55,8 +55,8 @@ from typing import Dict, List, Optional
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from impact_sim_ros.bag.writer import BAG_METADATA_FILE, COMPRESSIONS, McapRecording
 from impact_sim_ros.contract import (
-    APPLIED_TOPIC, CLOCK_TOPIC, COMMAND_TOPIC, DIAGNOSTICS_TOPIC, PARAMETER_EVENTS_TOPIC,
-    PARAMETERS_METADATA, STATE_TOPIC, TOPIC_TYPES)
+    APPLIED_TOPIC, CLOCK_TOPIC, COMMAND_TOPIC, DIAGNOSTICS_TOPIC, ENERGY_TOPIC, MARKERS_TOPIC,
+    PARAMETER_EVENTS_TOPIC, PARAMETERS_METADATA, STATE_TOPIC, TOPIC_TYPES)
 from impact_sim_ros.errors import ImpactSimError, ParameterError, RecorderError
 from impact_sim_ros.ros.entry import stop_requested
 from impact_sim_ros.ros.messages import INTERFACE_KINDS, message_class
@@ -82,6 +82,8 @@ LOOP_PUBLISHED_TYPES = {
     'plant': (KNOWN_TYPES[STATE_TOPIC], KNOWN_TYPES[APPLIED_TOPIC], KNOWN_TYPES[CLOCK_TOPIC]),
     'controller': (KNOWN_TYPES[COMMAND_TOPIC],),
 }
+# What the scene node publishes (``wait_for_scene``).
+SCENE_PUBLISHED_TYPES = (KNOWN_TYPES[MARKERS_TOPIC], KNOWN_TYPES[ENERGY_TOPIC])
 SPECS = (
     ParameterSpec('output', 'recording.mcap',
                   'the MCAP file to write (relative to the working directory; missing folders '
@@ -103,6 +105,10 @@ SPECS = (
     ParameterSpec('controller_node', '/controller',
                   'node whose parameters are stored as controller.<name> ("" for none)', '', '',
                   None, read_only=True),
+    ParameterSpec('wait_for_scene', False,
+                  'ready only once a publisher of the scene node\'s markers and energy is '
+                  'matched (when they are recorded: `impact-sim run --scene`)', '', '', None,
+                  read_only=True),
     ParameterSpec('metadata_yaml', True,
                   "write rosbag2's metadata.yaml beside the file (unless one exists)", '', '',
                   None, read_only=True),
@@ -181,6 +187,7 @@ class RecorderNode(Node):
             if name in KNOWN_TYPES:
                 self._subscribe(key, KNOWN_TYPES[name])
         # After the subscriptions (see the module docstring: ready means matched).
+        self.wait_for_scene = bool(values['wait_for_scene'])
         self.fetches = [ParameterFetch(self, remote, prefix) for remote, prefix in (
             (values['plant_node'], 'plant'), (values['controller_node'], 'controller'))
             if remote]
@@ -391,11 +398,14 @@ class RecorderNode(Node):
 
         A topic is matched when its subscription has matched at least as many publishers as
         the graph shows with a compatible QoS, and at least one if a fetched node is the loop's
-        publisher of its type (the plant's states and clock, the controller's commands).
+        publisher of its type (the plant's states and clock, the controller's commands), or,
+        with ``wait_for_scene``, the scene node is (its markers and energy).
         """
         expected = set()
         for fetch in self.fetches:
             expected.update(LOOP_PUBLISHED_TYPES.get(fetch.prefix, ()))
+        if self.wait_for_scene:
+            expected.update(SCENE_PUBLISHED_TYPES)
         unmatched = []
         for key, subscription in self.polled:
             name = self.names[key]
