@@ -25,6 +25,7 @@ those publishers (``orchestration.closed_loop.SCENE_ENDPOINTS``).
 """
 
 import math
+import os
 import sys
 from typing import Dict
 
@@ -70,8 +71,12 @@ PLANT_NAMES = tuple(spec.name for spec in PHYSICS)
 GAIN_NAMES = tuple(spec.name for spec in GAINS)
 # The states are taken this often [s of wall time]: at most SCENE_STATE_QOS.depth states may
 # wait in between (0.2 s at 1 kHz).
-POLL_PERIOD = 0.01
+POLL_PERIOD = 0.02
 PUBLISH_QOS = 10
+# The node runs at this nice value: a view must yield the CPU to the loop's processes on a
+# busy machine (benchmarks/bench_scene.py: at nice 0 beside a loaded 2-core machine the
+# plant's period p99 grew several-fold).
+NICENESS = 10
 
 
 def _model(values) -> tuple:
@@ -241,11 +246,25 @@ class SceneNode(DeclaredTypes, Node):
         self.frames += 1
 
 
+def lower_priority() -> None:
+    """
+    Run this thread, and every thread it starts from now on, at ``NICENESS`` (or nicer).
+
+    On Linux a nice value is a thread's, inherited by the threads it creates: called before
+    ``rclpy.init``, it covers the middleware's threads too.
+    """
+    try:
+        os.setpriority(os.PRIO_PROCESS, 0, max(os.getpriority(os.PRIO_PROCESS, 0), NICENESS))
+    except OSError:
+        pass  # not allowed to change it: the node runs at the priority it was given
+
+
 def _never_called(data):
     """Stand in for a callback: the executor never runs those of polled subscriptions."""
 
 
 def main(args=None):
+    lower_priority()
     return spin_node(SceneNode, 'scene', args)
 
 
