@@ -47,7 +47,7 @@ def test_ros2_pkg_finds_the_executables():
     result = ros2('pkg', 'executables', 'impact_sim_ros')
     assert result.returncode == 0, result.stderr
     assert {line.split()[-1] for line in result.stdout.splitlines()} >= {
-        'plant', 'controller', 'recorder'}
+        'plant', 'controller', 'recorder', 'scene'}
 
 
 def test_ros2_param_describes_sets_and_refuses_with_the_reason(ros):
