@@ -6,6 +6,7 @@ Launch the recorder, the plant and the controller of impact_sim_ros (ROS 2 Jazzy
     ros2 launch impact_sim_ros impact_sim.launch.py params_file:=/path/to/case5.yaml
     ros2 launch impact_sim_ros impact_sim.launch.py output:=runs/a/recording.mcap
     ros2 launch impact_sim_ros impact_sim.launch.py record:=false
+    ros2 launch impact_sim_ros impact_sim.launch.py view:=true
 
 The plant publishes /clock. Every node runs on the wall clock: a /clock subscription at the
 loop rate would cost the controller as much as the states, and the recorder would deserialize
@@ -19,6 +20,10 @@ start parameters come from the plant's and the controller's parameter services a
 answer. Stop it with Ctrl-C: the recorder, stopped with the others, first takes what it has
 received and then finishes its file. (SIGINT to ``ros2 launch`` alone does the same; SIGTERM
 does not: launch then dies at once and leaves the nodes running, ros2/launch#666.)
+
+``view:=true`` also starts the scene node (``/plant/markers``, ``/plant/energy`` for RViz or
+Foxglove; it takes the plant's and the controller's parameters from the nodes). The recorder
+here records the loop's topics only: ``impact-sim run --scene`` records the scene's too.
 """
 
 import os
@@ -35,7 +40,7 @@ PACKAGE = 'impact_sim_ros'
 
 
 def generate_launch_description():
-    """Return the launch description: the arguments, the recorder, plant and controller."""
+    """Return the launch description: the arguments, the recorder, plant, controller, scene."""
     default_params = os.path.join(get_package_share_directory(PACKAGE), 'config', 'case3.yaml')
     params_file = LaunchConfiguration('params_file')
     mode = LaunchConfiguration('mode')
@@ -43,6 +48,7 @@ def generate_launch_description():
     duration = LaunchConfiguration('duration')
     record = LaunchConfiguration('record')
     output = LaunchConfiguration('output')
+    view = LaunchConfiguration('view')
     arguments = [
         DeclareLaunchArgument(
             'params_file', default_value=default_params,
@@ -62,6 +68,10 @@ def generate_launch_description():
             'output', default_value='recording.mcap',
             description='the recording (MCAP; must not exist), relative to the working '
                         'directory'),
+        DeclareLaunchArgument(
+            'view', default_value='false', choices=['true', 'false'],
+            description='start the scene node: /plant/markers and /plant/energy for RViz or '
+                        'Foxglove'),
     ]
     # The controller, plus the recorder when recording.
     min_subscribers = PythonExpression(['2 if "', record, '" == "true" else 1'])
@@ -82,4 +92,8 @@ def generate_launch_description():
     controller = Node(
         package=PACKAGE, executable='controller', name='controller', output='screen',
         parameters=[params_file])
-    return LaunchDescription([*arguments, recorder, plant, controller])
+    # The params file may hold a scene section (display_rate, force_scale).
+    scene = Node(
+        package=PACKAGE, executable='scene', name='scene', output='screen',
+        parameters=[params_file], condition=IfCondition(view))
+    return LaunchDescription([*arguments, recorder, plant, controller, scene])

@@ -295,3 +295,22 @@ def test_launch_testing_test_of_the_launch_file(tmp_path, mode):
     log = read_log(str(output))
     assert not log.truncated and log.warnings == []
     assert log.states.t[-1] >= 1.0
+
+
+def test_view_starts_the_scene_beside_the_loop(ros, tmp_path):
+    from impact_sim_ros.contract import MARKERS_TOPIC
+    from visualization_msgs.msg import MarkerArray
+
+    markers = ros.record(MarkerArray, MARKERS_TOPIC, qos=100)
+    launch = Launch(str(tmp_path), ['mode:=realtime', 'record:=false', 'view:=true',
+                                    f'params_file:={config_file(5)}'])
+    ros.processes.append(launch)
+    ros.wait_until(lambda: len(markers) >= 3, START_TIMEOUT, 'three frames of the scene')
+    set_point = {marker.ns: marker for marker in markers.messages[-1].message.markers}
+    assert set_point['set_point'].pose.position.x == 0.3  # case 5's xd, from /controller
+    launch.ctrl_c()
+    code = launch.stop()
+    problems = stop_problems(launch, code)
+    assert not problems, '\n'.join(problems) + '\n' + launch.describe()
+    started = sorted(name for name, _ in STARTED.findall(launch.log(last=10 ** 7)))
+    assert started == ['controller-2', 'plant-1', 'scene-3'], started
