@@ -132,11 +132,12 @@ class QosSpec(NamedTuple):
 # rclpy timer occasionally does loses nothing.
 LOOP_QOS = QosSpec(depth=1000)
 CLOCK_QOS = QosSpec(depth=1000)
-# The scene node's state subscription: 0.2 s of states at 1 kHz may wait for its next poll.
+# The scene node's state subscription: 1 s of states at 1 kHz may wait for its next poll (its
+# process runs at a lower priority, and a busy machine may hold it back that long).
 # Reliable: a best-effort reader lost the first state of a lockstep run (its side of the
 # match came after the plant's first write), so frame 0 was missing. Keep-last on both sides:
 # the plant's writer never blocks on it (benchmarks/bench_scene.py measures the cost).
-SCENE_STATE_QOS = QosSpec(depth=200)
+SCENE_STATE_QOS = QosSpec(depth=1000)
 
 # The MCAP metadata records the recorder writes beside rosbag2's.
 PARAMETERS_METADATA = 'impact_sim_ros.parameters'

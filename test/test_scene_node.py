@@ -1,6 +1,8 @@
 """
-The scene node as a process beside the closed loop (see ros_helpers.py): it follows the loop's
-parameters, refuses bad ones with the rule, and needs the nodes it follows before it shows.
+The scene node as a process beside the closed loop (see ros_helpers.py).
+
+It follows the loop's parameters, refuses bad ones with the rule, and shows nothing before the
+nodes it follows have answered.
 """
 
 from impact_sim_ros.contract import ENERGY_FIELDS, ENERGY_TOPIC, MARKERS_TOPIC
@@ -45,7 +47,7 @@ def test_the_scene_follows_the_controllers_set_point_live(ros):
     frames = [entry.message for entry in energy.messages]
     t = [message.data[FIELD['t']] for message in frames]
     assert all(later > earlier for earlier, later in zip(t, t[1:]))
-    assert (len(t) - 1) / (t[-1] - t[0]) == pytest.approx(30.0, rel=0.1)
+    assert (len(t) - 1) / (t[-1] - t[0]) == pytest.approx(30.0, rel=0.1), t
 
 
 def test_the_scene_refuses_a_display_rate_that_is_not_positive(ros):

@@ -10,11 +10,11 @@ run shows the same states however fast it runs (a recording is reproducible, a t
 check it), and in realtime the two are the same.
 
 The 1 kHz loop pays nothing for it. The state subscription is serialized (``raw``), keep-last
-(``contract.SCENE_STATE_QOS``: the plant's writer never waits for it) and polled by a timer
-every ``POLL_PERIOD`` s (``support.take_waiting``, outside the executor's wait set); of the
-states taken only the stamp is read from the bytes, and only a state that is shown is
-deserialized. ``benchmarks/bench_scene.py`` measures the plant's period and command delay with
-and without this node.
+(``contract.SCENE_STATE_QOS``: the plant's writer never waits for it) and taken every
+``POLL_PERIOD`` s by a thread of its own (``support.take_waiting``, outside the executor);
+of the states taken only the stamp is read from the bytes, and only a state that is shown is
+deserialized. The process runs at nice ``NICENESS``. ``benchmarks/bench_scene.py`` measures
+the plant's period and command delay with and without this node.
 
 Parameters. The plant's physics (m1 ... p) and the controller's gains (Kp ... xd) are the
 node's own parameters, which follow ``plant_node`` and ``controller_node`` (through their
@@ -27,6 +27,7 @@ those publishers (``orchestration.closed_loop.SCENE_ENDPOINTS``).
 import math
 import os
 import sys
+import threading
 from typing import Dict
 
 from geometry_msgs.msg import Point
@@ -43,9 +44,9 @@ from impact_sim_ros.ros.messages import parse_state, qos_profile, stamp_from_ns,
 from impact_sim_ros.ros.parameters import declare, DeclaredTypes, ParameterSpec, validate_change
 from impact_sim_ros.ros.plant_parameters import PHYSICS
 from impact_sim_ros.ros.remote_parameters import RemoteParameters
-from impact_sim_ros.ros.support import PolledGroup, spin_node, take_waiting
+from impact_sim_ros.ros.support import LoopThread, PolledGroup, spin_node, take_waiting
 from rcl_interfaces.msg import ParameterEvent
-from rclpy.clock import Clock, ClockType
+from rclpy.exceptions import InvalidHandle
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.serialization import deserialize_message
@@ -55,7 +56,7 @@ from visualization_msgs.msg import Marker, MarkerArray
 
 VIEW = (
     ParameterSpec('display_rate', DEFAULT_DISPLAY_RATE,
-                  'frames per second of simulation time (the states\' stamps)', 'Hz', '',
+                  "frames per second of simulation time (the states' stamps)", 'Hz', '',
                   '> 0'),
     ParameterSpec('force_scale', DEFAULT_FORCE_SCALE,
                   'length of the contact force arrow per newton of fw', 'm/N', '', '> 0'),
@@ -70,7 +71,7 @@ SPECS = {spec.name: spec for spec in PHYSICS + GAINS + VIEW}
 PLANT_NAMES = tuple(spec.name for spec in PHYSICS)
 GAIN_NAMES = tuple(spec.name for spec in GAINS)
 # The states are taken this often [s of wall time]: at most SCENE_STATE_QOS.depth states may
-# wait in between (0.2 s at 1 kHz).
+# wait in between (1 s at 1 kHz).
 POLL_PERIOD = 0.02
 PUBLISH_QOS = 10
 # The node runs at this nice value: a view must yield the CPU to the loop's processes on a
@@ -169,8 +170,15 @@ class SceneNode(DeclaredTypes, Node):
         if self.followed:
             self.create_subscription(ParameterEvent, PARAMETER_EVENTS_TOPIC,
                                      self._on_parameter_event, 100)
-        self.create_timer(POLL_PERIOD, self._poll, clock=Clock(clock_type=ClockType.STEADY_TIME))
+        self.lock = threading.Lock()
         self._create_publishers_when_known()
+        self.polling = StatePolling(self)
+        self.polling.start()
+
+    def destroy_node(self):
+        """Stop the polling thread before the node's entities go."""
+        self.polling.stop()
+        return super().destroy_node()
 
     # -- parameters -----------------------------------------------------------------------
 
@@ -180,7 +188,10 @@ class SceneNode(DeclaredTypes, Node):
                                self.describe_parameter)
 
     def _apply_parameters(self, parameters):
-        names = {parameter.name for parameter in parameters}
+        with self.lock:  # the polling thread sees the old values or the new ones, not a mix
+            self._apply_parameters_locked({parameter.name for parameter in parameters})
+
+    def _apply_parameters_locked(self, names) -> None:
         if names & set(PLANT_NAMES + GAIN_NAMES):
             self.plant, self.gains, self.rest = _model(
                 {name: self.get_parameter(name).value for name in PLANT_NAMES + GAIN_NAMES})
@@ -211,16 +222,17 @@ class SceneNode(DeclaredTypes, Node):
             return
         if not all(followed.known for followed in self.followed):
             return
-        self.markers_publisher = self.create_publisher(MarkerArray, MARKERS_TOPIC, PUBLISH_QOS)
+        # The markers' publisher last: the polling thread takes it as the sign of both.
         self.energy_publisher = self.create_publisher(Float64MultiArray, ENERGY_TOPIC,
                                                       PUBLISH_QOS)
+        self.markers_publisher = self.create_publisher(MarkerArray, MARKERS_TOPIC, PUBLISH_QOS)
         self.get_logger().info(
             f'scene ready: {MARKERS_TOPIC} and {ENERGY_TOPIC} at '
             f'{self.clock.rate:g} Hz of simulation time; {self.plant}, {self.gains}')
 
     # -- the states -----------------------------------------------------------------------
 
-    def _poll(self) -> None:
+    def poll(self) -> None:
         """Take every state waiting; show those that are due (only they are deserialized)."""
         taken = take_waiting(self.state_subscription)
         self.states_taken += len(taken)
@@ -228,15 +240,16 @@ class SceneNode(DeclaredTypes, Node):
             return  # the parameters of V are not known yet: nothing is shown
         for data, _ in taken:
             stamp = stamp_ns(data)
-            if stamp is None or not self.clock.due(stamp):
-                continue
-            try:
-                sample = parse_state(deserialize_message(data, JointState))
-            except MessageError as error:
-                self.ignored_states += 1
-                self.warn_ignored(error)
-                continue
-            self._show(sample)
+            with self.lock:
+                if stamp is None or not self.clock.due(stamp):
+                    continue
+                try:
+                    sample = parse_state(deserialize_message(data, JointState))
+                except MessageError as error:
+                    self.ignored_states += 1
+                    self.warn_ignored(error)
+                    continue
+                self._show(sample)
 
     def _show(self, sample) -> None:
         self.markers_publisher.publish(markers_message(
@@ -244,6 +257,29 @@ class SceneNode(DeclaredTypes, Node):
         self.energy_publisher.publish(energy_message(energy_row(
             sample.stamp_ns, sample.x, sample.fw, self.plant, self.gains, self.rest)))
         self.frames += 1
+
+
+class StatePolling(LoopThread):
+    """
+    Every ``POLL_PERIOD`` s, the scene's ``poll``: outside the executor, without a wait set.
+
+    The executor's wait over the node's services, clients and timers cost about as much as the
+    states themselves (the node's main thread took 12 % of a core with a timer at 50 Hz); a
+    sleep and one take of all that waits costs a fraction of it.
+    """
+
+    def __init__(self, node: SceneNode):
+        super().__init__('scene-states', node)
+        self.node = node
+
+    def loop(self) -> None:
+        while not self.stopping.wait(POLL_PERIOD) and self.running():
+            try:
+                self.node.poll()
+            except InvalidHandle:
+                return  # the node is being destroyed
+            except Exception as error:  # noqa: B902 - the loop must outlive one bad message
+                self.report(f'taking from {STATE_TOPIC}', error)
 
 
 def lower_priority() -> None:
