@@ -29,13 +29,13 @@ from impact_sim_ros.model.loop import newest_valid
 from impact_sim_ros.model.params import ControllerGains
 from impact_sim_ros.ros.messages import command_message, LOOP_QOS, parse_state, ThrottledWarning
 from impact_sim_ros.ros.parameters import declare, DeclaredTypes, ParameterSpec, validate_change
+from impact_sim_ros.ros.remote_parameters import RemoteParameters
 from impact_sim_ros.ros.support import (
     diagnostics, PolledGroup, prepare_realtime, spin_node, SubscriptionWaiter)
 from rcl_interfaces.msg import ParameterEvent
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
-from rclpy.parameter import Parameter, parameter_value_to_python
-from rclpy.parameter_client import AsyncParameterClient
+from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
 
 GAINS = (
@@ -68,10 +68,8 @@ OPTIONS = (
 )
 SPECS = {spec.name: spec for spec in GAINS + OPTIONS}
 DIAGNOSTICS_PERIOD = 1.0
-# The plant parameters the stability check needs, and how often the controller asks the plant
-# for them until it has answered once [s].
+# The plant parameters the stability check needs.
 PLANT_VALUES = ('k1', 'c1')
-PLANT_POLL_PERIOD = 0.5
 
 
 def _known(value: float):
@@ -130,13 +128,11 @@ class ControllerNode(DeclaredTypes, Node):
         priority = prepare_realtime(self, values['realtime_priority'])
         self.answer_every_state = values['answer_every_state']
         self.plant_node = values['plant_node']
-        self.plant_request = None
         if self.plant_node:
-            self.plant_parameters = AsyncParameterClient(self, self.plant_node)
+            self.plant_values = RemoteParameters(self, self.plant_node, PLANT_VALUES,
+                                                 self._follow_plant)
             self.create_subscription(ParameterEvent, PARAMETER_EVENTS_TOPIC,
-                                     self._on_parameter_event, 100)
-            self.plant_timer = self.create_timer(
-                PLANT_POLL_PERIOD, self._ask_plant, clock=Clock(clock_type=ClockType.STEADY_TIME))
+                                     self.plant_values.on_event, 100)
         self.answering = SubscriptionWaiter('controller-states', self, self.state_subscription,
                                             self._on_states, priority)
         self.get_logger().info(f'controller ready: {self.gains}')
@@ -158,35 +154,6 @@ class ControllerNode(DeclaredTypes, Node):
                 **{spec.name: self.get_parameter(spec.name).value for spec in GAINS})
 
     # -- the plant's k1 and c1 ------------------------------------------------------------
-
-    def _ask_plant(self) -> None:
-        """Until the plant has answered once: ask its parameter service for k1 and c1."""
-        if self.plant_request is not None and not self.plant_request.done():
-            return
-        if not self.plant_parameters.services_are_ready():
-            return
-        self.plant_request = self.plant_parameters.get_parameters(list(PLANT_VALUES))
-        self.plant_request.add_done_callback(self._on_plant_values)
-
-    def _on_plant_values(self, future) -> None:
-        try:
-            values = [parameter_value_to_python(value) for value in future.result().values]
-        except Exception as error:  # noqa: B902 - asked again at the next poll
-            self.get_logger().debug(f'{self.plant_node} k1, c1: {error}')
-            return
-        if len(values) != len(PLANT_VALUES):
-            return
-        self.plant_timer.cancel()  # from here on its parameter events say what changes
-        self._follow_plant(dict(zip(PLANT_VALUES, values)))
-
-    def _on_parameter_event(self, event: ParameterEvent) -> None:
-        if event.node != self.plant_node:
-            return
-        changed = {parameter.name: parameter_value_to_python(parameter.value)
-                   for parameter in (*event.new_parameters, *event.changed_parameters)
-                   if parameter.name in PLANT_VALUES}
-        if changed:
-            self._follow_plant(changed)
 
     def _follow_plant(self, values) -> None:
         """Take the plant's k1 and c1 as this node's, unless they make the gains unstable."""
