@@ -1,6 +1,5 @@
 """
-What the scene node costs the 1 kHz loop: the plant's period p99 and the command delay, with
-and without it.
+What the scene node costs the 1 kHz loop: the plant's period and command delay with and without.
 
 The realtime loop (case 3, 1 kHz, plant and controller as processes, normal scheduling) runs
 ``DURATION`` s once without and once with the ``scene`` executable, ``PAIRS`` times

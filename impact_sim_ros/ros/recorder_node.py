@@ -106,7 +106,7 @@ SPECS = (
                   'node whose parameters are stored as controller.<name> ("" for none)', '', '',
                   None, read_only=True),
     ParameterSpec('wait_for_scene', False,
-                  'ready only once a publisher of the scene node\'s markers and energy is '
+                  "ready only once a publisher of the scene node's markers and energy is "
                   'matched (when they are recorded: `impact-sim run --scene`)', '', '', None,
                   read_only=True),
     ParameterSpec('metadata_yaml', True,
