@@ -12,16 +12,17 @@ get_parameters) and stored as the metadata record ``impact_sim_ros.parameters``:
 ``plant.<name>`` and ``controller.<name>``, values as text (floats as ``repr``). Every later
 change is in the recorded ``/parameter_events``.
 
-Ready. The recorder creates its ``/diagnostics`` publisher only once that record is on disk
-and its subscriptions have matched their publishers (``_unmatched_topics``): every publisher
-of a recorded topic the graph shows with a compatible QoS, and at least one of the states and
-the clock when it fetched the plant's parameters, of the commands when it fetched the
-controller's. ``impact-sim run`` waits for that publisher before it starts the loop. A
-parameter service answering is not enough: a node creates its parameter services before its
-own publishers, and discovery announces them in that order, so the recorder may have heard
-from the controller's services and not yet from its command publisher (a test once lost the
-first second of commands that way on a loaded machine). Topics whose type is not known (not
-one of the loop's) are subscribed once the graph shows their type.
+Ready. The recorder creates its ``/diagnostics`` publisher only once that record is on disk and
+its subscriptions have matched their publishers (``_unmatched_topics``): every publisher of a
+recorded topic the graph shows with a compatible QoS, and at least one of the states and the
+clock when it fetched the plant's parameters, of the commands when it fetched the controller's,
+and of the scene node's markers and energy with ``wait_for_scene`` (``impact-sim run --scene``,
+which records them too). ``impact-sim run`` waits for that publisher before it starts the loop.
+A parameter service answering is not enough: a node creates its parameter services before its
+own publishers, and discovery announces them in that order, so the recorder may have heard from
+the controller's services and not yet from its command publisher (a test once lost the first
+second of commands that way on a loaded machine). Topics whose type is not known (not one of
+the loop's) are subscribed once the graph shows their type.
 
 Nothing lost, little work per message. The subscriptions are in a callback group that the
 executor never puts in its wait set (``lifecycle.PolledGroup``): rclpy's executor takes one
