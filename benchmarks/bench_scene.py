@@ -167,9 +167,9 @@ def run(duration: float = DURATION, pairs: int = PAIRS) -> Dict[str, float]:
     for figure in ('period_p99_ms', 'period_max_ms', 'late_ticks', 'command_delay_p50_ms',
                    'command_delay_p99_ms', 'plant_cpu_share', 'controller_cpu_share'):
         without = result[f'scene.without.{figure}']
-        # The delays come in whole ticks: a median of 0 ms has no ratio.
-        result[f'scene.ratio.{figure}'] = (result[f'scene.with.{figure}'] / without
-                                           if without > 0 else float('nan'))
+        # The delays come in whole ticks: a median of 0 ms has no ratio (and no figure).
+        if without > 0:
+            result[f'scene.ratio.{figure}'] = result[f'scene.with.{figure}'] / without
     result['scene.load_average_1min'] = os.getloadavg()[0]
     return result
 
