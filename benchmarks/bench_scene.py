@@ -39,7 +39,7 @@ from impact_sim_ros.orchestration.processes import cpu_seconds  # noqa: E402
 
 RATE = 1000.0
 DURATION = 20.0
-PAIRS = 2
+PAIRS = 3
 _LENGTH = struct.Struct('<I')
 _DOUBLE = struct.Struct('<d')
 
