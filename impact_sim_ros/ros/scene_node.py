@@ -234,10 +234,10 @@ class SceneNode(DeclaredTypes, Node):
 
     def poll(self) -> None:
         """Take every state waiting; show those that are due (only they are deserialized)."""
+        if self.markers_publisher is None or not self._matched():
+            return  # the states wait in the subscription's queue (SCENE_STATE_QOS)
         taken = take_waiting(self.state_subscription)
         self.states_taken += len(taken)
-        if self.markers_publisher is None:
-            return  # the parameters of V are not known yet: nothing is shown
         for data, _ in taken:
             stamp = stamp_ns(data)
             with self.lock:
@@ -250,6 +250,21 @@ class SceneNode(DeclaredTypes, Node):
                     self.warn_ignored(error)
                     continue
                 self._show(sample)
+
+    def _matched(self) -> bool:
+        """
+        Before the first frame: whether both publishers matched every subscription in the graph.
+
+        A subscription matching a publisher does not mean that the publisher has matched it:
+        a recorder ready with the scene's publishers matched could still miss a frame sent at
+        once, the first state of a lockstep run. Later subscribers (a viewer) are not waited
+        for.
+        """
+        if self.frames:
+            return True
+        return all(publisher.get_subscription_count()
+                   >= self.count_subscribers(publisher.topic_name)
+                   for publisher in (self.markers_publisher, self.energy_publisher))
 
     def _show(self, sample) -> None:
         self.markers_publisher.publish(markers_message(
