@@ -34,11 +34,15 @@ _RULES = {
     'finite': (lambda value: True, None),
     # A SCHED_FIFO priority (0: normal scheduling).
     '0..99': (lambda value: 0 <= value <= 99, 0),
+    # A TCP port (0: any free port).
+    '0..65535': (lambda value: 0 <= value <= 65535, 0),
 }
+# The rules that are a closed range of whole numbers: rule -> (lowest, highest).
+_INTEGER_RANGES = {'0..99': (0, 99), '0..65535': (0, 65535)}
 
 
 class ParameterSpec(NamedTuple):
-    """One parameter: ``rule`` is '> 0', '>= 0', 'finite' or None (not a number)."""
+    """One parameter: ``rule`` is '> 0', '>= 0', 'finite', '0..99', '0..65535' or None."""
 
     name: str
     default: object
@@ -59,8 +63,8 @@ def descriptor(spec: ParameterSpec) -> ParameterDescriptor:
         text += f' [{spec.unit}]'
     if spec.rule in ('> 0', '>= 0'):
         text += f'; must be {spec.rule}'
-    elif spec.rule == '0..99':
-        text += '; 0 to 99'
+    elif spec.rule in _INTEGER_RANGES:
+        text += '; {} to {}'.format(*_INTEGER_RANGES[spec.rule])
     if spec.choices:
         text += f'; one of {", ".join(spec.choices)}'
     # dynamic_typing: the type is checked by declare and validate_change (module docstring).
@@ -75,8 +79,9 @@ def descriptor(spec: ParameterSpec) -> ParameterDescriptor:
     elif spec.rule in ('> 0', '>= 0') and isinstance(spec.default, int):
         result.integer_range = [IntegerRange(
             from_value=1 if spec.rule == '> 0' else 0, to_value=2 ** 62, step=0)]
-    elif spec.rule == '0..99':
-        result.integer_range = [IntegerRange(from_value=0, to_value=99, step=1)]
+    elif spec.rule in _INTEGER_RANGES:
+        lowest, highest = _INTEGER_RANGES[spec.rule]
+        result.integer_range = [IntegerRange(from_value=lowest, to_value=highest, step=1)]
     return result
 
 
@@ -100,8 +105,8 @@ def declare(node: Node, specs: Iterable[ParameterSpec]) -> Dict[str, object]:
         except InvalidParameterValueException as error:
             # rclpy's range check: restate it as the rule, with the value it quotes.
             quoted = re.search(r'value \(([^)]*)\)', str(error))
-            if quoted and spec.rule in ('> 0', '>= 0', '0..99'):
-                rule = 'in 0..99' if spec.rule == '0..99' else spec.rule
+            if quoted and (spec.rule in ('> 0', '>= 0') or spec.rule in _INTEGER_RANGES):
+                rule = _rule_text(spec.rule)
                 raise ParameterError(f'{spec.name} = {quoted.group(1)} must be {rule}') from None
             raise ParameterError(f'parameter {spec.name}: {error}'.splitlines()[0]) from None
         expected = _parameter_type(spec.default)
@@ -127,9 +132,12 @@ def check_value(spec: ParameterSpec, value) -> Optional[str]:
         return f'{spec.name} = {value!r} must be finite'
     test, _ = _RULES[spec.rule]
     if not test(value):
-        rule = 'in 0..99' if spec.rule == '0..99' else spec.rule
-        return f'{spec.name} = {value!r} must be {rule}'
+        return f'{spec.name} = {value!r} must be {_rule_text(spec.rule)}'
     return None
+
+
+def _rule_text(rule: str) -> str:
+    return f'in {rule}' if rule in _INTEGER_RANGES else rule
 
 
 def validate_change(parameters: List[Parameter], specs: Dict[str, ParameterSpec],
