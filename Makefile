@@ -17,7 +17,7 @@ VENV := .venv
 VENV_PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 SHARE := $(VENV)/share/impact_sim_ros
-EXECUTABLES := impact-sim plant controller recorder
+EXECUTABLES := impact-sim plant controller recorder bridge
 PYTEST_ARGS ?=
 
 # ament_index_python (rclpy, our data files) looks packages up in AMENT_PREFIX_PATH: the venv is

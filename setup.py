@@ -29,6 +29,7 @@ console_scripts = [
     'plant = impact_sim_ros.ros.entry:plant',
     'controller = impact_sim_ros.ros.entry:controller',
     'recorder = impact_sim_ros.ros.entry:recorder',
+    'bridge = impact_sim_ros.ros.entry:bridge',
 ]
 
 setup(

@@ -9,9 +9,9 @@ so that ``except ValueError`` code keeps working.
 """
 
 __all__ = [
-    'AnalysisError', 'ClusterError', 'CommandError', 'DefinitionNotFoundError', 'ImpactSimError',
-    'IntegrationError', 'LogError', 'MessageError', 'ParameterError', 'RecorderError',
-    'ReplayError', 'RunError', 'SweepError', 'UsageError', 'one_line',
+    'AnalysisError', 'BridgeError', 'ClusterError', 'CommandError', 'DefinitionNotFoundError',
+    'ImpactSimError', 'IntegrationError', 'LogError', 'MessageError', 'ParameterError',
+    'RecorderError', 'ReplayError', 'RunError', 'SweepError', 'UsageError', 'one_line',
 ]
 
 
@@ -51,6 +51,10 @@ class AnalysisError(ImpactSimError, ValueError):
 
 class RecorderError(ImpactSimError):
     """The recording cannot go on: the file cannot be created or written."""
+
+
+class BridgeError(ImpactSimError):
+    """The Foxglove bridge cannot serve: its host or port cannot be bound (one line)."""
 
 
 class SweepError(ImpactSimError):

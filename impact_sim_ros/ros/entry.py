@@ -1,5 +1,5 @@
 """
-The console entry points of the nodes (``plant``, ``controller``, ``recorder``).
+The console entry points of the nodes (``plant``, ``controller``, ``recorder``, ``bridge``).
 
 A node takes a second or so to import rclpy, NumPy and the core, and to build itself. A Ctrl-C
 or SIGTERM in that time (a launch stopped at once, a test's stop at a random moment) must end
@@ -38,6 +38,11 @@ def _run(module: str) -> int:
         # Ctrl-C under ros2 launch is two signals, the terminal's and the one launch forwards:
         # the second must not kill an interpreter that is exiting 0 (signals.ignore).
         signals.ignore()
+
+
+def bridge() -> int:
+    """Run the Foxglove bridge node."""
+    return _run('impact_sim_ros.ros.bridge_node')
 
 
 def plant() -> int:
