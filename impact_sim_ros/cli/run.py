@@ -12,9 +12,11 @@ import sys
 
 from impact_sim_ros.cli import add_scenario_arguments, positive_float, scenario_from_args
 from impact_sim_ros.cli.analyze import analyze_log, AnalyzeOptions
-from impact_sim_ros.errors import CommandError, one_line
+from impact_sim_ros.errors import CommandError, one_line, ParameterError
 from impact_sim_ros.orchestration.run import (
-    ANALYSIS_JSON, ANALYSIS_PLOT, run_closed_loop, RunOptions, RunResult, summary)
+    ANALYSIS_JSON, ANALYSIS_PLOT, run_closed_loop, RunOptions, RunResult, summary, ViewOptions)
+from impact_sim_ros.ros.bridge_channels import (
+    check_host, check_port, DEFAULT_HOST, DEFAULT_PORT)
 
 NAME = 'run'
 MODES = ('lockstep', 'realtime')
@@ -32,8 +34,10 @@ run folder receives params.yaml (the scenario the nodes read), states.csv (t [s]
 v1 [m/s], x2 [m], v2 [m/s], fw [N] of every state received), recording.mcap (every message of
 the loop, a ROS 2 bag with metadata.yaml beside it), the analysis of the recording as
 'impact-sim analyze' makes it (printed, analysis.json, analysis.png) and the nodes' output
-(recorder.log, plant.log, controller.log). Needs AMENT_PREFIX_PATH to name the prefix the
-package is installed into; ROS_DOMAIN_ID and the other ROS variables apply as usual."""
+(recorder.log, plant.log, controller.log). --view also starts the live view: the Foxglove
+bridge ('ros2 run impact_sim_ros bridge'), whose URL it prints (ws://localhost:8765 by
+default) for Foxglove to open while the loop runs. Needs AMENT_PREFIX_PATH to name the prefix
+the package is installed into; ROS_DOMAIN_ID and the other ROS variables apply as usual."""
 
 
 def add_parser(subparsers):
@@ -71,6 +75,18 @@ def add_parser(subparsers):
              'new folder runs/YYYYmmdd-HHMMSS-NAME under the current directory, NAME the case '
              'or the parameter file)')
     parser.add_argument(
+        '--view', action='store_true',
+        help='also start the live view: the Foxglove WebSocket bridge, which serves the '
+             "loop's topics (raw CDR with their ros2msg schemas) to a client such as Foxglove; "
+             'prints the URL to open (default ws://localhost:8765)')
+    parser.add_argument(
+        '--view-host', type=_host, default=None, metavar='HOST',
+        help=f'--view: the address the bridge binds (default {DEFAULT_HOST}: this machine '
+             'only; 0.0.0.0: every interface, reachable from the network)')
+    parser.add_argument(
+        '--view-port', type=_port, default=None, metavar='PORT',
+        help=f'--view: the TCP port of the bridge, 1-65535 (default {DEFAULT_PORT})')
+    parser.add_argument(
         '-v', '--verbose', action='store_true',
         help="print the processes' command lines and PIDs, and echo their output")
     return parser
@@ -86,11 +102,42 @@ def _priority(text: str) -> int:
     return value
 
 
+def _host(text: str) -> str:
+    try:
+        return check_host(text, '')
+    except ParameterError:
+        raise argparse.ArgumentTypeError(
+            f'{text!r} must be a host name or an IP address (e.g. 127.0.0.1, localhost, '
+            '0.0.0.0), without spaces') from None
+
+
+def _port(text: str) -> int:
+    try:
+        return check_port(int(text), '', lowest=1)
+    except (ValueError, ParameterError):
+        raise argparse.ArgumentTypeError(
+            f'{text!r} must be a whole number from 1 to 65535') from None
+
+
 def _prog(args) -> str:
     return getattr(args, 'handler_prog', None) or f'impact-sim {NAME}'
 
 
 # -- the verb -----------------------------------------------------------------------------
+
+def view_options(args):
+    """Return the ``ViewOptions`` of ``--view`` (None without it); raise on a stray option."""
+    if not args.view:
+        given = [option for option, value in (('--view-host', args.view_host),
+                                              ('--view-port', args.view_port))
+                 if value is not None]
+        if given:
+            raise CommandError(f'{" and ".join(given)}: only with --view (the live view)')
+        return None
+    defaults = ViewOptions()
+    return ViewOptions(host=args.view_host if args.view_host is not None else defaults.host,
+                       port=args.view_port if args.view_port is not None else defaults.port)
+
 
 def run_options(args) -> RunOptions:
     """Return the options of the run that the parsed arguments ``args`` ask for."""
@@ -98,7 +145,7 @@ def run_options(args) -> RunOptions:
         scenario=scenario_from_args(args), params_file=args.params_file, out=args.out,
         duration=args.duration, mode=args.mode, rate=args.rate,
         realtime_priority=args.realtime_priority, max_command_delay=args.max_command_delay,
-        verbose=args.verbose)
+        verbose=args.verbose, view=view_options(args))
 
 
 def run(args) -> int:

@@ -57,6 +57,9 @@ PLANT_ENDPOINTS = (Endpoint(STATE_TOPIC, 'publisher', 'plant'),
 CONTROLLER_ENDPOINTS = (Endpoint(STATE_TOPIC, 'subscription', 'controller'),
                         Endpoint(COMMAND_TOPIC, 'publisher', 'controller'),
                         Endpoint(DIAGNOSTICS_TOPIC, 'publisher', 'controller'))
+# The bridge creates its /diagnostics publisher once its WebSocket server listens (it holds no
+# subscription until a client subscribes: see impact_sim_ros.ros.bridge_node).
+BRIDGE_ENDPOINTS = (Endpoint(DIAGNOSTICS_TOPIC, 'publisher', 'bridge'),)
 RECORDER_ENDPOINTS = (
     *(Endpoint(topic, 'subscription', 'recorder') for topic in (
         STATE_TOPIC, COMMAND_TOPIC, APPLIED_TOPIC, CLOCK_TOPIC, DIAGNOSTICS_TOPIC,
@@ -126,6 +129,26 @@ def loop_processes(args, scenario, params_path: str) -> List[Process]:
             'min_subscribers': state_subscribers}),
         PLANT_ENDPOINTS)
     return [*before_plant, plant, *after_plant]
+
+
+def _yaml_string(text: str) -> str:
+    """Return ``text`` as a YAML string literal (a host such as '1' must stay a string)."""
+    return "'" + text.replace("'", "''") + "'"
+
+
+def view_processes(host: str, port: int, params_path: str) -> List[Process]:
+    """
+    Return the processes of the live view (``impact-sim run --view``), in their start order.
+
+    They start after the loop's (and so stop before them), and no subscriber of theirs counts
+    in the plant's ``min_subscribers``: the bridge subscribes only while a client watches.
+    """
+    return [
+        Process('bridge', 'bridge',
+                ros_arguments(params_path, {'host': _yaml_string(host), 'port': port}),
+                BRIDGE_ENDPOINTS),
+        # The view's other executables go here, e.g. the scene node (/plant/markers).
+    ]
 
 
 def start_children(processes: List[Process], folder: str, verbose: bool) -> List[Child]:

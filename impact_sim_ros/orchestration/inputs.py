@@ -135,3 +135,47 @@ def default_run_folder(name: str) -> str:
         number += 1
         folder = f'{base}-{number}'
     return folder
+
+
+def check_view_address(host: str, port: int) -> None:
+    """
+    Check that the live view's WebSocket server can bind ``host``:``port``, before any start.
+
+    The bridge would fail on its own (one line in its log, and the run stops), but only after
+    the loop started; a bind tried here first names the option at fault at once. The socket is
+    closed at once again (the bridge binds with SO_REUSEADDR, as this check does).
+
+    Raises
+    ------
+    CommandError
+        ``--view-host`` for a name that does not resolve or is no address of this machine,
+        ``--view-port`` for a port in use or refused.
+
+    """
+    import errno
+    import socket
+
+    try:
+        infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)
+    except (socket.gaierror, UnicodeError) as error:
+        raise CommandError(f'--view-host {host}: cannot be resolved to an address '
+                           f'({getattr(error, "strerror", None) or error}): give a host name '
+                           'or an IP address of this machine (e.g. 127.0.0.1, 0.0.0.0)') from None
+    family, kind, protocol, _, address = infos[0]
+    with socket.socket(family, kind, protocol) as probe:
+        probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            probe.bind(address)
+        except OSError as error:
+            reason = error.strerror or str(error)
+            if error.errno == errno.EADDRINUSE:
+                raise CommandError(f'--view-port {port}: already in use on {host} ({reason}): '
+                                   'stop what serves there or choose another port') from None
+            if error.errno == errno.EADDRNOTAVAIL:
+                raise CommandError(f'--view-host {host}: not an address of this machine '
+                                   f'({reason})') from None
+            if error.errno == errno.EACCES:
+                raise CommandError(f'--view-port {port}: refused ({reason}): ports below 1024 '
+                                   'need privileges, choose another') from None
+            raise CommandError(f'--view-host {host} --view-port {port}: cannot be bound '
+                               f'({reason})') from None

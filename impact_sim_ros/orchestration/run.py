@@ -1,5 +1,5 @@
 """
-The run of ``impact-sim run``: the ROS 2 closed loop, recorded, as three processes.
+The run of ``impact-sim run``: the ROS 2 closed loop, recorded, as three processes (and the view).
 
 The processes are the executables that ``ros2 run impact_sim_ros <exe>`` starts, found the
 same way: ``<prefix>/lib/impact_sim_ros/<exe>``, the prefix from the ament index (so
@@ -16,7 +16,9 @@ Start sequence (``impact_sim_ros.orchestration``: ``start_children``, ``wait_unt
 3. The processes of ``loop_processes`` start in that order: the recorder (writing
    ``recording.mcap`` into the run folder), the plant, the controller. The plant starts paused
    (``start_paused:=true``) and, in lockstep, with ``min_subscribers`` = every
-   ``/plant/state`` subscriber of the run, this node and the recorder included.
+   ``/plant/state`` subscriber of the run, this node and the recorder included. With ``view``
+   (``--view``) the live view's processes (``view_processes``: the Foxglove bridge) start
+   after them.
 4. Ready: every process is alive, the endpoints each one lists in ``ready`` are in the ROS
    graph (see ``missing_endpoints``, ``impact_sim_ros.orchestration.closed_loop``), this node's
    subscription is matched to the plant, ``/plant/pause`` is served, and no second plant or
@@ -25,6 +27,8 @@ Start sequence (``impact_sim_ros.orchestration``: ``start_children``, ``wait_unt
    their publishers (see ``impact_sim_ros.ros.recorder_node``); the plant's and the
    controller's ``/diagnostics`` publishers are listed too, so that one whose node name is not
    known yet cannot stand in for the recorder's.
+   The bridge is ready once its WebSocket server listens (its ``/diagnostics`` publisher);
+   its URL is then printed (``view:``).
 5. ``/plant/pause false`` starts the loop. In lockstep the plant then also waits until it has
    matched ``min_subscribers`` state subscribers itself, so no subscriber misses state 0.
 
@@ -60,10 +64,12 @@ from impact_sim_ros.errors import CommandError, RunError
 from impact_sim_ros.model.scenario import Scenario
 from impact_sim_ros.orchestration.closed_loop import (
     follow, Interrupted, loop_processes, RECORDING_FILE, resume_plant, start_children,
-    wait_until_ready)
-from impact_sim_ros.orchestration.inputs import check_domain_id, default_run_folder, prepare_output
+    view_processes, wait_until_ready)
+from impact_sim_ros.orchestration.inputs import (
+    check_domain_id, check_view_address, default_run_folder, prepare_output)
 from impact_sim_ros.orchestration.processes import Child, find_executable, stop_children
 from impact_sim_ros.orchestration.progress import ProgressLine
+from impact_sim_ros.ros.bridge_channels import DEFAULT_HOST, DEFAULT_PORT, view_url
 from impact_sim_ros.ros.monitor import Monitor
 from impact_sim_ros.signals import StopSignals
 
@@ -72,7 +78,31 @@ STATES_FILE = 'states.csv'
 ANALYSIS_JSON = 'analysis.json'
 ANALYSIS_PLOT = 'analysis.png'
 EXECUTABLES = ('recorder', 'plant', 'controller')
+# Those of --view (closed_loop.view_processes starts them).
+VIEW_EXECUTABLES = ('bridge',)
 CSV_HEADER = ('t', 'x1', 'v1', 'x2', 'v2', 'fw')
+
+
+class ViewOptions(NamedTuple):
+    """
+    The live view of a run (``impact-sim run --view``): where its WebSocket server listens.
+
+    Attributes
+    ----------
+    host : str
+        The address the bridge binds (default 127.0.0.1: this machine only).
+    port : int
+        Its TCP port (default 8765).
+
+    """
+
+    host: str = DEFAULT_HOST
+    port: int = DEFAULT_PORT
+
+    @property
+    def url(self) -> str:
+        """Return the URL a viewer on this machine opens (``ws://localhost:8765``)."""
+        return view_url(self.host, self.port)
 
 
 class RunOptions(NamedTuple):
@@ -98,6 +128,8 @@ class RunOptions(NamedTuple):
         The plant's freshness limit [s]; None: the plant parameter's default.
     verbose : bool
         Print the processes' command lines and PIDs and echo their output.
+    view : ViewOptions or None
+        Start the live view's processes (the Foxglove bridge) beside the loop; None: none.
 
     """
 
@@ -110,6 +142,7 @@ class RunOptions(NamedTuple):
     realtime_priority: int = 0
     max_command_delay: Optional[float] = None
     verbose: bool = False
+    view: Optional[ViewOptions] = None
 
 
 class RunResult(NamedTuple):
@@ -281,12 +314,17 @@ def run_closed_loop(options: RunOptions) -> RunResult:
 
     """
     check_domain_id()
+    view = options.view
+    if view is not None:
+        check_view_address(view.host, view.port)
     # Every executable before anything is written or started: a wrong environment fails here.
-    for executable in EXECUTABLES:
+    for executable in EXECUTABLES + (VIEW_EXECUTABLES if view is not None else ()):
         find_executable(executable)
     folder = _run_folder(options, options.scenario.name)
     params_path = _write_params(options, options.scenario, folder)
     processes = loop_processes(options, options.scenario, os.path.abspath(params_path))
+    if view is not None:
+        processes += view_processes(view.host, view.port, os.path.abspath(params_path))
     print(f'run folder:     {folder}', file=sys.stderr, flush=True)
     monitor, children, failure, interrupted = _supervise(options, processes, folder)
     states_path = os.path.join(folder, STATES_FILE)
@@ -322,6 +360,9 @@ def _supervise(options: RunOptions, processes, folder: str) -> tuple:
             monitor = Monitor(context, options.rate)
             children = start_children(processes, folder, options.verbose)
             waited = wait_until_ready(monitor, processes, children, signals)
+            if options.view is not None:
+                print(f'view:           {options.view.url} (Foxglove: Open connection, '
+                      'Foxglove WebSocket)', file=sys.stderr, flush=True)
             resume_plant(monitor, children, signals)
             print(f'started:        {", ".join(child.name for child in children)} ready '
                   f'after {waited:.2f} s; loop running ({options.mode}, {options.rate:g} Hz)',
