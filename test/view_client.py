@@ -1,0 +1,231 @@
+"""
+A real Foxglove WebSocket client for the tests: ``foxglove_client/client.cjs`` under Node.
+
+The client is ``@foxglove/ws-protocol`` 0.8's ``FoxgloveClient`` over the ``ws`` package,
+installed by ``foxglove_client/install.sh`` into a cache outside the clone (``.ci/run`` does
+it; the tests skip, saying so, when node or the modules are absent). ``ViewClient`` drives one
+connection: commands go to the script's stdin, its events (JSON lines) are read by a thread
+into ``events``; every wait polls them with a deadline, calling ``idle`` in between (a test's
+probe node spins there). The process is stopped by its id
+(SIGKILL of its pid) when the test leaves the ``with`` block, also on failure.
+
+``decode(channel, data)`` decodes a message with the schema the channel advertised (mcap_ros2's
+decoder generated from that ``ros2msg`` text), so a test also proves the schema complete.
+"""
+
+import base64
+import json
+import os
+import shutil
+import signal
+import subprocess
+import threading
+import time
+from typing import Callable, Dict, List, NamedTuple, Optional
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+CLIENT_DIR = os.path.join(HERE, 'foxglove_client')
+SCRIPT = os.path.join(CLIENT_DIR, 'client.cjs')
+INSTALL = os.path.join(CLIENT_DIR, 'install.sh')
+MODULES_VARIABLE = 'IMPACT_SIM_FOXGLOVE_CLIENT_DIR'
+
+
+def install_dir() -> str:
+    """Return where install.sh puts the client's node_modules (the same rule as install.sh)."""
+    configured = os.environ.get(MODULES_VARIABLE)
+    if configured:
+        return configured
+    cache = os.environ.get('XDG_CACHE_HOME') or os.path.join(os.path.expanduser('~'), '.cache')
+    return os.path.join(cache, 'impact_sim_ros', 'foxglove-client')
+
+
+def missing() -> Optional[str]:
+    """Return why the Node client cannot run here, or None."""
+    if shutil.which('node') is None:
+        return 'node is not on PATH (the Foxglove client tests need Node.js and npm)'
+    modules = os.path.join(install_dir(), 'node_modules')
+    for package in ('@foxglove/ws-protocol', 'ws'):
+        if not os.path.isfile(os.path.join(modules, package, 'package.json')):
+            return (f'{package} is not installed in {modules}: run '
+                    f'test/foxglove_client/install.sh (as .ci/run does)')
+    return None
+
+
+class Message(NamedTuple):
+    log_time: int
+    data: bytes
+    arrival: float  # time.monotonic() in the test process
+
+
+class ViewClient:
+    """One connection of the Node client to ``url``; a context manager that kills it at exit."""
+
+    def __init__(self, url: str, log_dir: str, name: str = 'client',
+                 idle: Optional[Callable[[], None]] = None):
+        self.url = url
+        # What a wait does between two looks: by default sleep; a test with a probe node must
+        # spin it instead (Harness: its queues would overflow at the loop's rate).
+        self.idle = idle or (lambda: time.sleep(0.01))
+        self.log_path = os.path.join(log_dir, f'{name}.log')
+        self.events: List[dict] = []
+        self.lock = threading.Lock()
+        env = dict(os.environ, NODE_PATH=os.path.join(install_dir(), 'node_modules'))
+        with open(self.log_path, 'ab') as log:
+            self.process = subprocess.Popen(
+                ['node', SCRIPT, url], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                stderr=log, env=env)
+        self.pid = self.process.pid
+        self.reader = threading.Thread(target=self._read, daemon=True, name=f'{name}-reader')
+        self.reader.start()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc_info):
+        self.kill()
+        return False
+
+    def _read(self) -> None:
+        for line in self.process.stdout:
+            event = json.loads(line)
+            event['arrival'] = time.monotonic()
+            with self.lock:
+                self.events.append(event)
+
+    # -- commands --
+
+    def send(self, **command) -> None:
+        self.process.stdin.write((json.dumps(command) + '\n').encode())
+        self.process.stdin.flush()
+
+    def subscribe(self, topic: str, timeout: float = 20.0) -> int:
+        """Subscribe to the channel of ``topic`` once advertised; return the subscription id."""
+        channel = self.wait_channel(topic, timeout)
+        self.send(op='subscribe', channel=channel['id'])
+        event = self.wait_event(lambda event: event['event'] == 'subscribed'
+                                and event['channel'] == channel['id'], timeout,
+                                f'the subscription to {topic}')
+        return event['subscription']
+
+    def unsubscribe(self, subscription: int) -> float:
+        """Unsubscribe; return time.monotonic() when the request went out."""
+        self.send(op='unsubscribe', subscription=subscription)
+        return time.monotonic()
+
+    def send_text(self, text: str) -> None:
+        self.send(op='send_text', text=text)
+
+    def send_binary(self, data: bytes) -> None:
+        self.send(op='send_binary', hex=data.hex())
+
+    def close(self) -> None:
+        """Close the connection cleanly (a close frame)."""
+        self.send(op='close')
+
+    def drop(self) -> None:
+        """Cut the TCP connection without a close frame, as a crashed viewer would."""
+        self.send(op='drop')
+
+    def kill(self) -> None:
+        """Stop the process by its id (SIGKILL) and reap it."""
+        if self.process.poll() is None:
+            os.kill(self.pid, signal.SIGKILL)
+        self.process.wait()
+        self.reader.join(timeout=2.0)
+        self.process.stdout.close()
+        if self.process.stdin:
+            try:
+                self.process.stdin.close()
+            except BrokenPipeError:
+                pass
+
+    # -- what came --
+
+    def snapshot(self) -> List[dict]:
+        with self.lock:
+            return list(self.events)
+
+    def log(self) -> str:
+        try:
+            with open(self.log_path, encoding='utf-8', errors='replace') as stream:
+                return stream.read()[-3000:]
+        except OSError:
+            return ''
+
+    def wait_event(self, predicate: Callable[[dict], bool], timeout: float, what: str) -> dict:
+        """Return the first event that satisfies ``predicate``; fail after ``timeout`` s."""
+        deadline = time.monotonic() + timeout
+        checked = 0
+        while True:
+            events = self.snapshot()
+            for event in events[checked:]:
+                if predicate(event):
+                    return event
+            checked = len(events)
+            if time.monotonic() > deadline or self.process.poll() is not None:
+                if self.process.poll() is not None:
+                    # Events the reader had not taken yet.
+                    self.reader.join(timeout=2.0)
+                    for event in self.snapshot()[checked:]:
+                        if predicate(event):
+                            return event
+                raise AssertionError(
+                    f'{self.url}: timed out after {timeout:g} s waiting for {what} (client '
+                    f'exit code {self.process.poll()}); last events '
+                    f'{[event["event"] for event in events[-10:]]}\n{self.log()}')
+            self.idle()
+
+    def channels(self) -> Dict[str, dict]:
+        """Return the channels advertised and not withdrawn, by topic."""
+        by_id: Dict[int, dict] = {}
+        for event in self.snapshot():
+            if event['event'] == 'advertise':
+                by_id.update({channel['id']: channel for channel in event['channels']})
+            elif event['event'] == 'unadvertise':
+                for channel_id in event['channels']:
+                    by_id.pop(channel_id, None)
+        return {channel['topic']: channel for channel in by_id.values()}
+
+    def wait_channel(self, topic: str, timeout: float = 20.0) -> dict:
+        deadline = time.monotonic() + timeout
+        while True:
+            channel = self.channels().get(topic)
+            if channel is not None:
+                return channel
+            if time.monotonic() > deadline or self.process.poll() is not None:
+                raise AssertionError(f'{self.url}: no channel {topic} advertised after '
+                                     f'{timeout:g} s; have {sorted(self.channels())}\n'
+                                     f'{self.log()}')
+            self.idle()
+
+    def messages(self, subscription: int) -> List[Message]:
+        return [Message(int(event['logTime']), base64.b64decode(event['data']),
+                        event['arrival'])
+                for event in self.snapshot()
+                if event['event'] == 'message' and event['subscription'] == subscription]
+
+    def wait_messages(self, subscription: int, count: int, timeout: float = 20.0
+                      ) -> List[Message]:
+        deadline = time.monotonic() + timeout
+        while True:
+            messages = self.messages(subscription)
+            if len(messages) >= count:
+                return messages
+            if time.monotonic() > deadline or self.process.poll() is not None:
+                raise AssertionError(f'{self.url}: {len(messages)} of {count} messages on '
+                                     f'subscription {subscription} after {timeout:g} s\n'
+                                     f'{self.log()}')
+            self.idle()
+
+
+_decoders: Dict[tuple, Callable] = {}
+
+
+def decode(channel: dict, data: bytes):
+    """Decode ``data`` with the ``ros2msg`` schema that ``channel`` advertised."""
+    from mcap_ros2._dynamic import generate_dynamic
+
+    key = (channel['schemaName'], channel['schema'])
+    if key not in _decoders:
+        _decoders[key] = generate_dynamic(channel['schemaName'], channel['schema'])
+    return _decoders[key][channel['schemaName']](data)
