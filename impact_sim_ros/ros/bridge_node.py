@@ -20,6 +20,8 @@ the loop). Built on the official ``foxglove-sdk``; it serves as the C++ foxglove
   a group the executor never waits on (as the recorder's, ``support.PolledGroup``): a slow
   bridge or client drops samples of its own, the loop's writers never wait for it. Each
   client's queue in the server holds at most ``message_backlog`` messages (oldest dropped).
+  The server's listener only books a change and wakes the executor (a guard condition); the
+  poll timer runs only while some topic is subscribed.
 
 Ready once the server listens: it then creates its ``/diagnostics`` publisher (what
 ``impact-sim run --view`` waits for) and logs the URL. The server binds ``host`` (default
@@ -82,16 +84,25 @@ def _available(type_name: str) -> str:
 
 
 class _Listener:
-    """The server's listener (``foxglove.websocket.ServerListener``): called on its threads."""
+    """
+    The server's listener (``foxglove.websocket.ServerListener``): called on its threads.
 
-    def __init__(self, book: SubscriptionBook):
+    It only books the change and wakes the executor (``changed``, a guard condition's
+    ``trigger``, which any thread may call): ROS entities are created and destroyed on the
+    executor's thread alone.
+    """
+
+    def __init__(self, book: SubscriptionBook, changed):
         self.book = book
+        self.changed = changed
 
     def on_subscribe(self, client, channel) -> None:
         self.book.subscribe(client.id, channel.id)
+        self.changed()
 
     def on_unsubscribe(self, client, channel) -> None:
         self.book.unsubscribe(client.id, channel.id)
+        self.changed()
 
 
 class _Served:
@@ -121,10 +132,16 @@ class BridgeNode(DeclaredTypes, Node):
         self.by_key: Dict[tuple, int] = {}
         self.group = PolledGroup()
         self.context_fg = foxglove.Context()
+        # Woken by the listener; polled only while some topic is subscribed, so that a bridge
+        # nobody watches costs two graph reads a second and nothing else.
+        self.wake = self.create_guard_condition(self.reconcile)
+        steady = Clock(clock_type=ClockType.STEADY_TIME)
+        self.poll_timer = self.create_timer(POLL_PERIOD, self.poll, clock=steady)
+        self.poll_timer.cancel()
         try:
             self.server = foxglove.start_server(
                 name=f'impact_sim_ros {self.get_fully_qualified_name()}', host=self.host,
-                port=values['port'], server_listener=_Listener(self.book),
+                port=values['port'], server_listener=_Listener(self.book, self._wake),
                 context=self.context_fg, message_backlog_size=values['message_backlog'])
         except Exception as error:  # noqa: B902 - the SDK raises RuntimeError (FoxgloveError)
             raise BridgeError(f'cannot serve on host {self.host!r}, port {values["port"]}: '
@@ -135,10 +152,8 @@ class BridgeNode(DeclaredTypes, Node):
             lambda parameters: validate_change(parameters, SPEC_BY_NAME,
                                                describe=self.describe_parameter))
         self.add_post_set_parameters_callback(self._apply_parameters)
-        steady = Clock(clock_type=ClockType.STEADY_TIME)
         self.graph_timer = self.create_timer(values['graph_period'], self.update_channels,
                                              clock=steady)
-        self.create_timer(POLL_PERIOD, self.poll, clock=steady)
         self.create_timer(DIAGNOSTICS_PERIOD, self._publish_diagnostics, clock=steady)
         self.update_channels()
         # Ready: the server listens (impact-sim run --view waits for this publisher).
@@ -177,6 +192,8 @@ class BridgeNode(DeclaredTypes, Node):
             self.served[channel.id()] = _Served(spec, channel)
             self.by_key[spec.key] = channel.id()
             self.get_logger().info(f'advertised {spec.topic} ({spec.type_name})')
+        if removed:
+            self.reconcile()
 
     # -- subscriptions and messages -------------------------------------------------------
 
@@ -201,6 +218,12 @@ class BridgeNode(DeclaredTypes, Node):
     def _never_called(data, info=None):
         """Stand in for a callback: the executor never runs those of polled subscriptions."""
 
+    def _wake(self) -> None:
+        try:
+            self.wake.trigger()
+        except Exception:  # noqa: B902 - the node is being destroyed: nothing to wake
+            pass
+
     def reconcile(self) -> None:
         """Hold a ROS subscription exactly for the channels some client subscribes to."""
         wanted = self.book.wanted()
@@ -209,10 +232,14 @@ class BridgeNode(DeclaredTypes, Node):
                 self._subscribe(served)
             elif channel_id not in wanted and served.subscription is not None:
                 self._unsubscribe(served)
+        if any(served.subscription is not None for served in self.served.values()):
+            if self.poll_timer.is_canceled():
+                self.poll_timer.reset()
+        elif not self.poll_timer.is_canceled():
+            self.poll_timer.cancel()
 
     def poll(self) -> int:
-        """Apply the clients' subscriptions, then forward each message waiting; return how many."""
-        self.reconcile()
+        """Forward every message waiting on the subscriptions; return how many."""
         total = 0
         now_ns = time.time_ns
         for served in self.served.values():
