@@ -61,7 +61,7 @@ class ViewClient:
     """One connection of the Node client to ``url``; a context manager that kills it at exit."""
 
     def __init__(self, url: str, log_dir: str, name: str = 'client',
-                 idle: Optional[Callable[[], None]] = None):
+                 idle: Optional[Callable[[], None]] = None, count_only: bool = False):
         self.url = url
         # What a wait does between two looks: by default sleep; a test with a probe node must
         # spin it instead (Harness: its queues would overflow at the loop's rate).
@@ -72,7 +72,8 @@ class ViewClient:
         env = dict(os.environ, NODE_PATH=os.path.join(install_dir(), 'node_modules'))
         with open(self.log_path, 'ab') as log:
             self.process = subprocess.Popen(
-                ['node', SCRIPT, url], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                ['node', SCRIPT, url, *(['--count-only'] if count_only else [])],
+                stdin=subprocess.PIPE, stdout=subprocess.PIPE,
                 stderr=log, env=env)
         self.pid = self.process.pid
         self.reader = threading.Thread(target=self._read, daemon=True, name=f'{name}-reader')
@@ -118,6 +119,27 @@ class ViewClient:
     def send_binary(self, data: bytes) -> None:
         self.send(op='send_binary', hex=data.hex())
 
+    def counts(self, timeout: float = 10.0) -> Dict[int, int]:
+        """Return the messages received so far per subscription (also with ``count_only``)."""
+        asked = len(self.snapshot())
+        try:
+            closed = any(event['event'] == 'close' for event in self.snapshot())
+            if not closed:
+                self.send(op='stats')
+        except BrokenPipeError:
+            closed = True
+        if closed or self.process.poll() is not None:
+            # Closed: the counts it wrote out at the close are the last.
+            self.process.wait(timeout)
+            self.reader.join(timeout=2.0)
+            stats = [event for event in self.snapshot() if event['event'] == 'stats']
+            if not stats:
+                raise AssertionError(f'{self.url}: the client ended without its counts')
+            return {int(key): value for key, value in stats[-1]['messages'].items()}
+        event = self.wait_event(lambda event: event['event'] == 'stats', timeout, 'the counts',
+                                start=asked)
+        return {int(key): value for key, value in event['messages'].items()}
+
     def close(self) -> None:
         """Close the connection cleanly (a close frame)."""
         self.send(op='close')
@@ -152,10 +174,11 @@ class ViewClient:
         except OSError:
             return ''
 
-    def wait_event(self, predicate: Callable[[dict], bool], timeout: float, what: str) -> dict:
-        """Return the first event that satisfies ``predicate``; fail after ``timeout`` s."""
+    def wait_event(self, predicate: Callable[[dict], bool], timeout: float, what: str,
+                   start: int = 0) -> dict:
+        """Return the first event from index ``start`` on that satisfies ``predicate``."""
         deadline = time.monotonic() + timeout
-        checked = 0
+        checked = start
         while True:
             events = self.snapshot()
             for event in events[checked:]:

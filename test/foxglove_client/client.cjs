@@ -1,7 +1,7 @@
 #!/usr/bin/env node
 // A Foxglove WebSocket protocol client for the tests (test/foxglove_client.py drives it).
 //
-// Usage: node client.cjs URL
+// Usage: node client.cjs URL [--count-only]
 // It connects with @foxglove/ws-protocol's FoxgloveClient over the `ws` package, offering both
 // names of protocol v1: foxglove-sdk's server accepts only `foxglove.sdk.v1`, and this client
 // library speaks `foxglove.websocket.v1` (the same protocol). Not `foxglove.sdk.v1.1`: client
@@ -14,6 +14,9 @@
 //   {"op": "send_binary", "hex": "..."}       a raw binary frame
 //   {"op": "close"}                           a clean close (close frame), then exit
 //   {"op": "drop"}                            the TCP connection cut without a close frame
+//   {"op": "stats"}                           -> {"event": "stats", "messages": {ID: count}}
+// With --count-only the messages are counted per subscription, not written out (a viewer's
+// load without the cost of passing every message on, for the benchmark).
 // Events, one JSON object a line on stdout: open (with the protocol the server chose),
 // serverInfo, advertise (the channels with their schemas), unadvertise, status, message
 // (channel, subscription, logTime in ns as a string, data in base64), close, error.
@@ -31,6 +34,8 @@ function emit(event) {
 }
 
 const url = process.argv[2];
+const countOnly = process.argv.includes('--count-only');
+const counts = {};
 if (!url) {
   process.stderr.write('usage: node client.cjs URL\n');
   process.exit(2);
@@ -50,6 +55,7 @@ client.on('open', () => {
 });
 client.on('error', (error) => emit({ event: 'error', message: String(error && error.message) }));
 client.on('close', (event) => {
+  emit({ event: 'stats', messages: counts });
   emit({ event: 'close', code: event.code, reason: String(event.reason || '') });
   process.exit(0);
 });
@@ -68,6 +74,10 @@ client.on('unadvertise', (ids) => {
   emit({ event: 'unadvertise', channels: ids });
 });
 client.on('message', ({ subscriptionId, timestamp, data }) => {
+  counts[subscriptionId] = (counts[subscriptionId] || 0) + 1;
+  if (countOnly) {
+    return;
+  }
   const bytes = Buffer.from(data.buffer, data.byteOffset, data.byteLength);
   emit({ event: 'message', subscription: subscriptionId, logTime: timestamp.toString(),
          data: bytes.toString('base64') });
@@ -102,6 +112,9 @@ function run(line) {
       break;
     case 'drop':
       ws.terminate();
+      break;
+    case 'stats':
+      emit({ event: 'stats', messages: counts });
       break;
     default:
       emit({ event: 'error', message: `unknown op: ${command.op}` });
