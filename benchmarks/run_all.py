@@ -91,6 +91,9 @@ TARGETS: Tuple[Target, ...] = (
     Target('sweep.scaling_2_vs_1_workers', '>=', 1.8, 'sweep 2 workers >= 1.8 x 1 worker'),
     Target('sweep.dask_overhead_vs_loop', '<=', 0.05, 'sweep Dask overhead <= 5 % per point'),
     Target('sweep.tables_identical', '>=', 1, 'sweep tables identical'),
+    # The live view (bench_view): the realtime loop's period p99 and command delay p99 with
+    # the bridge, and with a subscribed client, change no more than its own baseline did.
+    Target('view.*_within_noise', '>=', 1, 'view: no change beyond noise'),
 )
 
 

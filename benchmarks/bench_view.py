@@ -1,0 +1,244 @@
+"""
+View benchmark: what watching the loop live costs the 1 kHz realtime loop, and the bridge's CPU.
+
+``run()`` returns figures named ``view.*``, all from one run of ``impact-sim run --case 3
+--mode realtime --duration DURATION`` per scenario (recorder, plant, controller as processes,
+exactly what a user starts), in this order:
+
+- ``none``: the baseline, no view;
+- ``view``: ``--view``, the Foxglove bridge beside the loop (and the ``scene`` node: started by
+  ``--view`` once ``orchestration.closed_loop.view_processes`` lists it, else by this benchmark
+  if its executable is found; when it is not, that is printed and ``view.scene`` is 0); no
+  client, so the bridge holds no ROS subscription;
+- ``client``: the same, with a Foxglove WebSocket client (test/view_client.py: the Node client
+  of the tests, counting messages only) subscribed to every loop topic and to the scene's
+  topics if advertised, for the whole run: the bridge then holds a DDS reader on each;
+- ``none_again``: the baseline once more: its ratio to the first is the noise of this machine.
+
+Per scenario, from the recording: ``period_p99_ms`` and ``late_ticks`` (the plant's own
+account of its 1 kHz timer over the run, its last ``/diagnostics``), ``command_delay_p50_ms``
+and ``_p99_ms`` (the age of the state each tick's command answered, ``/plant/applied``), and
+with the view ``bridge_cpu_share`` (CPU seconds of the bridge over the wall time of the loop,
+from /proc, ``orchestration.processes.cpu_seconds``), with the client ``client_messages`` and
+``client_cpu_share``. Ratios against the first baseline of the same run:
+``view.<scenario>.period_p99_ratio`` and ``.command_delay_p99_ratio``; the target is no change
+beyond noise: ``view.noise.<figure>_ratio_band`` is how far the baseline itself moved
+(``none_again``'s ratio or its inverse, at least 1.1), and
+``view.<scenario>.<figure>_within_noise`` is 1 when the ratio is within it. The load average
+before each scenario is reported (``view.<scenario>.load_1min``): the 2 cores may be shared.
+Run alone with
+``.venv/bin/python benchmarks/run_all.py --only view`` (about 2 minutes).
+"""
+
+import json
+import os
+import re
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from typing import Dict, List, Optional
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+ROOT = os.path.dirname(HERE)
+TESTS = os.path.join(ROOT, 'test')
+DURATION = 20.0
+RUN_TIMEOUT = 120.0
+SCENARIOS = ('none', 'view', 'client', 'none_again')
+SCENE_EXECUTABLE = 'scene'
+SCENE_TOPICS = ('/plant/markers', '/plant/energy')
+CPU_SAMPLE_PERIOD = 0.2
+# The smallest noise band of a ratio: 10 % either way.
+NOISE_FLOOR = 0.1
+STARTED = re.compile(r'^started (\w+) \(pid (\d+)\)', re.MULTILINE)
+
+
+class BenchError(RuntimeError):
+    """A scenario could not be measured."""
+
+
+def _free_port() -> int:
+    import socket
+    with socket.socket() as probe:
+        probe.bind(('127.0.0.1', 0))
+        return probe.getsockname()[1]
+
+
+class CpuWatch(threading.Thread):
+    """Sample a process's CPU seconds from a start event on, until it exits or is stopped."""
+
+    def __init__(self):
+        super().__init__(daemon=True)
+        self.pid: Optional[int] = None
+        self.first = None  # (wall, cpu)
+        self.last = None
+        self.stopping = threading.Event()
+
+    def run(self) -> None:
+        from impact_sim_ros.orchestration.processes import cpu_seconds
+        while not self.stopping.wait(CPU_SAMPLE_PERIOD):
+            if self.pid is None:
+                continue
+            cpu = cpu_seconds(self.pid)
+            if cpu != cpu:  # nan: the process is gone
+                return
+            sample = (time.monotonic(), cpu)
+            self.first = self.first or sample
+            self.last = sample
+
+    def share(self) -> float:
+        if self.first is None or self.last is None or self.last[0] <= self.first[0]:
+            return float('nan')
+        return (self.last[1] - self.first[1]) / (self.last[0] - self.first[0])
+
+
+def _scene_beside_view() -> Optional[bool]:
+    """Return True if --view starts the scene, False if this benchmark must, None if absent."""
+    from impact_sim_ros.errors import CommandError
+    from impact_sim_ros.orchestration.closed_loop import view_processes
+    from impact_sim_ros.orchestration.processes import find_executable
+
+    if any(process.executable == SCENE_EXECUTABLE
+           for process in view_processes('127.0.0.1', 8765, 'params.yaml')):
+        return True
+    try:
+        find_executable(SCENE_EXECUTABLE)
+    except CommandError:
+        return None
+    return False
+
+
+def scenario(folder: str, name: str, scene: Optional[bool]) -> Dict[str, float]:
+    """Measure the scenario ``name`` (one of ``SCENARIOS``); return its figures."""
+    from bench_realtime import _environment, _impact_sim, _plant_diagnostics
+    import numpy as np
+
+    from impact_sim_ros.bag.reader import read_log
+    from impact_sim_ros.orchestration.processes import Child, cpu_seconds, find_executable
+
+    view = name in ('view', 'client')
+    out = os.path.join(folder, name)
+    port = _free_port()
+    command = [_impact_sim(), 'run', '--case', '3', '--mode', 'realtime', '--duration',
+               repr(DURATION), '--out', out, '--verbose']
+    if view:
+        command += ['--view', '--view-port', str(port)]
+    env = _environment()
+    key = f'view.{name}.'
+    figures: Dict[str, float] = {key + 'load_1min': os.getloadavg()[0]}
+    lines: List[str] = []
+    bridge_cpu = CpuWatch()
+    client_cpu = CpuWatch()
+    client = None
+    scene_child = None
+    counts = {}
+    process = subprocess.Popen(command, env=env, stdout=subprocess.DEVNULL,
+                               stderr=subprocess.PIPE, text=True)
+    reader = threading.Thread(target=lambda: lines.extend(process.stderr), daemon=True)
+    reader.start()
+    try:
+        if view:
+            bridge_cpu.start()
+            deadline = time.monotonic() + 60.0
+            # The loop runs from the 'started:' line on; the bridge's start-up is not counted.
+            while not any(line.startswith('started:') for line in lines):
+                if process.poll() is not None or time.monotonic() > deadline:
+                    raise BenchError(f'{name}: the run did not start: {"".join(lines)[-800:]}')
+                time.sleep(0.02)
+            pids = {match[0]: int(match[1]) for match in STARTED.findall(''.join(lines))}
+            bridge_cpu.pid = pids['bridge']
+            if scene is False:
+                scene_child = Child('scene', [find_executable(SCENE_EXECUTABLE)],
+                                    os.path.join(folder, f'{name}-scene.log'), env=env)
+        if name == 'client':
+            sys.path.insert(0, TESTS)
+            import view_client
+            reason = view_client.missing()
+            if reason:
+                raise BenchError(f'client: {reason}')
+            client = view_client.ViewClient(f'ws://localhost:{port}', folder, 'bench-client',
+                                            count_only=True)
+            topics = ['/plant/state', '/controller/command', '/plant/applied', '/clock',
+                      '/diagnostics']
+            subscriptions = {topic: client.subscribe(topic) for topic in topics}
+            for topic in SCENE_TOPICS:
+                if topic in client.channels():
+                    subscriptions[topic] = client.subscribe(topic)
+            client_cpu.pid = client.pid
+            client_cpu.start()
+        code = process.wait(timeout=RUN_TIMEOUT)
+        if client is not None:
+            counts = client.counts()
+    finally:
+        bridge_cpu.stopping.set()
+        client_cpu.stopping.set()
+        if process.poll() is None:
+            process.kill()
+            process.wait()
+        if client is not None:
+            client.kill()
+        if scene_child is not None:
+            figures[key + 'scene_cpu_s'] = cpu_seconds(scene_child.pid)
+            scene_child.stop()
+            scene_child.close()
+        reader.join(timeout=5.0)
+    recording = os.path.join(out, 'recording.mcap')
+    if code != 0 or not os.path.exists(recording):
+        raise BenchError(f'{name}: exit {code}: {"".join(lines)[-800:]}')
+    log = read_log(recording)
+    delays = log.applied.delay_s[np.isfinite(log.applied.delay_s)]
+    figures.update({
+        key + 'command_delay_p50_ms': float(np.percentile(delays, 50)) * 1e3,
+        key + 'command_delay_p99_ms': float(np.percentile(delays, 99)) * 1e3,
+        key + 'ticks': len(log.states) - 1,
+    })
+    values = _plant_diagnostics(recording)
+    if values:
+        figures[key + 'period_p99_ms'] = float(values['run_period_p99_s']) * 1e3
+        figures[key + 'late_ticks'] = int(values['late_ticks'])
+    if view:
+        figures[key + 'bridge_cpu_share'] = bridge_cpu.share()
+    if client is not None:
+        figures[key + 'client_messages'] = sum(counts.values())
+        figures[key + 'client_cpu_share'] = client_cpu.share()
+    return figures
+
+
+def run() -> Dict[str, float]:
+    """Measure every scenario (about 2 minutes)."""
+    if HERE not in sys.path:
+        sys.path.insert(0, HERE)
+    scene = _scene_beside_view()
+    if scene is None:
+        print(f'bench_view: no {SCENE_EXECUTABLE!r} executable: the view measured is the '
+              'bridge alone', file=sys.stderr)
+    figures: Dict[str, float] = {'view.scene': int(scene is not None)}
+    with tempfile.TemporaryDirectory(prefix='bench_view-') as folder:
+        for name in SCENARIOS:
+            try:
+                figures.update(scenario(folder, name, scene))
+            except Exception as error:  # noqa: B902 - a failed scenario is reported, not fatal
+                print(f'bench_view: {name} failed: {type(error).__name__}: {error}',
+                      file=sys.stderr)
+                figures[f'view.{name}.failed'] = 1
+    for figure in ('period_p99', 'command_delay_p99'):
+        base = figures.get(f'view.none.{figure}_ms')
+        for name in SCENARIOS[1:]:
+            value = figures.get(f'view.{name}.{figure}_ms')
+            if base and value is not None:
+                figures[f'view.{name}.{figure}_ratio'] = value / base
+        # The noise band: how far the same baseline moved (at least NOISE_FLOOR either way).
+        again = figures.get(f'view.none_again.{figure}_ratio')
+        if again:
+            noise = max(again, 1.0 / again, 1.0 + NOISE_FLOOR)
+            figures[f'view.noise.{figure}_ratio_band'] = noise
+            for name in ('view', 'client'):
+                ratio = figures.get(f'view.{name}.{figure}_ratio')
+                if ratio is not None:
+                    figures[f'view.{name}.{figure}_within_noise'] = int(ratio <= noise)
+    return figures
+
+
+if __name__ == '__main__':
+    print(json.dumps(run(), indent=2, sort_keys=True))
