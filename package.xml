@@ -32,6 +32,8 @@
   <!-- impact-sim sweep also needs dask and distributed (setup.py, requirements/dev.txt): rosdep
        has no key for them (rosdistro's rosdep/python.yaml lists no python3-dask or
        python3-distributed), so they come from pip: `pip install dask distributed`. -->
+  <!-- The bridge (ros2 run impact_sim_ros bridge; impact-sim run with its view option) needs the Python
+       foxglove-sdk from PyPI (setup.py, requirements/dev.txt): `pip install foxglove-sdk`. -->
 
   <test_depend>ament_copyright</test_depend>
   <test_depend>ament_flake8</test_depend>
