@@ -17,16 +17,19 @@ exactly what a user starts), in this order:
 
 Per scenario, from the recording: ``period_p99_ms`` and ``late_ticks`` (the plant's own
 account of its 1 kHz timer over the run, its last ``/diagnostics``), ``command_delay_p50_ms``
-and ``_p99_ms`` (the age of the state each tick's command answered, ``/plant/applied``), and
-with the view ``bridge_cpu_share`` (CPU seconds of the bridge over the wall time of the loop,
-from /proc, ``orchestration.processes.cpu_seconds``), with the client ``client_messages`` and
-``client_cpu_share``. Ratios against the first baseline of the same run:
-``view.<scenario>.period_p99_ratio`` and ``.command_delay_p99_ratio``; the target is no change
-beyond noise: ``view.noise.<figure>_ratio_band`` is how far the baseline itself moved
-(``none_again``'s ratio or its inverse, at least 1.1), and
-``view.<scenario>.<figure>_within_noise`` is 1 when the ratio is within it. The load average
-before each scenario is reported (``view.<scenario>.load_1min``): the 2 cores may be shared.
-Run alone with
+and ``_p99_ms`` (the age of the state each tick's command answered, ``/plant/applied``);
+``plant_cpu_share`` (the plant's CPU seconds over the loop's wall time, from /proc,
+``orchestration.processes.cpu_seconds``: a DDS reader more on its topics is work for its
+writers, and CPU time is less at the mercy of the machine's load than a period quantile);
+with the view ``bridge_cpu_share`` (the same for the bridge), with the client
+``client_messages`` and ``client_cpu_share``.
+
+Ratios against the first baseline of the same run: ``view.<scenario>.period_p99_ratio``,
+``.command_delay_p99_ratio`` and ``.plant_cpu_ratio``. The target is no change beyond noise:
+``view.noise.<figure>_ratio_band`` is how far the baseline itself moved (``none_again``'s ratio
+or its inverse, at least 1.1), and ``view.<scenario>.<figure>_within_noise`` is 1 when the
+ratio is within it. The load average before each scenario is reported
+(``view.<scenario>.load_1min``): the 2 cores may be shared. Run alone with
 ``.venv/bin/python benchmarks/run_all.py --only view`` (about 2 minutes).
 """
 
@@ -130,6 +133,7 @@ def scenario(folder: str, name: str, scene: Optional[bool]) -> Dict[str, float]:
     lines: List[str] = []
     bridge_cpu = CpuWatch()
     client_cpu = CpuWatch()
+    plant_cpu = CpuWatch()
     client = None
     scene_child = None
     counts = {}
@@ -138,15 +142,18 @@ def scenario(folder: str, name: str, scene: Optional[bool]) -> Dict[str, float]:
     reader = threading.Thread(target=lambda: lines.extend(process.stderr), daemon=True)
     reader.start()
     try:
+        plant_cpu.start()
+        deadline = time.monotonic() + 60.0
+        # The loop runs from the 'started:' line on; the start-up is not counted.
+        while not any(line.startswith('started:') for line in lines):
+            if process.poll() is not None or time.monotonic() > deadline:
+                raise BenchError(f'{name}: the run did not start: {"".join(lines)[-800:]}')
+            time.sleep(0.02)
+        pids = {match[0]: int(match[1]) for match in STARTED.findall(''.join(lines))}
+        # The plant's own CPU: each DDS reader more on its topics is work for its writers.
+        plant_cpu.pid = pids['plant']
         if view:
             bridge_cpu.start()
-            deadline = time.monotonic() + 60.0
-            # The loop runs from the 'started:' line on; the bridge's start-up is not counted.
-            while not any(line.startswith('started:') for line in lines):
-                if process.poll() is not None or time.monotonic() > deadline:
-                    raise BenchError(f'{name}: the run did not start: {"".join(lines)[-800:]}')
-                time.sleep(0.02)
-            pids = {match[0]: int(match[1]) for match in STARTED.findall(''.join(lines))}
             bridge_cpu.pid = pids['bridge']
             if scene is False:
                 scene_child = Child('scene', [find_executable(SCENE_EXECUTABLE)],
@@ -173,6 +180,7 @@ def scenario(folder: str, name: str, scene: Optional[bool]) -> Dict[str, float]:
     finally:
         bridge_cpu.stopping.set()
         client_cpu.stopping.set()
+        plant_cpu.stopping.set()
         if process.poll() is None:
             process.kill()
             process.wait()
@@ -197,6 +205,7 @@ def scenario(folder: str, name: str, scene: Optional[bool]) -> Dict[str, float]:
     if values:
         figures[key + 'period_p99_ms'] = float(values['run_period_p99_s']) * 1e3
         figures[key + 'late_ticks'] = int(values['late_ticks'])
+    figures[key + 'plant_cpu_share'] = plant_cpu.share()
     if view:
         figures[key + 'bridge_cpu_share'] = bridge_cpu.share()
     if client is not None:
@@ -222,10 +231,11 @@ def run() -> Dict[str, float]:
                 print(f'bench_view: {name} failed: {type(error).__name__}: {error}',
                       file=sys.stderr)
                 figures[f'view.{name}.failed'] = 1
-    for figure in ('period_p99', 'command_delay_p99'):
-        base = figures.get(f'view.none.{figure}_ms')
+    for figure, unit in (('period_p99', '_ms'), ('command_delay_p99', '_ms'),
+                         ('plant_cpu', '_share')):
+        base = figures.get(f'view.none.{figure}{unit}')
         for name in SCENARIOS[1:]:
-            value = figures.get(f'view.{name}.{figure}_ms')
+            value = figures.get(f'view.{name}.{figure}{unit}')
             if base and value is not None:
                 figures[f'view.{name}.{figure}_ratio'] = value / base
         # The noise band: how far the same baseline moved (at least NOISE_FLOOR either way).
