@@ -326,13 +326,16 @@ def test_run_view_serves_the_loop_as_recorded(tmp_path):
                 assert channel['schema'] == full_definition(TOPIC_TYPES[topic])
             subscription = client.subscribe(STATE_TOPIC)
             received = client.wait_messages(subscription, 300)
-            sent_at = client.unsubscribe(subscription)
-            # Bounded: what was in flight comes within IN_FLIGHT, nothing after.
-            time.sleep(IN_FLIGHT + 0.4)
+            sent_ns = client.unsubscribe(subscription)
+            client.wait_event(lambda event: event['event'] == 'unsubscribed', 10,
+                              'the unsubscribe sent')
+            # A bounded wait, then: nothing the bridge received more than IN_FLIGHT after the
+            # unsubscribe was sent (log time: its reception time), whenever the client read it.
+            time.sleep(IN_FLIGHT + 0.5)
             late = [message for message in client.messages(subscription)
-                    if message.arrival > sent_at + IN_FLIGHT]
-            assert late == [], f'{len(late)} states came more than {IN_FLIGHT} s after ' \
-                               'the unsubscribe'
+                    if message.log_time > sent_ns + IN_FLIGHT * 1e9]
+            assert late == [], (f'{len(late)} states received by the bridge more than '
+                                f'{IN_FLIGHT} s after the unsubscribe were forwarded')
             received = client.messages(subscription)
             channel = client.channels()[STATE_TOPIC]
         code = run.wait(timeout=60)
@@ -435,3 +438,19 @@ def test_bad_clients_leave_the_bridge_serving_and_the_loop_alone(ros, tmp_path):
     ros_helpers.check_lockstep_run(loop, params, duration)
     assert bridge.alive()
     print(f'client operations took {operations:.1f} s')
+
+
+@pytest.mark.ros
+def test_graph_period_is_checked_when_set(ros):
+    start_bridge(ros, 0)
+    client = ros.parameter_client('/bridge')
+    refused = ros.set_parameter(client, 'graph_period', 0.0)
+    assert not refused.successful and refused.reason == 'graph_period = 0.0 must be > 0'
+    refused = ros.set_parameter(client, 'graph_period', -1.0)  # rclpy's range check
+    assert not refused.successful and 'graph_period' in refused.reason
+    refused = ros.set_parameter(client, 'graph_period', 1)
+    assert not refused.successful and 'must be of type float' in refused.reason
+    refused = ros.set_parameter(client, 'port', 9000)
+    assert not refused.successful
+    assert ros.set_parameter(client, 'graph_period', 0.25).successful
+    assert ros.get_parameter(client, 'graph_period') == 0.25

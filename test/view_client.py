@@ -108,10 +108,16 @@ class ViewClient:
                                 f'the subscription to {topic}')
         return event['subscription']
 
-    def unsubscribe(self, subscription: int) -> float:
-        """Unsubscribe; return time.monotonic() when the request went out."""
+    def unsubscribe(self, subscription: int) -> int:
+        """
+        Unsubscribe; return time.time_ns() when the request went out.
+
+        The wall clock: a message's log time is the bridge's DDS reception time, on the same
+        clock of the same machine.
+        """
+        sent_ns = time.time_ns()
         self.send(op='unsubscribe', subscription=subscription)
-        return time.monotonic()
+        return sent_ns
 
     def send_text(self, text: str) -> None:
         self.send(op='send_text', text=text)
