@@ -3,7 +3,7 @@ View benchmark: what watching the loop live costs the 1 kHz realtime loop, and t
 
 ``run()`` returns figures named ``view.*``, all from one run of ``impact-sim run --case 3
 --mode realtime --duration DURATION`` per scenario (recorder, plant, controller as processes,
-exactly what a user starts), in this order:
+exactly what a user starts), ``ROUNDS`` times in this order, interleaved:
 
 - ``none``: the baseline, no view;
 - ``view``: ``--view``, the Foxglove bridge beside the loop (and the ``scene`` node: started by
@@ -12,8 +12,7 @@ exactly what a user starts), in this order:
   client, so the bridge holds no ROS subscription;
 - ``client``: the same, with a Foxglove WebSocket client (test/view_client.py: the Node client
   of the tests, counting messages only) subscribed to every loop topic and to the scene's
-  topics if advertised, for the whole run: the bridge then holds a DDS reader on each;
-- ``none_again``: the baseline once more: its ratio to the first is the noise of this machine.
+  topics if advertised, for the whole run: the bridge then holds a DDS reader on each.
 
 Per scenario, from the recording: ``period_p99_ms`` and ``late_ticks`` (the plant's own
 account of its 1 kHz timer over the run, its last ``/diagnostics``), ``command_delay_p50_ms``
@@ -24,13 +23,14 @@ writers, and CPU time is less at the mercy of the machine's load than a period q
 with the view ``bridge_cpu_share`` (the same for the bridge), with the client
 ``client_messages`` and ``client_cpu_share``.
 
-Ratios against the first baseline of the same run: ``view.<scenario>.period_p99_ratio``,
-``.command_delay_p99_ratio`` and ``.plant_cpu_ratio``. The target is no change beyond noise:
-``view.noise.<figure>_ratio_band`` is how far the baseline itself moved (``none_again``'s ratio
-or its inverse, at least 1.1), and ``view.<scenario>.<figure>_within_noise`` is 1 when the
-ratio is within it. The load average before each scenario is reported
+Each figure is the median over the rounds. Ratios: each round's figure against the baseline of
+the same round, their median: ``view.<scenario>.period_p99_ms_ratio``,
+``.command_delay_p99_ms_ratio`` and ``.plant_cpu_share_ratio``. The target is no change beyond
+noise: ``view.noise.<figure>_ratio_band`` is how far the baseline itself moved between rounds
+(largest over smallest, at least 1.1), and ``view.<scenario>.<figure>_within_noise`` is 1 when
+the ratio is within it. The load average before each run is reported
 (``view.<scenario>.load_1min``): the 2 cores may be shared. Run alone with
-``.venv/bin/python benchmarks/run_all.py --only view`` (about 2 minutes).
+``.venv/bin/python benchmarks/run_all.py --only view`` (about 3 minutes).
 """
 
 import json
@@ -46,9 +46,13 @@ from typing import Dict, List, Optional
 HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(HERE)
 TESTS = os.path.join(ROOT, 'test')
-DURATION = 20.0
+DURATION = 15.0
 RUN_TIMEOUT = 120.0
-SCENARIOS = ('none', 'view', 'client', 'none_again')
+SCENARIOS = ('none', 'view', 'client')
+# Each scenario this often, interleaved (none, view, client, none, ...): the load of a shared
+# machine drifts, and the ratios are taken within a round.
+ROUNDS = 2
+RATIO_FIGURES = ('period_p99_ms', 'command_delay_p99_ms', 'plant_cpu_share')
 SCENE_EXECUTABLE = 'scene'
 SCENE_TOPICS = ('/plant/markers', '/plant/energy')
 CPU_SAMPLE_PERIOD = 0.2
@@ -112,8 +116,8 @@ def _scene_beside_view() -> Optional[bool]:
     return False
 
 
-def scenario(folder: str, name: str, scene: Optional[bool]) -> Dict[str, float]:
-    """Measure the scenario ``name`` (one of ``SCENARIOS``); return its figures."""
+def scenario(folder: str, name: str, scene: Optional[bool], round_: int) -> Dict[str, float]:
+    """Measure the scenario ``name`` (one of ``SCENARIOS``) once; return its figures."""
     from bench_realtime import _environment, _impact_sim, _plant_diagnostics
     import numpy as np
 
@@ -121,15 +125,14 @@ def scenario(folder: str, name: str, scene: Optional[bool]) -> Dict[str, float]:
     from impact_sim_ros.orchestration.processes import Child, cpu_seconds, find_executable
 
     view = name in ('view', 'client')
-    out = os.path.join(folder, name)
+    out = os.path.join(folder, f'{name}-{round_}')
     port = _free_port()
     command = [_impact_sim(), 'run', '--case', '3', '--mode', 'realtime', '--duration',
                repr(DURATION), '--out', out, '--verbose']
     if view:
         command += ['--view', '--view-port', str(port)]
     env = _environment()
-    key = f'view.{name}.'
-    figures: Dict[str, float] = {key + 'load_1min': os.getloadavg()[0]}
+    figures: Dict[str, float] = {'load_1min': os.getloadavg()[0]}
     lines: List[str] = []
     bridge_cpu = CpuWatch()
     client_cpu = CpuWatch()
@@ -187,7 +190,7 @@ def scenario(folder: str, name: str, scene: Optional[bool]) -> Dict[str, float]:
         if client is not None:
             client.kill()
         if scene_child is not None:
-            figures[key + 'scene_cpu_s'] = cpu_seconds(scene_child.pid)
+            figures['scene_cpu_s'] = cpu_seconds(scene_child.pid)
             scene_child.stop()
             scene_child.close()
         reader.join(timeout=5.0)
@@ -197,53 +200,65 @@ def scenario(folder: str, name: str, scene: Optional[bool]) -> Dict[str, float]:
     log = read_log(recording)
     delays = log.applied.delay_s[np.isfinite(log.applied.delay_s)]
     figures.update({
-        key + 'command_delay_p50_ms': float(np.percentile(delays, 50)) * 1e3,
-        key + 'command_delay_p99_ms': float(np.percentile(delays, 99)) * 1e3,
-        key + 'ticks': len(log.states) - 1,
+        'command_delay_p50_ms': float(np.percentile(delays, 50)) * 1e3,
+        'command_delay_p99_ms': float(np.percentile(delays, 99)) * 1e3,
+        'ticks': len(log.states) - 1,
     })
     values = _plant_diagnostics(recording)
     if values:
-        figures[key + 'period_p99_ms'] = float(values['run_period_p99_s']) * 1e3
-        figures[key + 'late_ticks'] = int(values['late_ticks'])
-    figures[key + 'plant_cpu_share'] = plant_cpu.share()
+        figures['period_p99_ms'] = float(values['run_period_p99_s']) * 1e3
+        figures['late_ticks'] = int(values['late_ticks'])
+    figures['plant_cpu_share'] = plant_cpu.share()
     if view:
-        figures[key + 'bridge_cpu_share'] = bridge_cpu.share()
+        figures['bridge_cpu_share'] = bridge_cpu.share()
     if client is not None:
-        figures[key + 'client_messages'] = sum(counts.values())
-        figures[key + 'client_cpu_share'] = client_cpu.share()
+        figures['client_messages'] = sum(counts.values())
+        figures['client_cpu_share'] = client_cpu.share()
     return figures
 
 
 def run() -> Dict[str, float]:
-    """Measure every scenario (about 2 minutes)."""
+    """Measure every scenario ``ROUNDS`` times, interleaved (about 3 minutes)."""
+    import numpy as np
+
     if HERE not in sys.path:
         sys.path.insert(0, HERE)
     scene = _scene_beside_view()
     if scene is None:
         print(f'bench_view: no {SCENE_EXECUTABLE!r} executable: the view measured is the '
               'bridge alone', file=sys.stderr)
-    figures: Dict[str, float] = {'view.scene': int(scene is not None)}
+    figures: Dict[str, float] = {'view.scene': int(scene is not None), 'view.rounds': ROUNDS}
+    # rounds[r][name]: the figures of scenario name in round r.
+    rounds: List[Dict[str, Dict[str, float]]] = [{} for _ in range(ROUNDS)]
     with tempfile.TemporaryDirectory(prefix='bench_view-') as folder:
-        for name in SCENARIOS:
-            try:
-                figures.update(scenario(folder, name, scene))
-            except Exception as error:  # noqa: B902 - a failed scenario is reported, not fatal
-                print(f'bench_view: {name} failed: {type(error).__name__}: {error}',
-                      file=sys.stderr)
-                figures[f'view.{name}.failed'] = 1
-    for figure, unit in (('period_p99', '_ms'), ('command_delay_p99', '_ms'),
-                         ('plant_cpu', '_share')):
-        base = figures.get(f'view.none.{figure}{unit}')
+        for round_ in range(ROUNDS):
+            for name in SCENARIOS:
+                try:
+                    rounds[round_][name] = scenario(folder, name, scene, round_)
+                except Exception as error:  # noqa: B902 - a failed run is reported, not fatal
+                    print(f'bench_view: {name} (round {round_ + 1}) failed: '
+                          f'{type(error).__name__}: {error}', file=sys.stderr)
+                    figures[f'view.{name}.failed'] = figures.get(f'view.{name}.failed', 0) + 1
+    for name in SCENARIOS:
+        measured = [result[name] for result in rounds if name in result]
+        for metric in sorted({metric for result in measured for metric in result}):
+            values = [result[metric] for result in measured if metric in result]
+            figures[f'view.{name}.{metric}'] = float(np.median(values))
+    for figure in RATIO_FIGURES:
+        # Each round's figure against the baseline of the same round, then the median.
         for name in SCENARIOS[1:]:
-            value = figures.get(f'view.{name}.{figure}{unit}')
-            if base and value is not None:
-                figures[f'view.{name}.{figure}_ratio'] = value / base
-        # The noise band: how far the same baseline moved (at least NOISE_FLOOR either way).
-        again = figures.get(f'view.none_again.{figure}_ratio')
-        if again:
-            noise = max(again, 1.0 / again, 1.0 + NOISE_FLOOR)
+            ratios = [result[name][figure] / result['none'][figure] for result in rounds
+                      if figure in result.get(name, {}) and result.get('none', {}).get(figure)]
+            if ratios:
+                figures[f'view.{name}.{figure}_ratio'] = float(np.median(ratios))
+        # The noise band: how far the baseline moved between rounds (at least NOISE_FLOOR).
+        baselines = [result['none'][figure] for result in rounds
+                     if result.get('none', {}).get(figure)]
+        if len(baselines) > 1:
+            spread = max(baselines) / min(baselines)
+            noise = max(spread, 1.0 + NOISE_FLOOR)
             figures[f'view.noise.{figure}_ratio_band'] = noise
-            for name in ('view', 'client'):
+            for name in SCENARIOS[1:]:
                 ratio = figures.get(f'view.{name}.{figure}_ratio')
                 if ratio is not None:
                     figures[f'view.{name}.{figure}_within_noise'] = int(ratio <= noise)
