@@ -71,7 +71,11 @@ SPECS = (
 )
 SPEC_BY_NAME = {spec.name: spec for spec in SPECS}
 # Wall-clock periods [s].
-POLL_PERIOD = 0.01
+# The subscriptions are polled this often [s]: 50 Hz, above a display's 30 Hz, and each wake
+# of rclpy's executor costs far more than a message (a client on the five loop topics, some
+# 3,800 messages a second: the bridge took 20 % of a core at 10 ms, 15.5 % at 20 ms, 13.5 % at
+# 50 ms; the forwarding itself, about 7 us a message).
+POLL_PERIOD = 0.02
 DIAGNOSTICS_PERIOD = 1.0
 # A poll takes at most this many messages of one subscription (queue_depth bounds it anyway).
 TAKE_LIMIT = 10000
@@ -138,6 +142,9 @@ class BridgeNode(DeclaredTypes, Node):
         steady = Clock(clock_type=ClockType.STEADY_TIME)
         self.poll_timer = self.create_timer(POLL_PERIOD, self.poll, clock=steady)
         self.poll_timer.cancel()
+        # The CPU time of the executor's forwarding (the rest of the bridge's is DDS's and the
+        # server's threads), for the diagnostics.
+        self.poll_cpu_s = 0.0
         try:
             self.server = foxglove.start_server(
                 name=f'impact_sim_ros {self.get_fully_qualified_name()}', host=self.host,
@@ -240,6 +247,13 @@ class BridgeNode(DeclaredTypes, Node):
 
     def poll(self) -> int:
         """Forward every message waiting on the subscriptions; return how many."""
+        started = time.thread_time()
+        try:
+            return self._forward()
+        finally:
+            self.poll_cpu_s += time.thread_time() - started
+
+    def _forward(self) -> int:
         total = 0
         now_ns = time.time_ns
         for served in self.served.values():
@@ -283,7 +297,8 @@ class BridgeNode(DeclaredTypes, Node):
                    'client_subscribes': self.book.subscribes,
                    'client_unsubscribes': self.book.unsubscribes,
                    'messages': sum(served.messages for served in self.served.values()),
-                   'bytes': sum(served.bytes for served in self.served.values())}
+                   'bytes': sum(served.bytes for served in self.served.values()),
+                   'forwarding_cpu_s': round(self.poll_cpu_s, 6)}
         figures.update({f'messages {served.spec.topic}': served.messages
                         for served in self.served.values() if served.messages})
         self.diagnostics_publisher.publish(
