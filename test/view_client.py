@@ -5,9 +5,11 @@ The client is ``@foxglove/ws-protocol`` 0.8's ``FoxgloveClient`` over the ``ws``
 installed by ``foxglove_client/install.sh`` into a cache outside the clone (``.ci/run`` does
 it; the tests skip, saying so, when node or the modules are absent). ``ViewClient`` drives one
 connection: commands go to the script's stdin, its events (JSON lines) are read by a thread
-into ``events``; every wait polls them with a deadline, calling ``idle`` in between (a test's
-probe node spins there). The process is stopped by its id
-(SIGKILL of its pid) when the test leaves the ``with`` block, also on failure.
+into ``events``, the messages decoded into a list per subscription, so that a wait costs as
+little at the 1000th message as at the first. Every wait polls with a deadline and calls
+``idle`` in between: a test's probe node spins there, or it falls behind the loop. The process
+is stopped by its id (SIGKILL of its pid) when the test leaves the ``with`` block, also on
+failure.
 
 ``decode(channel, data)`` decodes a message with the schema the channel advertised (mcap_ros2's
 decoder generated from that ``ros2msg`` text), so a test also proves the schema complete.
@@ -67,7 +69,11 @@ class ViewClient:
         # spin it instead (Harness: its queues would overflow at the loop's rate).
         self.idle = idle or (lambda: time.sleep(0.01))
         self.log_path = os.path.join(log_dir, f'{name}.log')
+        # Every event but the messages, in order; the messages by subscription, decoded once
+        # by the reader: a wait must cost the same at the 1000th message as at the first (a
+        # test's probe spins between two looks, and it falls behind the loop otherwise).
         self.events: List[dict] = []
+        self._messages: Dict[int, List[Message]] = {}
         self.lock = threading.Lock()
         env = dict(os.environ, NODE_PATH=os.path.join(install_dir(), 'node_modules'))
         with open(self.log_path, 'ab') as log:
@@ -89,7 +95,14 @@ class ViewClient:
     def _read(self) -> None:
         for line in self.process.stdout:
             event = json.loads(line)
-            event['arrival'] = time.monotonic()
+            arrival = time.monotonic()
+            if event['event'] == 'message':
+                message = Message(int(event['logTime']), base64.b64decode(event['data']),
+                                  arrival)
+                with self.lock:
+                    self._messages.setdefault(event['subscription'], []).append(message)
+                continue
+            event['arrival'] = arrival
             with self.lock:
                 self.events.append(event)
 
@@ -186,11 +199,12 @@ class ViewClient:
         deadline = time.monotonic() + timeout
         checked = start
         while True:
-            events = self.snapshot()
-            for event in events[checked:]:
+            with self.lock:
+                new = self.events[checked:]
+            for event in new:
                 if predicate(event):
                     return event
-            checked = len(events)
+            checked += len(new)
             if time.monotonic() > deadline or self.process.poll() is not None:
                 if self.process.poll() is not None:
                     # Events the reader had not taken yet.
@@ -201,7 +215,7 @@ class ViewClient:
                 raise AssertionError(
                     f'{self.url}: timed out after {timeout:g} s waiting for {what} (client '
                     f'exit code {self.process.poll()}); last events '
-                    f'{[event["event"] for event in events[-10:]]}\n{self.log()}')
+                    f'{[event["event"] for event in self.snapshot()[-10:]]}\n{self.log()}')
             self.idle()
 
     def channels(self) -> Dict[str, dict]:
@@ -228,19 +242,22 @@ class ViewClient:
             self.idle()
 
     def messages(self, subscription: int) -> List[Message]:
-        return [Message(int(event['logTime']), base64.b64decode(event['data']),
-                        event['arrival'])
-                for event in self.snapshot()
-                if event['event'] == 'message' and event['subscription'] == subscription]
+        """Return the messages of ``subscription`` so far, in arrival order."""
+        with self.lock:
+            return list(self._messages.get(subscription, ()))
+
+    def message_count(self, subscription: int) -> int:
+        with self.lock:
+            return len(self._messages.get(subscription, ()))
 
     def wait_messages(self, subscription: int, count: int, timeout: float = 20.0
                       ) -> List[Message]:
         deadline = time.monotonic() + timeout
         while True:
-            messages = self.messages(subscription)
-            if len(messages) >= count:
-                return messages
+            if self.message_count(subscription) >= count:
+                return self.messages(subscription)
             if time.monotonic() > deadline or self.process.poll() is not None:
+                messages = self.messages(subscription)
                 raise AssertionError(f'{self.url}: {len(messages)} of {count} messages on '
                                      f'subscription {subscription} after {timeout:g} s\n'
                                      f'{self.log()}')
