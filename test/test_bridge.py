@@ -437,6 +437,7 @@ def test_bad_clients_leave_the_bridge_serving_and_the_loop_alone(ros, tmp_path):
                    >= final - ros_helpers.tick_ns(1), 30, 'the last command')
     ros_helpers.check_lockstep_run(loop, params, duration)
     assert bridge.alive()
+    assert bridge.stop() == 0, bridge.describe()  # SIGINT: a clean exit
     print(f'client operations took {operations:.1f} s')
 
 
