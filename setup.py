@@ -30,6 +30,7 @@ console_scripts = [
     'controller = impact_sim_ros.ros.entry:controller',
     'recorder = impact_sim_ros.ros.entry:recorder',
     'scene = impact_sim_ros.ros.entry:scene',
+    'bridge = impact_sim_ros.ros.entry:bridge',
 ]
 
 setup(
