@@ -6,13 +6,11 @@ View benchmark: what watching the loop live costs the 1 kHz realtime loop, and t
 exactly what a user starts), ``ROUNDS`` times in this order, interleaved:
 
 - ``none``: the baseline, no view;
-- ``view``: ``--view``, the Foxglove bridge beside the loop (and the ``scene`` node: started by
-  ``--view`` once ``orchestration.closed_loop.view_processes`` lists it, else by this benchmark
-  if its executable is found; when it is not, that is printed and ``view.scene`` is 0); no
-  client, so the bridge holds no ROS subscription;
+- ``view``: ``--view``, the ``scene`` node and the Foxglove bridge beside the loop, the
+  recorder recording the scene's topics; no client, so the bridge holds no ROS subscription;
 - ``client``: the same, with a Foxglove WebSocket client (test/view_client.py: the Node client
   of the tests, counting messages only) subscribed to every loop topic and to the scene's
-  topics if advertised, for the whole run: the bridge then holds a DDS reader on each.
+  topics, for the whole run: the bridge then holds a DDS reader on each.
 
 Per scenario, from the recording: ``period_p99_ms`` and ``late_ticks`` (the plant's own
 account of its 1 kHz timer over the run, its last ``/diagnostics``), ``command_delay_p50_ms``
@@ -20,7 +18,8 @@ and ``_p99_ms`` (the age of the state each tick's command answered, ``/plant/app
 ``plant_cpu_share`` (the plant's CPU seconds over the loop's wall time, from /proc,
 ``orchestration.processes.cpu_seconds``: a DDS reader more on its topics is work for its
 writers, and CPU time is less at the mercy of the machine's load than a period quantile);
-with the view ``bridge_cpu_share`` (the same for the bridge), with the client
+with the view ``bridge_cpu_share`` and ``scene_cpu_share`` (the same for the bridge and the
+scene node), with the client
 ``client_messages`` and ``client_cpu_share``.
 
 Each figure is the median over the rounds. Ratios: each round's figure against the baseline of
@@ -53,7 +52,6 @@ SCENARIOS = ('none', 'view', 'client')
 # machine drifts, and the ratios are taken within a round.
 ROUNDS = 2
 RATIO_FIGURES = ('period_p99_ms', 'command_delay_p99_ms', 'plant_cpu_share')
-SCENE_EXECUTABLE = 'scene'
 SCENE_TOPICS = ('/plant/markers', '/plant/energy')
 CPU_SAMPLE_PERIOD = 0.2
 # The smallest noise band of a ratio: 10 % either way.
@@ -100,29 +98,12 @@ class CpuWatch(threading.Thread):
         return (self.last[1] - self.first[1]) / (self.last[0] - self.first[0])
 
 
-def _scene_beside_view() -> Optional[bool]:
-    """Return True if --view starts the scene, False if this benchmark must, None if absent."""
-    from impact_sim_ros.errors import CommandError
-    from impact_sim_ros.orchestration.closed_loop import view_processes
-    from impact_sim_ros.orchestration.processes import find_executable
-
-    if any(process.executable == SCENE_EXECUTABLE
-           for process in view_processes('127.0.0.1', 8765, 'params.yaml')):
-        return True
-    try:
-        find_executable(SCENE_EXECUTABLE)
-    except CommandError:
-        return None
-    return False
-
-
-def scenario(folder: str, name: str, scene: Optional[bool], round_: int) -> Dict[str, float]:
+def scenario(folder: str, name: str, round_: int) -> Dict[str, float]:
     """Measure the scenario ``name`` (one of ``SCENARIOS``) once; return its figures."""
     from bench_realtime import _environment, _impact_sim, _plant_diagnostics
     import numpy as np
 
     from impact_sim_ros.bag.reader import read_log
-    from impact_sim_ros.orchestration.processes import Child, cpu_seconds, find_executable
 
     view = name in ('view', 'client')
     out = os.path.join(folder, f'{name}-{round_}')
@@ -137,8 +118,8 @@ def scenario(folder: str, name: str, scene: Optional[bool], round_: int) -> Dict
     bridge_cpu = CpuWatch()
     client_cpu = CpuWatch()
     plant_cpu = CpuWatch()
+    scene_cpu = CpuWatch()
     client = None
-    scene_child = None
     counts = {}
     process = subprocess.Popen(command, env=env, stdout=subprocess.DEVNULL,
                                stderr=subprocess.PIPE, text=True)
@@ -158,9 +139,8 @@ def scenario(folder: str, name: str, scene: Optional[bool], round_: int) -> Dict
         if view:
             bridge_cpu.start()
             bridge_cpu.pid = pids['bridge']
-            if scene is False:
-                scene_child = Child('scene', [find_executable(SCENE_EXECUTABLE)],
-                                    os.path.join(folder, f'{name}-scene.log'), env=env)
+            scene_cpu.start()
+            scene_cpu.pid = pids['scene']
         if name == 'client':
             sys.path.insert(0, TESTS)
             import view_client
@@ -173,8 +153,7 @@ def scenario(folder: str, name: str, scene: Optional[bool], round_: int) -> Dict
                       '/diagnostics']
             subscriptions = {topic: client.subscribe(topic) for topic in topics}
             for topic in SCENE_TOPICS:
-                if topic in client.channels():
-                    subscriptions[topic] = client.subscribe(topic)
+                subscriptions[topic] = client.subscribe(topic)
             client_cpu.pid = client.pid
             client_cpu.start()
         code = process.wait(timeout=RUN_TIMEOUT)
@@ -184,15 +163,12 @@ def scenario(folder: str, name: str, scene: Optional[bool], round_: int) -> Dict
         bridge_cpu.stopping.set()
         client_cpu.stopping.set()
         plant_cpu.stopping.set()
+        scene_cpu.stopping.set()
         if process.poll() is None:
             process.kill()
             process.wait()
         if client is not None:
             client.kill()
-        if scene_child is not None:
-            figures['scene_cpu_s'] = cpu_seconds(scene_child.pid)
-            scene_child.stop()
-            scene_child.close()
         reader.join(timeout=5.0)
     recording = os.path.join(out, 'recording.mcap')
     if code != 0 or not os.path.exists(recording):
@@ -211,6 +187,7 @@ def scenario(folder: str, name: str, scene: Optional[bool], round_: int) -> Dict
     figures['plant_cpu_share'] = plant_cpu.share()
     if view:
         figures['bridge_cpu_share'] = bridge_cpu.share()
+        figures['scene_cpu_share'] = scene_cpu.share()
     if client is not None:
         figures['client_messages'] = sum(counts.values())
         figures['client_cpu_share'] = client_cpu.share()
@@ -223,18 +200,14 @@ def run() -> Dict[str, float]:
 
     if HERE not in sys.path:
         sys.path.insert(0, HERE)
-    scene = _scene_beside_view()
-    if scene is None:
-        print(f'bench_view: no {SCENE_EXECUTABLE!r} executable: the view measured is the '
-              'bridge alone', file=sys.stderr)
-    figures: Dict[str, float] = {'view.scene': int(scene is not None), 'view.rounds': ROUNDS}
+    figures: Dict[str, float] = {'view.rounds': ROUNDS}
     # rounds[r][name]: the figures of scenario name in round r.
     rounds: List[Dict[str, Dict[str, float]]] = [{} for _ in range(ROUNDS)]
     with tempfile.TemporaryDirectory(prefix='bench_view-') as folder:
         for round_ in range(ROUNDS):
             for name in SCENARIOS:
                 try:
-                    rounds[round_][name] = scenario(folder, name, scene, round_)
+                    rounds[round_][name] = scenario(folder, name, round_)
                 except Exception as error:  # noqa: B902 - a failed run is reported, not fatal
                     print(f'bench_view: {name} (round {round_ + 1}) failed: '
                           f'{type(error).__name__}: {error}', file=sys.stderr)
