@@ -22,8 +22,8 @@ import time
 
 from impact_sim_ros.bag.msgdefs import full_definition
 from impact_sim_ros.contract import (
-    APPLIED_TOPIC, CLOCK_TOPIC, COMMAND_TOPIC, DIAGNOSTICS_TOPIC, QosSpec, STATE_TOPIC,
-    TOPIC_TYPES)
+    APPLIED_TOPIC, CLOCK_TOPIC, COMMAND_TOPIC, DIAGNOSTICS_TOPIC, MARKERS_TOPIC, MARKERS_TYPE,
+    QosSpec, STATE_TOPIC, TOPIC_TYPES)
 from impact_sim_ros.errors import CommandError, ParameterError
 from impact_sim_ros.orchestration.inputs import check_view_address
 from impact_sim_ros.ros.bridge_channels import (
@@ -38,6 +38,8 @@ LOOP_TOPICS = (STATE_TOPIC, COMMAND_TOPIC, APPLIED_TOPIC, CLOCK_TOPIC, DIAGNOSTI
 # Messages already on their way when an unsubscribe is sent may still come (the server's
 # queue, the socket): this long [s].
 IN_FLIGHT = 0.1
+# Scene frames checked against the recorded states: 0.3 s at the default 30 Hz.
+SCENE_FRAMES = 10
 CLIENT_MISSING = view_client.missing()
 needs_client = pytest.mark.skipif(CLIENT_MISSING is not None, reason=CLIENT_MISSING or '')
 STAMP = struct.Struct('<iI')
@@ -294,7 +296,7 @@ def test_a_port_in_use_is_one_line_and_exit_1(ros):
 @pytest.mark.ros
 @needs_client
 def test_run_view_serves_the_loop_as_recorded(tmp_path):
-    """impact-sim run --view: the channels, /plant/state as the recorder wrote it, unsubscribe."""
+    """impact-sim run --view: the channels, /plant/state as recorded, unsubscribe, the scene."""
     from impact_sim_ros.bag.reader import read_log
     from mcap.reader import make_reader
 
@@ -338,6 +340,12 @@ def test_run_view_serves_the_loop_as_recorded(tmp_path):
                                 f'{IN_FLIGHT} s after the unsubscribe were forwarded')
             received = client.messages(subscription)
             channel = client.channels()[STATE_TOPIC]
+            # The scene --view runs beside the loop, through the same bridge.
+            markers = client.subscribe(MARKERS_TOPIC)
+            shown = client.wait_messages(markers, SCENE_FRAMES)
+            marker_channel = client.channels()[MARKERS_TOPIC]
+            assert marker_channel['schemaName'] == MARKERS_TYPE
+            assert marker_channel['schema'] == full_definition(MARKERS_TYPE)
         code = run.wait(timeout=60)
     finally:
         if run.poll() is None:
@@ -362,6 +370,25 @@ def test_run_view_serves_the_loop_as_recorded(tmp_path):
         assert tuple(decoded.velocity) == (log.states.v1[row], log.states.v2[row])
         assert decoded.header.frame_id == 'world'
     assert len({cdr_stamp_ns(message.data) for message in received}) == len(received)
+    _assert_markers_at_their_states(marker_channel, shown, log, rows)
+
+
+def _assert_markers_at_their_states(channel, shown, log, rows):
+    """Check each MarkerArray's bodies against x1 and x2 of the state at its stamp."""
+    assert len(shown) >= SCENE_FRAMES
+    for message in shown:
+        frame = view_client.decode(channel, message.data)
+        by_ns = {marker.ns: marker for marker in frame.markers}
+        manipulator, wall = by_ns['manipulator'], by_ns['wall']
+        stamp = (manipulator.header.stamp.sec * 1_000_000_000
+                 + manipulator.header.stamp.nanosec)
+        row = rows[stamp]
+        assert manipulator.header.frame_id == 'world'
+        # The manipulator's +x face is at x1, the wall's -x face at x2 (the README's table).
+        assert manipulator.pose.position.x + 0.5 * manipulator.scale.x == pytest.approx(
+            log.states.x1[row], abs=1e-15)
+        assert wall.pose.position.x - 0.5 * wall.scale.x == pytest.approx(
+            log.states.x2[row], abs=1e-15)
 
 
 @pytest.mark.ros
