@@ -47,6 +47,7 @@ class Plant:
         self.rate_hz = float(rate_hz)
         self.period = 1.0 / self.rate_hz
         self.params = params
+        self._constants = sampled_constants(params, 0.0)  # the force is each tick's
         self.initial = initial
         self.integrator = Integrator(rtol=rtol, atol=atol)
         self.tick = 0
@@ -71,6 +72,7 @@ class Plant:
     def set_params(self, params: PlantParams) -> None:
         """Use ``params`` from the next tick on; the state is kept."""
         self.params = params
+        self._constants = sampled_constants(params, 0.0)
         # The contact condition depends on p; re-evaluate it for the kept state.
         self.contact = in_contact(self.state, params.p)
 
@@ -98,7 +100,6 @@ class Plant:
         if end_time is not None:
             t1 = min(t1, end_time)
         self.state, self.contact = self.integrator.advance(
-            self.state, self.contact, t0, t1, sampled_constants(self.params, force),
-            sink, events, trace)
+            self.state, self.contact, t0, t1, self._constants, sink, events, trace, F0=force)
         self.tick += 1
         return self.state

@@ -179,9 +179,9 @@ def simulate(scenario: Scenario, duration: float = 20.0, control: str = 'continu
             sink = OutputSink(times[1:])
     if control == 'continuous':
         integrator = Integrator(rtol=rtol, atol=atol)
-        stats = integrator.stats
         integrator.advance(x0, contact0, 0.0, duration, continuous_constants(plant, gains),
                            sink, events, trace)
+        stats = integrator.stats
         forces = None
     else:
         stats, forces = _run_sampled(scenario, duration, sample_rate, rtol, atol, sink, events,
@@ -196,9 +196,8 @@ def simulate(scenario: Scenario, duration: float = 20.0, control: str = 'continu
         states = np.vstack([np.asarray(x0)[None, :], np.asarray(sink.states).reshape(-1, 4)])
         contact = np.concatenate([[contact0], np.asarray(sink.contact, dtype=bool)])
     else:
-        times = np.array([0.0] + [entry[0] for entry in trace])
-        states = np.array([x0] + [entry[1] for entry in trace])
-        contact = np.array([contact0] + [entry[2] for entry in trace], dtype=bool)
+        rows = np.vstack([[0.0, *x0, float(contact0)], *trace])
+        times, states, contact = rows[:, 0], rows[:, 1:5], rows[:, 5] == 1.0
     x1, v1, x2, v2 = states.T
     fw = np.where(contact, contact_force(x1, v1, x2, v2, plant), 0.0)
     if forces is None:

@@ -1,9 +1,19 @@
-"""The contact condition (7) and its changes: where contact starts, where it ends, and why."""
+"""
+The contact condition (7) and its changes: where contact starts, where it ends, and why.
+
+The tests of the condition are compiled (``jit.njit``): the integrator's kernel calls them at
+every step.
+"""
 
 from dataclasses import dataclass
 from typing import Sequence, Tuple
 
+from impact_sim_ros.model.integrate.jit import njit
+
 State = Tuple[float, float, float, float]
+# Why contact changes, as the kernel codes it: an index into CAUSES.
+PENETRATION, VELOCITY = 0, 1
+CAUSES = ('penetration', 'velocity')
 
 
 @dataclass(frozen=True)
@@ -16,6 +26,7 @@ class ContactEvent:
     state: State
 
 
+@njit
 def in_contact(x: Sequence[float], p: float) -> bool:
     """
     Tell whether the contact condition (7) holds at a state.
@@ -30,6 +41,7 @@ def in_contact(x: Sequence[float], p: float) -> bool:
     return u > 0.0 or (u == 0.0 and du > 0.0)
 
 
+@njit
 def exit_function(x: Sequence[float], p: float) -> float:
     """Return a function positive in contact: the first of u and 1/p + u' to reach 0 ends it."""
     u = x[0] - x[2]
@@ -38,6 +50,7 @@ def exit_function(x: Sequence[float], p: float) -> float:
     return u
 
 
+@njit
 def exit_slope(x: Sequence[float], dx: Sequence[float], p: float) -> float:
     """Return the time derivative of ``exit_function`` at ``x``, whose derivative is ``dx``."""
     u = x[0] - x[2]
@@ -46,14 +59,16 @@ def exit_slope(x: Sequence[float], dx: Sequence[float], p: float) -> float:
     return dx[0] - dx[2]
 
 
-def exit_cause(x: Sequence[float], p: float) -> str:
-    """Return why contact ends at ``x``: 'velocity' (u' = -1/p) or 'penetration' (u = 0)."""
+@njit
+def exit_cause(x: Sequence[float], p: float) -> int:
+    """Return why contact ends at ``x``: ``VELOCITY`` (u' = -1/p) or ``PENETRATION`` (u = 0)."""
     u = x[0] - x[2]
     if p > 0.0 and u > 0.0 and 1.0 / p + (x[1] - x[3]) <= u:
-        return 'velocity'
-    return 'penetration'
+        return VELOCITY
+    return PENETRATION
 
 
+@njit
 def may_touch(a: Sequence[float], b: Sequence[float]) -> bool:
     """Whether contact may start between two free-flight states of one short interval."""
     ua = a[0] - a[2]

@@ -14,6 +14,12 @@ Every call does bounded work: it raises ``IntegrationError`` when it would need 
 ``Integrator.max_steps`` steps (a plant far too stiff for the interval, checked up front for the
 free flight) or when the state leaves the floating-point range, instead of looping for ever or
 returning NaN.
+
+The loop is compiled (``jit.njit``): ``advance_kernel`` and its phases run as machine code
+with the state as float tuples; ``Integrator`` checks the input, holds the kernel's memory
+(the step size, the work counters) in small arrays and turns a failure code into an
+``IntegrationError`` with the same message as ever. ``NUMBA_DISABLE_JIT=1`` runs the same
+source as Python.
 """
 
 from dataclasses import dataclass
@@ -23,12 +29,17 @@ from typing import List, Optional, Sequence, Tuple
 from impact_sim_ros.errors import IntegrationError, ParameterError
 from impact_sim_ros.model.integrate.contact_stepper import (
     derivative, derivative_w, step, step_w, StepConstants)
-from impact_sim_ros.model.integrate.dense_output import OutputSink
+from impact_sim_ros.model.integrate.dense_output import (
+    fill_contact, fill_free, fill_layer, NO_CONTACT, NO_FILLED, NO_STATES, NO_TIMES, OutputSink)
 from impact_sim_ros.model.integrate.events import (
-    ContactEvent, exit_cause, exit_function, exit_slope, may_touch)
+    CAUSES, ContactEvent, exit_cause, exit_function, exit_slope, may_touch, PENETRATION,
+    VELOCITY)
 from impact_sim_ros.model.integrate.free_flight import (
-    first_contact, FreeFlight, INTERVAL_PHASE, linear_key)
+    expansion_state, first_contact, INTERVAL_PHASE, is_accurate, max_interval, propagate,
+    taylor, transition)
+from impact_sim_ros.model.integrate.jit import njit
 from impact_sim_ros.model.params import ControllerGains, PlantParams
+import numpy as np
 
 State = Tuple[float, float, float, float]
 
@@ -50,6 +61,7 @@ _MAX_HALVINGS = 200
 LAYER_FRACTION = 0.1
 
 
+@njit
 def body_rate(inv_m: float, k: float, c: float) -> float:
     """
     Return the fastest rate of one free body, max(sqrt(|k|/m), |c|/m) [1/s] (inf on overflow).
@@ -63,8 +75,10 @@ def body_rate(inv_m: float, k: float, c: float) -> float:
     return max(math.sqrt(abs(k) * inv_m), abs(c) * inv_m)
 
 
-def _free_rate(c: StepConstants) -> float:
-    return max(body_rate(c.inv_m1, c.K1, c.C1), body_rate(c.inv_m2, c.k2, c.c2))
+@njit
+def _free_rate(c) -> float:
+    F0, K1, C1, Kf, inv_m1, k2, c2, inv_m2, H, p = c
+    return max(body_rate(inv_m1, K1, C1), body_rate(inv_m2, k2, c2))
 
 
 def free_flight_problem(plant: PlantParams, interval: float, max_steps: int) -> Optional[str]:
@@ -112,6 +126,471 @@ class IntegratorStats:
     events: int = 0
 
 
+# The kernel's int64 counters: its failure code, the steps left of the call, the contact flag
+# of the state, the work counts.
+STATUS, STEPS_LEFT, CONTACT, CONTACT_STEPS, REJECTED_STEPS, FREE_INTERVALS, EVENTS = range(7)
+_COUNTERS = 7
+# Its float64 input, output and memory: the state, the interval, the right-hand side's
+# constants (``StepConstants``), the tolerances, the next contact step (NaN: none yet) and the
+# layer's first step, and what a failure's message names. Arrays, not tuples: numba's call of
+# a compiled function reads an array's type at once, a tuple's element by element.
+STATE = slice(0, 4)
+T0, T1 = 4, 5
+CONSTANTS = slice(6, 16)
+RTOL, ATOL, STEP_MEMORY, LAYER_STEP_MEMORY = 16, 17, 18, 19
+INFO = 20
+_IO = 32
+# Failure codes; ``info`` holds the times and states their messages name.
+(OK, NOT_FINITE_AT_START, NOT_FINITE, NO_PROGRESS, BUDGET_SPENT, FREE_FLIGHT_TOO_STIFF,
+ NO_TAYLOR_EXPANSION, NO_FINITE_DEPTH, STEP_UNDERFLOW) = range(9)
+
+
+@njit
+def _fail(counters, info, code, t, x, first=math.nan):
+    counters[STATUS] = code
+    info[INFO], info[INFO + 1] = first, t
+    info[INFO + 2], info[INFO + 3], info[INFO + 4], info[INFO + 5] = x
+
+
+@njit
+def _spend(counters, info, t) -> bool:
+    """Count one step; on the call's budget used up set ``BUDGET_SPENT`` and return False."""
+    counters[STEPS_LEFT] -= 1
+    if counters[STEPS_LEFT] < 0:
+        counters[STATUS] = BUDGET_SPENT
+        info[INFO + 1] = t
+        return False
+    return True
+
+
+@njit
+def _event(counters, events, t, entering, cause, x):
+    counters[EVENTS] += 1
+    events.append((t, 1.0 if entering else 0.0, float(cause), x[0], x[1], x[2], x[3]))
+
+
+@njit
+def _trace(trace, want_trace, t, x, contact):
+    if want_trace:
+        trace.append((t, x[0], x[1], x[2], x[3], 1.0 if contact else 0.0))
+
+
+@njit
+def _free(x, t, t1, c, memory, counters, info, out, events, trace, want_trace):
+    """Exact free flight from ``(t, x)`` until contact starts or ``t1``."""
+    times, states, flags, filled = out
+    # Up front: a plant this stiff would spend the whole budget before failing.
+    rate = _free_rate(c)
+    needed = (t1 - t) * rate / INTERVAL_PHASE
+    if needed > counters[STEPS_LEFT]:
+        counters[STATUS] = FREE_FLIGHT_TOO_STIFF
+        info[INFO], info[INFO + 1], info[INFO + 2], info[INFO + 3] = t, t1, needed, rate
+        return x, t, False
+    F0, K1, C1, Kf, inv_m1, k2, c2, inv_m2, H, p = c
+    lin = (K1, C1, inv_m1, k2, c2, inv_m2)
+    longest = max_interval(K1, C1, inv_m1, k2, c2, inv_m2)
+    while t < t1:
+        if not _spend(counters, info, t):
+            return x, t, False
+        tau = min(longest, t1 - t)
+        to_end = tau == t1 - t
+        new = propagate(x, F0, transition(K1, C1, inv_m1, k2, c2, inv_m2, tau))
+        if may_touch(x, new):
+            expansion = taylor(x, F0, K1, C1, inv_m1, k2, c2, inv_m2)
+            halvings = 0
+            while not is_accurate(expansion, new, tau):
+                halvings += 1
+                if halvings > _MAX_HALVINGS:
+                    _fail(counters, info, NO_TAYLOR_EXPANSION, t, x)
+                    return x, t, False
+                tau *= 0.5
+                to_end = False
+                new = propagate(x, F0, transition(K1, C1, inv_m1, k2, c2, inv_m2, tau))
+            offset, cause = first_contact(expansion, p, tau)
+            if offset >= 0.0:
+                contact_state = expansion_state(expansion, offset)
+                t_event = t + offset
+                fill_free(times, states, flags, filled, lin, x, F0, t, t_event)
+                _trace(trace, want_trace, t_event, contact_state, False)
+                _event(counters, events, t_event, True, cause, contact_state)
+                memory[STEP_MEMORY] = math.nan
+                return contact_state, t_event, True
+        fill_free(times, states, flags, filled, lin, x, F0, t, t1 if to_end else t + tau)
+        x = new
+        t = t1 if to_end else t + tau
+        counters[FREE_INTERVALS] += 1
+        _trace(trace, want_trace, t, x, False)
+    return x, t, False
+
+
+@njit
+def _initial_step(x, c) -> float:
+    # Hertz contact duration for the approach speed: the time scale of the whole contact.
+    inv_mass = c[4] + c[7]
+    H = c[8]
+    speed = max(abs(x[1] - x[3]), 1e-9)
+    scale = inv_mass * inv_mass * H * H * speed
+    if scale == 0.0:
+        return math.inf  # H below 1e-150: a contact too soft to have a time scale
+    duration = (1.0 / scale) ** 0.2
+    return duration / 50.0
+
+
+@njit
+def _step_factor(error: float) -> float:
+    if error == 0.0:
+        return _MAX_FACTOR
+    return min(_MAX_FACTOR, max(_MIN_FACTOR, _SAFETY * error ** _ERROR_EXPONENT))
+
+
+@njit
+def _contact(x, t, t1, c, rtol, atol, memory, counters, info, out, events, trace, want_trace):
+    """DOP853 in time (the w stepper across the boundary layer) until contact ends or ``t1``."""
+    times, states, flags, filled = out
+    p = c[9]
+    d = derivative(x[0], x[1], x[2], x[3], c)
+    h = memory[STEP_MEMORY]
+    layer_allowed = True
+    while t < t1:
+        if not _spend(counters, info, t):
+            return x, t, True
+        u, du = x[0] - x[2], x[1] - x[3]
+        depth = _layer_depth(x, d, c)
+        if not math.isfinite(depth):
+            _fail(counters, info, NO_FINITE_DEPTH, t, x)
+            return x, t, True
+        if layer_allowed and u < depth:
+            x, t, contact, h_layer = _layer(x, t, t1, c, depth, rtol, atol, memory, counters,
+                                            info, out, events, trace, want_trace)
+            if counters[STATUS] != OK or not contact or t >= t1:
+                return x, t, contact
+            d = derivative(x[0], x[1], x[2], x[3], c)
+            if math.isnan(h):
+                h = h_layer
+            layer_allowed = False
+            continue
+        if math.isnan(h):
+            h = _initial_step(x, c)
+        remaining = t1 - t
+        clipped = h >= remaining
+        h_step = remaining if clipped else h
+        if not t + h_step > t:
+            _fail(counters, info, STEP_UNDERFLOW, t, x, h_step)
+            return x, t, True
+        new, d_new, error, stages = step(x[0], x[1], x[2], x[3], d[0], d[1], d[2], d[3],
+                                         h_step, c, rtol, atol)
+        u_new = new[0] - new[2]
+        if depth > 0.0 and new[1] - new[3] < 0.0 and u_new < 0.5 * depth:
+            # The step would pass through the boundary layer: end it inside the layer
+            # instead, where the w stepper takes over.
+            counters[REJECTED_STEPS] += 1
+            h = min(0.5 * h_step, max(u - 0.75 * depth, 0.0) / max(-du, 1e-300))
+            if h > 1e-9 * h_step:
+                continue
+            h = 0.5 * h_step
+        if exit_function(new, p) < 0.0:
+            found, tau, new, d_new, stages = _locate_exit(x, d, h_step, c, rtol, atol)
+            if not found:
+                # Too long a step to the exit for the tolerance: shorten and go on.
+                h = h_step * _MIN_FACTOR
+                counters[REJECTED_STEPS] += 1
+                continue
+            if tau > 0.0:
+                fill_contact(times, states, flags, filled, x, new, stages, t, tau, c)
+            t_event = t + tau
+            _trace(trace, want_trace, t_event, new, True)
+            counters[CONTACT_STEPS] += 1
+            _event(counters, events, t_event, False, exit_cause(new, p), new)
+            memory[STEP_MEMORY] = math.nan
+            return new, t_event, False
+        if not error <= 1.0:
+            # A NaN error (a trial step that overflowed) is refined like a large one.
+            h = h_step * (max(_MIN_FACTOR, _SAFETY * error ** _ERROR_EXPONENT)
+                          if math.isfinite(error) else _MIN_FACTOR)
+            counters[REJECTED_STEPS] += 1
+            continue
+        fill_contact(times, states, flags, filled, x, new, stages, t, h_step, c)
+        counters[CONTACT_STEPS] += 1
+        t = t1 if clipped else t + h_step
+        x, d = new, d_new
+        _trace(trace, want_trace, t, x, True)
+        layer_allowed = True
+        factor = _step_factor(error)
+        # A step cut short by the interval's end says little about the next one.
+        h = max(h, h_step * factor) if clipped else h_step * factor
+    memory[STEP_MEMORY] = h
+    return x, t, True
+
+
+@njit
+def _layer(x, t, t1, c, depth, rtol, atol, memory, counters, info, out, events, trace,
+           want_trace):
+    """
+    Integrate across the boundary layer in w = sqrt(u) (``contact_stepper.step_w``).
+
+    Entering (u' > 0) it goes up to w = sqrt(depth); leaving, down to w = 0, which is the
+    contact's end. It stops early at ``t1``, at a velocity-condition exit, or where u'
+    loses half of its value (the w stepper needs u' away from zero).
+
+    Returns
+    -------
+    (state, t, contact, time step hint or NaN)
+
+    """
+    times, states, flags, filled = out
+    p = c[9]
+    du0 = x[1] - x[3]
+    w = math.sqrt(max(x[0] - x[2], 0.0))
+    w_end = math.sqrt(depth) if du0 > 0.0 else 0.0
+    y = (x[0], x[1], x[2], x[3], 0.0)
+    dy = derivative_w(x[0], x[1], x[2], x[3], w, c)
+    hw = (w_end - w) * memory[LAYER_STEP_MEMORY]
+    t_limit = t1 - t
+    minimum = 1e-9 * abs(w_end - w)
+    first_step = True
+    while w != w_end:
+        if not _spend(counters, info, t + y[4]):
+            return x, t, True, math.nan
+        if abs(hw) >= abs(w_end - w):
+            hw = w_end - w
+        new, d_new, error, stages = step_w(y[0], y[1], y[2], y[3], y[4], dy[0], dy[1], dy[2],
+                                           dy[3], dy[4], w, hw, c, rtol, atol)
+        du = new[1] - new[3]
+        if du * du0 <= 0.0 or abs(du) < 0.5 * abs(du0) or not math.isfinite(error):
+            hw *= 0.5
+            counters[REJECTED_STEPS] += 1
+            if abs(hw) < minimum:
+                break  # u' is slowing down too much: the time stepper continues
+            continue
+        crossed_limit = new[4] > t_limit
+        velocity_exit = p > 0.0 and 1.0 + p * du < 0.0
+        if crossed_limit or velocity_exit:
+            found, h_hit, new, d_new, stages = _locate_in_layer(
+                y, dy, w, hw, c, rtol, atol, crossed_limit, t_limit)
+            if not found:
+                hw *= _MIN_FACTOR
+                counters[REJECTED_STEPS] += 1
+                continue
+            counters[CONTACT_STEPS] += 1
+            fill_layer(times, states, flags, filled, y, new, stages, w, h_hit, c, t)
+            state = (new[0], new[1], new[2], new[3])
+            _trace(trace, want_trace, t + new[4], state, True)
+            if crossed_limit:
+                return state, t1, True, math.nan
+            t_event = t + new[4]
+            _event(counters, events, t_event, False, VELOCITY, state)
+            memory[STEP_MEMORY] = math.nan
+            return state, t_event, False, math.nan
+        if error > 1.0:
+            hw *= max(_MIN_FACTOR, _SAFETY * error ** _ERROR_EXPONENT)
+            counters[REJECTED_STEPS] += 1
+            continue
+        counters[CONTACT_STEPS] += 1
+        fill_layer(times, states, flags, filled, y, new, stages, w, hw, c, t)
+        _trace(trace, want_trace, t + new[4], (new[0], new[1], new[2], new[3]), True)
+        if first_step:
+            memory[LAYER_STEP_MEMORY] = min(1.0, max(0.02, hw / (w_end - w)))
+            first_step = False
+        w = w_end if hw == w_end - w else w + hw
+        y, dy = new, d_new
+        hw *= _step_factor(error)
+    state = (y[0], y[1], y[2], y[3])
+    t_now = t + y[4]
+    if w == w_end and du0 < 0.0:
+        _event(counters, events, t_now, False, PENETRATION, state)
+        memory[STEP_MEMORY] = math.nan
+        return state, t_now, False, math.nan
+    # Hand over to the time stepper with a step of the layer's own duration.
+    return state, t_now, True, max(y[4], 1e-12)
+
+
+@njit
+def _layer_target(state, slope, p, to_time, tau_target):
+    if to_time:
+        return state[4] - tau_target, slope[4]
+    return 1.0 / p + (state[1] - state[3]), slope[1] - slope[3]
+
+
+@njit
+def _locate_in_layer(y, dy, w, hw, c, rtol, atol, to_time, tau_target):
+    """
+    Step length in w, within (0, hw], to the time ``tau_target`` or else to 1 + p u' = 0.
+
+    Returns ``(found, h, new, derivative, stages)``; not found when that step is too long for
+    the tolerance.
+    """
+    p = c[9]
+    lo, hi = 0.0, hw
+    h = hw
+    new, d_new, error, stages = step_w(y[0], y[1], y[2], y[3], y[4], dy[0], dy[1], dy[2],
+                                       dy[3], dy[4], w, h, c, rtol, atol)
+    value, slope = _layer_target(new, d_new, p, to_time, tau_target)
+    for _ in range(100):
+        candidate = h - value / slope if slope != 0.0 else 0.5 * (lo + hi)
+        if not (min(lo, hi) < candidate < max(lo, hi)):
+            candidate = 0.5 * (lo + hi)
+        previous, h = h, candidate
+        new, d_new, error, stages = step_w(y[0], y[1], y[2], y[3], y[4], dy[0], dy[1], dy[2],
+                                           dy[3], dy[4], w, h, c, rtol, atol)
+        value, slope = _layer_target(new, d_new, p, to_time, tau_target)
+        # Before the target, the function has the sign it has at the layer's start.
+        if (value < 0.0) == to_time:
+            lo = h
+        else:
+            hi = h
+        if abs(h - previous) <= 1e-15 * abs(hw) or abs(hi - lo) <= 1e-15 * abs(hw):
+            break
+    return not error > 1.0, h, new, d_new, stages
+
+
+@njit
+def _locate_exit(x, d, h, c, rtol, atol):
+    """
+    Find the length tau in [0, h] of the step from ``x`` that ends on the contact boundary.
+
+    Returns ``(found, tau, new, derivative, stages)``; not found when the step to the boundary
+    is too long for the error tolerance.
+    """
+    p = c[9]
+    lo, hi = 0.0, h
+    g_lo = exit_function(x, p)
+    if g_lo <= 0.0:
+        # Contact just began on the boundary: find any point of the step still inside.
+        probe = h
+        inside = False
+        for _ in range(60):
+            probe *= 0.5
+            g_probe = exit_function(step(x[0], x[1], x[2], x[3], d[0], d[1], d[2], d[3],
+                                         probe, c, rtol, atol)[0], p)
+            if g_probe > 0.0:
+                lo, g_lo = probe, g_probe
+                inside = True
+                break
+            hi = probe
+        if not inside:
+            # A grazing touch: the contact ends where it began.
+            new, d_new, _, stages = step(x[0], x[1], x[2], x[3], d[0], d[1], d[2], d[3],
+                                         0.0, c, rtol, atol)
+            return True, 0.0, x, d, stages
+    new, d_new, error, stages = step(x[0], x[1], x[2], x[3], d[0], d[1], d[2], d[3], hi, c,
+                                     rtol, atol)
+    g = exit_function(new, p)
+    tau = hi
+    for _ in range(100):
+        slope = exit_slope(new, d_new, p)
+        candidate = tau - g / slope if slope != 0.0 else 0.5 * (lo + hi)
+        if not lo < candidate < hi:
+            candidate = 0.5 * (lo + hi)
+        previous = tau
+        tau = candidate
+        new, d_new, error, stages = step(x[0], x[1], x[2], x[3], d[0], d[1], d[2], d[3], tau,
+                                         c, rtol, atol)
+        g = exit_function(new, p)
+        if g > 0.0:
+            lo = tau
+        else:
+            hi = tau
+        if abs(tau - previous) <= EVENT_TIME_TOLERANCE or hi - lo <= EVENT_TIME_TOLERANCE:
+            break
+    if g > 0.0:
+        # End on the outside of the boundary so the new mode is consistent with the state.
+        tau = hi
+        new, d_new, error, stages = step(x[0], x[1], x[2], x[3], d[0], d[1], d[2], d[3], tau,
+                                         c, rtol, atol)
+    return not error > 1.0, tau, new, d_new, stages
+
+
+@njit
+def _layer_depth(x, d, c) -> float:
+    """
+    Depth of the boundary layer that the w stepper crosses, or 0 where it does not apply.
+
+    Half the peak penetration that the relative motion's energy reaches (springs and losses
+    neglected), provided u' changes by less than a quarter across the layer.
+    """
+    du = x[1] - x[3]
+    if du == 0.0:
+        return 0.0
+    u = max(x[0] - x[2], 0.0)
+    inv_mass = c[4] + c[7]
+    peak = (u * u * math.sqrt(u) + 1.25 * du * du / (inv_mass * c[8])) ** 0.4
+    depth = LAYER_FRACTION * peak
+    relative_acceleration = abs(d[1] - d[3])
+    if relative_acceleration * depth > 0.25 * du * du:
+        return 0.0
+    return depth
+
+
+@njit
+def _finite(x, t) -> bool:
+    return (math.isfinite(t) and math.isfinite(x[0]) and math.isfinite(x[1])
+            and math.isfinite(x[2]) and math.isfinite(x[3]))
+
+
+@njit
+def _rows(trace):
+    rows = np.empty((len(trace), 6))
+    for i, entry in enumerate(trace):
+        for j in range(6):
+            rows[i, j] = entry[j]
+    return rows
+
+
+@njit
+def advance_kernel(io, counters, times, states, flags, filled, want_trace):
+    """
+    Integrate from ``(t0, x)`` to ``t1`` with the constants ``c`` held (see ``Integrator``).
+
+    Reads the state, the interval, the constants and the tolerances from ``io`` and the
+    contact flag and the step budget from ``counters``; writes the state and contact at
+    ``t1`` (at a failure: the last good ones) back, and ``counters[STATUS]``: ``OK`` or the
+    failure code, with the times and states its message names from ``io[INFO]`` on. The
+    output samples go into ``states`` and ``flags`` at ``times``, from ``filled[0]`` on.
+
+    Returns
+    -------
+    (events, trace)
+        The events as ``(t, entering, cause, x1, x1', x2, x2')`` and, if ``want_trace``,
+        every step end as a row ``(t, x1, x1', x2, x2', contact)`` of a (steps, 6) array.
+
+    """
+    events = [(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0) for _ in range(0)]
+    trace = [(0.0, 0.0, 0.0, 0.0, 0.0, 0.0) for _ in range(0)]
+    out = (times, states, flags, filled)
+    x = (io[0], io[1], io[2], io[3])
+    t, t1 = io[T0], io[T1]
+    c = (io[6], io[7], io[8], io[9], io[10], io[11], io[12], io[13], io[14], io[15])
+    rtol, atol = io[RTOL], io[ATOL]
+    contact = counters[CONTACT] != 0
+    counters[STATUS] = OK
+    if not _finite(x, t):
+        _fail(counters, io, NOT_FINITE_AT_START, t, x)
+        return events, _rows(trace)
+    stalled = 0
+    while t < t1:
+        before, start = t, x
+        if contact:
+            x, t, contact = _contact(x, t, t1, c, rtol, atol, io, counters, io, out, events,
+                                     trace, want_trace)
+        else:
+            x, t, contact = _free(x, t, t1, c, io, counters, io, out, events, trace,
+                                  want_trace)
+        if counters[STATUS] != OK:
+            return events, _rows(trace)
+        if not _finite(x, t):
+            _fail(counters, io, NOT_FINITE, t, x, before)
+            io[INFO + 6], io[INFO + 7], io[INFO + 8], io[INFO + 9] = start
+            return events, _rows(trace)
+        # Mode switches that do not move time on would loop for ever: fail loudly instead.
+        stalled = stalled + 1 if t == before else 0
+        if stalled > _MAX_SWITCHES_IN_PLACE:
+            _fail(counters, io, NO_PROGRESS, t, x)
+            return events, _rows(trace)
+        io[0], io[1], io[2], io[3] = x
+        counters[CONTACT] = 1 if contact else 0
+    return events, _rows(trace)
+
+
 class Integrator:
     """
     Advances the plant over intervals with event location; keeps only step-size memory.
@@ -135,30 +614,34 @@ class Integrator:
             raise ParameterError(f'atol = {atol!r} must be finite and > 0')
         if isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 1:
             raise ParameterError(f'max_steps = {max_steps!r} must be an integer >= 1')
-        self.rtol = rtol
-        self.atol = atol
+        self.rtol = float(rtol)
+        self.atol = float(atol)
         self.max_steps = max_steps
-        self._steps_left = max_steps
-        self.stats = IntegratorStats()
-        self._flight: Optional[FreeFlight] = None
-        self._h: Optional[float] = None
-        # First w step as a fraction of the layer, learnt from the last layer crossed.
-        self._layer_step_fraction = 0.25
+        self._counters = np.zeros(_COUNTERS, dtype=np.int64)
+        self._io = np.zeros(_IO)
+        self._io[RTOL], self._io[ATOL] = self.rtol, self.atol
+        # The next contact step (NaN: none yet) and the first w step as a fraction of the
+        # layer, learnt from the last layer crossed.
+        self._io[STEP_MEMORY], self._io[LAYER_STEP_MEMORY] = math.nan, 0.25
+        # The state the last call returned and the constants it was given (both in ``io``).
+        self._state_out: Optional[State] = None
+        self._constants_in = None
+
+    @property
+    def stats(self) -> IntegratorStats:
+        """Return the work counters summed over every call so far."""
+        counters = self._counters
+        return IntegratorStats(int(counters[CONTACT_STEPS]), int(counters[REJECTED_STEPS]),
+                               int(counters[FREE_INTERVALS]), int(counters[EVENTS]))
 
     def reset(self) -> None:
         """Forget the step-size memory, so that a rerun repeats the same steps."""
-        self._h = None
-
-    def flight(self, c: StepConstants) -> FreeFlight:
-        """Get the exact free-flight propagator for these constants (rebuilt when they change)."""
-        if self._flight is None or self._flight.key != linear_key(c):
-            self._flight = FreeFlight(c)
-        return self._flight
+        self._io[STEP_MEMORY] = math.nan
 
     def advance(self, x: Sequence[float], contact: bool, t0: float, t1: float,
                 c: StepConstants, sink: Optional[OutputSink] = None,
                 events: Optional[List[ContactEvent]] = None,
-                trace: Optional[list] = None) -> Tuple[State, bool]:
+                trace: Optional[list] = None, F0: Optional[float] = None) -> Tuple[State, bool]:
         """
         Integrate from ``(t0, x)`` to ``t1`` with the constants ``c`` held.
 
@@ -177,7 +660,11 @@ class Integrator:
         events : list, optional
             ``ContactEvent`` s are appended to it.
         trace : list, optional
-            Every step end is appended as ``(t, state, contact)``.
+            Receives every step end: one (steps, 6) array per call, a row
+            ``(t, x1, x1', x2, x2', contact)`` per step (contact 1.0 or 0.0).
+        F0 : float, optional
+            Replaces ``c.F0``: the force a sampled tick holds, so that its caller keeps one
+            ``c`` for every tick.
 
         Returns
         -------
@@ -191,378 +678,62 @@ class Integrator:
             non-finite (values beyond the floating-point range).
 
         """
-        x = tuple(float(value) for value in x)
-        t = float(t0)
-        self._check_finite(x, t, 'at the start')
-        self._steps_left = self.max_steps
-        stalled = 0
-        while True:
-            if t >= t1:
-                return x, contact
-            before, start = t, x
-            if contact:
-                x, t, contact = self._contact(x, t, t1, c, sink, events, trace)
-            else:
-                x, t, contact = self._free(x, t, t1, c, sink, events, trace)
-            self._check_finite(x, t, f'after t = {float(before)!r} s (from {start})')
-            # Mode switches that do not move time on would loop for ever: fail loudly instead.
-            stalled = stalled + 1 if t == before else 0
-            if stalled > _MAX_SWITCHES_IN_PLACE:
-                raise IntegrationError(f'the contact condition switches without progress at '
-                                       f't = {float(t)!r} s, state {x}')
-
-    @staticmethod
-    def _check_finite(x, t, where: str) -> None:
-        if not (math.isfinite(t) and all(math.isfinite(value) for value in x)):
-            raise IntegrationError(f'the state is not finite {where}: t = {float(t)!r} s, '
-                                   f'state {x}; the values left the floating-point range')
-
-    def _spend(self, t: float) -> None:
-        """Count one step; raise ``IntegrationError`` when the call's budget is used up."""
-        self._steps_left -= 1
-        if self._steps_left < 0:
-            raise IntegrationError(
-                f'more than {self.max_steps} steps in one interval, stopped at '
-                f't = {float(t)!r} s: the contact is too stiff for the floating-point '
-                'resolution of the state')
-
-    def _event(self, events, t, entering, cause, x):
-        self.stats.events += 1
-        if events is not None:
-            events.append(ContactEvent(t=t, entering=entering, cause=cause, state=x))
-
-    def _free(self, x, t, t1, c, sink, events, trace):
-        # Up front: a plant this stiff would spend the whole budget before failing.
-        rate = _free_rate(c)
-        needed = (t1 - t) * rate / INTERVAL_PHASE
-        if needed > self._steps_left:
-            raise IntegrationError(
-                f'the free flight from t = {float(t)!r} s to {float(t1)!r} s needs about '
-                f'{needed:.3g} steps, more than the {self.max_steps} of one call: the plant is '
-                f'too stiff (fastest '
-                f'rate {rate:.3g} 1/s)')
-        flight = self.flight(c)
-        F0 = c.F0
-        p = c.p
-        while t < t1:
-            self._spend(t)
-            tau = min(flight.max_interval, t1 - t)
-            to_end = tau == t1 - t
-            new = flight.propagate(x, F0, tau)
-            if may_touch(x, new):
-                expansion = flight.taylor(x, F0)
-                halvings = 0
-                while not expansion.is_accurate(new, tau):
-                    halvings += 1
-                    if halvings > _MAX_HALVINGS:
-                        raise IntegrationError(
-                            f'the free flight from t = {float(t)!r} s, state {x}, has no accurate '
-                            'Taylor expansion on any interval: the values are beyond the '
-                            'floating-point range')
-                    tau *= 0.5
-                    to_end = False
-                    new = flight.propagate(x, F0, tau)
-                offset = first_contact(expansion, p, tau)
-                if offset is not None:
-                    offset = float(offset)  # a NumPy scalar would slow every later step
-                    contact_state = expansion.state(offset)
-                    t_event = t + offset
-                    if sink is not None:
-                        sink.free(flight, x, F0, t, t_event)
-                    if trace is not None:
-                        trace.append((t_event, contact_state, False))
-                    u = contact_state[0] - contact_state[2]
-                    cause = 'velocity' if u > 0.0 else 'penetration'
-                    self._event(events, t_event, True, cause, contact_state)
-                    self._h = None
-                    return contact_state, t_event, True
-            if sink is not None:
-                sink.free(flight, x, F0, t, t1 if to_end else t + tau)
-            x = new
-            t = t1 if to_end else t + tau
-            self.stats.free_intervals += 1
-            if trace is not None:
-                trace.append((t, x, False))
-        return x, t, False
-
-    def _initial_step(self, x, c: StepConstants) -> float:
-        # Hertz contact duration for the approach speed: the time scale of the whole contact.
-        inv_mass = c.inv_m1 + c.inv_m2
-        speed = max(abs(x[1] - x[3]), 1e-9)
-        scale = inv_mass * inv_mass * c.H * c.H * speed
-        if scale == 0.0:
-            return math.inf  # H below 1e-150: a contact too soft to have a time scale
-        duration = (1.0 / scale) ** 0.2
-        return duration / 50.0
-
-    def _contact(self, x, t, t1, c, sink, events, trace):
-        rtol, atol, p = self.rtol, self.atol, c.p
-        d = derivative(*x, c)
-        h = self._h
-        layer_allowed = True
-        while t < t1:
-            self._spend(t)
-            u, du = x[0] - x[2], x[1] - x[3]
-            depth = _layer_depth(x, d, c)
-            if not math.isfinite(depth):
-                raise IntegrationError(
-                    f'the contact at t = {float(t)!r} s, state {x}, has no finite depth: the '
-                    'values are beyond the floating-point range')
-            if layer_allowed and u < depth:
-                x, t, contact, h_layer = self._layer(x, t, t1, c, depth, sink, events, trace)
-                if not contact or t >= t1:
-                    return x, t, contact
-                d = derivative(*x, c)
-                if h is None:
-                    h = h_layer
-                layer_allowed = False
-                continue
-            if h is None:
-                h = self._initial_step(x, c)
-            remaining = t1 - t
-            clipped = h >= remaining
-            h_step = remaining if clipped else h
-            if not t + h_step > t:
-                raise IntegrationError(
-                    f'the contact step fell to h = {h_step!r} s at t = {float(t)!r} s, state {x}, '
-                    'without an acceptable step: the contact is beyond the floating-point '
-                    'resolution')
-            new, d_new, error, stages = step(*x, *d, h_step, c, rtol, atol)
-            u_new = new[0] - new[2]
-            if depth > 0.0 and new[1] - new[3] < 0.0 and u_new < 0.5 * depth:
-                # The step would pass through the boundary layer: end it inside the layer
-                # instead, where the w stepper takes over.
-                self.stats.rejected_steps += 1
-                h = min(0.5 * h_step, max(u - 0.75 * depth, 0.0) / max(-du, 1e-300))
-                if h > 1e-9 * h_step:
-                    continue
-                h = 0.5 * h_step
-            if exit_function(new, p) < 0.0:
-                located = self._locate_exit(x, d, h_step, c)
-                if located is None:
-                    # Too long a step to the exit for the tolerance: shorten and go on.
-                    h = h_step * _MIN_FACTOR
-                    self.stats.rejected_steps += 1
-                    continue
-                tau, new, d_new, stages = located
-                if sink is not None and tau > 0.0:
-                    sink.contact_step(x, new, stages, t, tau, c)
-                t_event = t + tau
-                if trace is not None:
-                    trace.append((t_event, new, True))
-                self.stats.contact_steps += 1
-                self._event(events, t_event, False, exit_cause(new, p), new)
-                self._h = None
-                return new, t_event, False
-            if not error <= 1.0:
-                # A NaN error (a trial step that overflowed) is refined like a large one.
-                h = h_step * (max(_MIN_FACTOR, _SAFETY * error ** _ERROR_EXPONENT)
-                              if math.isfinite(error) else _MIN_FACTOR)
-                self.stats.rejected_steps += 1
-                continue
-            if sink is not None:
-                sink.contact_step(x, new, stages, t, h_step, c)
-            self.stats.contact_steps += 1
-            t = t1 if clipped else t + h_step
-            x, d = new, d_new
-            if trace is not None:
-                trace.append((t, x, True))
-            layer_allowed = True
-            factor = _MAX_FACTOR if error == 0.0 else min(
-                _MAX_FACTOR, max(_MIN_FACTOR, _SAFETY * error ** _ERROR_EXPONENT))
-            # A step cut short by the interval's end says little about the next one.
-            h = max(h, h_step * factor) if clipped else h_step * factor
-        self._h = h
-        return x, t, True
-
-    def _layer(self, x, t, t1, c, depth, sink, events, trace):
-        """
-        Integrate across the boundary layer in w = sqrt(u) (``contact_stepper.step_w``).
-
-        Entering (u' > 0) it goes up to w = sqrt(depth); leaving, down to w = 0, which is the
-        contact's end. It stops early at ``t1``, at a velocity-condition exit, or where u'
-        loses half of its value (the w stepper needs u' away from zero).
-
-        Returns
-        -------
-        (state, t, contact, time step hint or None)
-
-        """
-        rtol, atol, p = self.rtol, self.atol, c.p
-        du0 = x[1] - x[3]
-        w = math.sqrt(max(x[0] - x[2], 0.0))
-        w_end = math.sqrt(depth) if du0 > 0.0 else 0.0
-        y = (x[0], x[1], x[2], x[3], 0.0)
-        dy = derivative_w(x[0], x[1], x[2], x[3], w, c)
-        hw = (w_end - w) * self._layer_step_fraction
-        t_limit = t1 - t
-        minimum = 1e-9 * abs(w_end - w)
-        first_step = True
-        while w != w_end:
-            self._spend(t + y[4])
-            if abs(hw) >= abs(w_end - w):
-                hw = w_end - w
-            new, d_new, error, stages = step_w(*y, *dy, w, hw, c, rtol, atol)
-            du = new[1] - new[3]
-            if du * du0 <= 0.0 or abs(du) < 0.5 * abs(du0) or not math.isfinite(error):
-                hw *= 0.5
-                self.stats.rejected_steps += 1
-                if abs(hw) < minimum:
-                    break  # u' is slowing down too much: the time stepper continues
-                continue
-            crossed_limit = new[4] > t_limit
-            velocity_exit = p > 0.0 and 1.0 + p * du < 0.0
-            if crossed_limit or velocity_exit:
-                located = self._locate_in_layer(y, dy, w, hw, c, t_limit if crossed_limit
-                                                else None)
-                if located is None:
-                    hw *= _MIN_FACTOR
-                    self.stats.rejected_steps += 1
-                    continue
-                h_hit, new, d_new, stages, at_limit = located
-                self._layer_output(sink, trace, y, new, stages, w, h_hit, c, t)
-                state = new[:4]
-                if at_limit:
-                    return state, t1, True, None
-                t_event = t + new[4]
-                self._event(events, t_event, False, 'velocity', state)
-                self._h = None
-                return state, t_event, False, None
-            if error > 1.0:
-                hw *= max(_MIN_FACTOR, _SAFETY * error ** _ERROR_EXPONENT)
-                self.stats.rejected_steps += 1
-                continue
-            self._layer_output(sink, trace, y, new, stages, w, hw, c, t)
-            if first_step:
-                self._layer_step_fraction = min(1.0, max(0.02, hw / (w_end - w)))
-                first_step = False
-            w = w_end if hw == w_end - w else w + hw
-            y, dy = new, d_new
-            factor = _MAX_FACTOR if error == 0.0 else min(
-                _MAX_FACTOR, max(_MIN_FACTOR, _SAFETY * error ** _ERROR_EXPONENT))
-            hw *= factor
-        state = y[:4]
-        t_now = t + y[4]
-        if w == w_end and du0 < 0.0:
-            self._event(events, t_now, False, 'penetration', state)
-            self._h = None
-            return state, t_now, False, None
-        # Hand over to the time stepper with a step of the layer's own duration.
-        return state, t_now, True, max(y[4], 1e-12)
-
-    def _layer_output(self, sink, trace, y, new, stages, w, hw, c, t_base):
-        self.stats.contact_steps += 1
-        if sink is not None:
-            sink.layer_step(y, new, stages, w, hw, c, t_base)
+        io, counters = self._io, self._counters
+        # A tick goes on from the state and with the constants of the last call: those are in
+        # ``io`` already (each write from Python costs as much as the free flight itself).
+        if x is not self._state_out:
+            io[STATE] = x
+        self._state_out = None
+        if c is not self._constants_in:
+            io[CONSTANTS] = c
+            self._constants_in = c
+        io[CONSTANTS.start] = c[0] if F0 is None else F0
+        io[T0] = t0
+        io[T1] = t1
+        counters[CONTACT] = 1 if contact else 0
+        counters[STEPS_LEFT] = self.max_steps
+        if sink is None:
+            new_events, new_trace = advance_kernel(io, counters, NO_TIMES, NO_STATES, NO_CONTACT,
+                                                   NO_FILLED, trace is not None)
+        else:
+            new_events, new_trace = advance_kernel(io, counters, sink.times, sink.states,
+                                                   sink.contact, sink.progress,
+                                                   trace is not None)
+        if new_events and events is not None:
+            events.extend(ContactEvent(t=entry[0], entering=entry[1] == 1.0,
+                                       cause=CAUSES[int(entry[2])], state=entry[3:])
+                          for entry in new_events)
         if trace is not None:
-            trace.append((t_base + new[4], new[:4], True))
+            trace.append(new_trace)
+        if counters[STATUS] != OK:
+            raise IntegrationError(self._message(int(counters[STATUS])))
+        self._state_out = tuple(io[STATE].tolist())
+        return self._state_out, bool(counters[CONTACT])
 
-    def _locate_in_layer(self, y, dy, w, hw, c, tau_target):
-        """
-        Step length in w, within (0, hw], to the time ``tau_target`` or, if None, to 1 + p u' = 0.
-
-        Returns ``(h, new, derivative, stages, at_time_target)``, or None when that step is
-        too long for the tolerance.
-        """
-        rtol, atol, p = self.rtol, self.atol, c.p
-
-        def g(state, slope):
-            if tau_target is not None:
-                return state[4] - tau_target, slope[4]
-            return 1.0 / p + (state[1] - state[3]), slope[1] - slope[3]
-
-        lo, hi = 0.0, hw
-        value, _ = g(y, dy)
-        h = hw
-        new, d_new, error, stages = step_w(*y, *dy, w, h, c, rtol, atol)
-        value, slope = g(new, d_new)
-        for _ in range(100):
-            candidate = h - value / slope if slope != 0.0 else 0.5 * (lo + hi)
-            if not (min(lo, hi) < candidate < max(lo, hi)):
-                candidate = 0.5 * (lo + hi)
-            previous, h = h, candidate
-            new, d_new, error, stages = step_w(*y, *dy, w, h, c, rtol, atol)
-            value, slope = g(new, d_new)
-            # Before the target, the function has the sign it has at the layer's start.
-            if (value < 0.0) == (tau_target is not None):
-                lo = h
-            else:
-                hi = h
-            if abs(h - previous) <= 1e-15 * abs(hw) or abs(hi - lo) <= 1e-15 * abs(hw):
-                break
-        if error > 1.0:
-            return None
-        return h, new, d_new, stages, tau_target is not None
-
-    def _locate_exit(self, x, d, h, c):
-        """
-        Find the length tau in [0, h] of the step from ``x`` that ends on the contact boundary.
-
-        Returns None when the step to the boundary is too long for the error tolerance.
-        """
-        rtol, atol, p = self.rtol, self.atol, c.p
-
-        def trial(tau):
-            return step(*x, *d, tau, c, rtol, atol)
-
-        lo, hi = 0.0, h
-        g_lo = exit_function(x, p)
-        if g_lo <= 0.0:
-            # Contact just began on the boundary: find any point of the step still inside.
-            probe = h
-            for _ in range(60):
-                probe *= 0.5
-                g_probe = exit_function(trial(probe)[0], p)
-                if g_probe > 0.0:
-                    lo, g_lo = probe, g_probe
-                    break
-                hi = probe
-            else:
-                # A grazing touch: the contact ends where it began.
-                new, d_new, _, stages = trial(0.0)
-                return 0.0, x, d, stages
-        new, d_new, error, stages = trial(hi)
-        g = exit_function(new, p)
-        tau = hi
-        for _ in range(100):
-            slope = exit_slope(new, d_new, p)
-            candidate = tau - g / slope if slope != 0.0 else 0.5 * (lo + hi)
-            if not lo < candidate < hi:
-                candidate = 0.5 * (lo + hi)
-            previous = tau
-            tau = candidate
-            new, d_new, error, stages = trial(tau)
-            g = exit_function(new, p)
-            if g > 0.0:
-                lo = tau
-            else:
-                hi = tau
-            if abs(tau - previous) <= EVENT_TIME_TOLERANCE or hi - lo <= EVENT_TIME_TOLERANCE:
-                break
-        if g > 0.0:
-            # End on the outside of the boundary so the new mode is consistent with the state.
-            tau = hi
-            new, d_new, error, stages = trial(tau)
-        if error > 1.0:
-            return None
-        return tau, new, d_new, stages
-
-
-def _layer_depth(x: Sequence[float], d: Sequence[float], c: StepConstants) -> float:
-    """
-    Depth of the boundary layer that the w stepper crosses, or 0 where it does not apply.
-
-    Half the peak penetration that the relative motion's energy reaches (springs and losses
-    neglected), provided u' changes by less than a quarter across the layer.
-    """
-    du = x[1] - x[3]
-    if du == 0.0:
-        return 0.0
-    u = max(x[0] - x[2], 0.0)
-    inv_mass = c.inv_m1 + c.inv_m2
-    peak = (u * u * math.sqrt(u) + 1.25 * du * du / (inv_mass * c.H)) ** 0.4
-    depth = LAYER_FRACTION * peak
-    relative_acceleration = abs(d[1] - d[3])
-    if relative_acceleration * depth > 0.25 * du * du:
-        return 0.0
-    return depth
+    def _message(self, status: int) -> str:
+        info = self._io[INFO:].tolist()
+        t, x = info[1], tuple(info[2:6])
+        if status == NOT_FINITE_AT_START:
+            return (f'the state is not finite at the start: t = {t!r} s, state {x}; the values '
+                    'left the floating-point range')
+        if status == NOT_FINITE:
+            return (f'the state is not finite after t = {info[0]!r} s (from {tuple(info[6:10])})'
+                    f': t = {t!r} s, state {x}; the values left the floating-point range')
+        if status == NO_PROGRESS:
+            return (f'the contact condition switches without progress at t = {t!r} s, '
+                    f'state {x}')
+        if status == BUDGET_SPENT:
+            return (f'more than {self.max_steps} steps in one interval, stopped at t = {t!r} s: '
+                    'the contact is too stiff for the floating-point resolution of the state')
+        if status == FREE_FLIGHT_TOO_STIFF:
+            return (f'the free flight from t = {info[0]!r} s to {info[1]!r} s needs about '
+                    f'{info[2]:.3g} steps, more than the {self.max_steps} of one call: the plant '
+                    f'is too stiff (fastest rate {info[3]:.3g} 1/s)')
+        if status == NO_TAYLOR_EXPANSION:
+            return (f'the free flight from t = {t!r} s, state {x}, has no accurate Taylor '
+                    'expansion on any interval: the values are beyond the floating-point range')
+        if status == NO_FINITE_DEPTH:
+            return (f'the contact at t = {t!r} s, state {x}, has no finite depth: the values are '
+                    'beyond the floating-point range')
+        return (f'the contact step fell to h = {info[0]!r} s at t = {t!r} s, state {x}, without '
+                'an acceptable step: the contact is beyond the floating-point resolution')
