@@ -2,8 +2,11 @@
 
 from glob import glob
 import os
+import subprocess
+import sys
 
 from setuptools import find_packages, setup
+from setuptools.command.install import install
 
 package_name = 'impact_sim_ros'
 
@@ -21,6 +24,24 @@ for directory, pattern in (('config', '*.yaml'), ('launch', '*')):
     files = _share_files(directory, pattern)
     if files:
         data_files.append((os.path.join('share', package_name, directory), files))
+
+
+
+class InstallWithKernelCache(install):
+    """``install``, then compile the integrator kernel into the installed package's cache."""
+
+    def run(self):
+        super().run()
+        # colcon installs this way: without the cache each node would compile the kernel at its
+        # first start (a minute). Best effort: a failure here costs that minute, not the build.
+        env = dict(os.environ, PYTHONPATH=os.pathsep.join(
+            path for path in (self.install_lib, os.environ.get('PYTHONPATH')) if path))
+        result = subprocess.run([sys.executable, '-m', 'impact_sim_ros.model.integrate.warm'],
+                                cwd=self.install_lib, env=env, check=False)
+        if result.returncode != 0:
+            print('warning: the integrator kernel was not compiled at install; the first start '
+                  'of a node compiles it', file=sys.stderr)
+
 
 console_scripts = [
     # Offline command-line front end (no ROS needed at run time).
@@ -65,4 +86,5 @@ setup(
     entry_points={
         'console_scripts': console_scripts,
     },
+    cmdclass={'install': InstallWithKernelCache},
 )
