@@ -45,7 +45,7 @@ Tolerance
    + 2 |H u^(3/2) - fw*| (|x1| + |x2|))``; the bound used is twice that per sample, plus
    ``8 eps`` times the magnitudes in M_k (``|dx1| (|F_k| + |f_law| terms)`` and the trapezoid).
 2. The integrator. The plant integrates each tick with DOP853 at ``rtol``/``atol`` (the
-   integrator's ``DEFAULT_RTOL`` / ``DEFAULT_ATOL``, 1e-10 / 1e-13, with which the plant node
+   integrator's ``DEFAULT_RTOL`` / ``DEFAULT_ATOL``, 1e-11 / 1e-14, with which the plant node
    and the offline simulation run, unless ``analyze`` is given others), so each state
    component at the end of a tick may be off by ``rtol |x_i| + atol`` per step. ``excess``
    depends on the end state through the plant's energy gradient

@@ -51,8 +51,8 @@ _ERROR_EXPONENT = -1.0 / 8.0  # DOP853's error estimator is of order 7
 MAX_STEPS_PER_CALL = 10_000_000
 # DOP853's tolerances inside contact unless a caller gives others: those of the plant node,
 # the offline simulation and (the bound of its integrator term) the log analysis.
-DEFAULT_RTOL = 1e-10
-DEFAULT_ATOL = 1e-13  # m, m/s
+DEFAULT_RTOL = 1e-11  # keeps case 1's V within 1e-10 of its start over 20 s (1e-10: 5.6e-10)
+DEFAULT_ATOL = 1e-14  # m, m/s
 _MAX_SWITCHES_IN_PLACE = 16
 # Halvings of a free-flight interval whose Taylor expansion disagrees with the exact solution;
 # 2^-200 of an interval is below any time that can still be added to t.
