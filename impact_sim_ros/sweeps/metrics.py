@@ -174,14 +174,15 @@ def trajectory_metrics(result) -> Dict[str, object]:
 
     """
     t, V = result.t, result.V
-    states = np.column_stack([result.x1, result.v1, result.x2, result.v2])
+    # Per sample, without stacking the four columns into a copy first.
+    finite_states = (np.isfinite(result.x1) & np.isfinite(result.v1) & np.isfinite(result.x2)
+                     & np.isfinite(result.v2))
     undefined = bool(np.all(np.isnan(V)))
     values: Dict[str, object] = dict.fromkeys(METRIC_NAMES)
-    if not np.all(np.isfinite(states)) or not (undefined or np.all(np.isfinite(V))):
+    if not np.all(finite_states) or not (undefined or np.all(np.isfinite(V))):
         values['verdict'] = 'diverged'
         values['max_increase'] = math.inf
-        bad = np.flatnonzero(~(np.all(np.isfinite(states), axis=1) & (
-            np.isfinite(V) | undefined)))
+        bad = np.flatnonzero(~(finite_states & (np.isfinite(V) | undefined)))
         values['t_max_increase'] = float(t[bad[0]])
     elif undefined:
         values['verdict'] = 'undefined'
