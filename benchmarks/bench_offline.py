@@ -7,8 +7,8 @@ Offline benchmark: our integrator against SciPy's DOP853 with events, and the sa
   against a tight SciPy reference, the reference's disagreement with our own tight run, and
   work counters;
 - case 1: the drift of V, which is constant in that case;
-- the cost of one 1 ms tick of sampled control, with ``Integrator.advance`` called once per
-  tick as the ROS plant node calls it, out of contact and in contact;
+- the cost of one 1 ms tick of sampled control, ``Plant.step`` (the compiled kernel's tick)
+  called once per tick as the ROS plant node calls it, out of contact and in contact;
 - the wall time of a whole 20 s sampled simulation of case 3 at 1 kHz.
 """
 
@@ -20,9 +20,7 @@ import sys
 import time
 from typing import Callable, Dict, List, Tuple
 
-from impact_sim_ros.model.dynamics import contact_force_at
-from impact_sim_ros.model.integrate.events import in_contact
-from impact_sim_ros.model.integrate.integrator import Integrator, sampled_constants
+from impact_sim_ros.model.plant import Plant
 from impact_sim_ros.model.scenario import CASES, preset, Scenario
 from impact_sim_ros.model.simulation import control_force, simulate
 import numpy as np
@@ -96,6 +94,7 @@ def _case_figures(case: int) -> Dict[str, float]:
     time_1khz, ours_1khz = _median_time(
         key + 'time_ours_1khz_output_s', lambda: simulate(scenario, DURATION))
     figures[key + 'time_ours_s'] = time_ours
+    figures[key + 'time_ours_events_only_ms'] = 1e3 * time_ours
     figures[key + 'time_ours_1khz_output_s'] = time_1khz
     figures[key + 'final_error_ours'] = _error(ours.final_state, ref)
     figures[key + 'final_rel_error_ours'] = figures[key + 'final_error_ours'] / scale
@@ -162,27 +161,23 @@ def _ticks(scenario: Scenario, duration: float) -> Tuple[np.ndarray, np.ndarray,
     Returns the tick start times, the cost of each tick [us] and whether the integrator was in
     contact at any point of it (at its start, at its end, or across an event inside it).
     """
-    plant, gains = scenario.plant, scenario.gains
-    integrator = Integrator()
+    gains = scenario.gains
+    plant = Plant(scenario.plant, scenario.initial, TICK_RATE)
     ticks = int(round(duration * TICK_RATE))
     starts = np.arange(ticks) / TICK_RATE
-    ends = np.arange(1, ticks + 1) / TICK_RATE
     costs = np.empty(ticks)
     touched = np.empty(ticks, dtype=bool)
-    x = scenario.initial.as_tuple()
-    contact = in_contact(x, plant.p)
     clock = time.perf_counter_ns
-    stats = integrator.stats
+    integrator = plant.integrator
     for k in range(ticks):
         # The controller's side, which the plant node does not run: outside the timing.
-        force = control_force(x[0], x[1], contact_force_at(x, plant, contact), gains)
-        was_in_contact = contact
-        events_before = stats.events
+        force = control_force(plant.state[0], plant.state[1], plant.fw, gains)
+        was_in_contact = plant.contact
+        events_before = integrator.stats.events
         begin = clock()
-        x, contact = integrator.advance(x, contact, starts[k], ends[k],
-                                        sampled_constants(plant, force))
+        plant.step(force)
         costs[k] = clock() - begin
-        touched[k] = was_in_contact or contact or stats.events != events_before
+        touched[k] = was_in_contact or plant.contact or integrator.stats.events != events_before
     return starts, costs * 1e-3, touched
 
 
@@ -244,8 +239,11 @@ def run() -> Dict[str, float]:
         equal = [figures.get(f'offline.case{case}.speedup_at_equal_accuracy_vs_{name}', 0.0)
                  for case in CASES]
         figures[f'offline.min_speedup_at_equal_accuracy_vs_{name}'] = min(equal)
+        figures[f'offline.median_speedup_at_equal_accuracy_vs_{name}'] = statistics.median(equal)
         figures[f'offline.accuracy_at_least_{name}_all_cases'] = int(all(
             figures[f'offline.case{case}.accuracy_at_least_{name}'] for case in CASES))
+    figures['offline.max_time_ours_events_only_ms'] = max(
+        figures[f'offline.case{case}.time_ours_events_only_ms'] for case in CASES)
     figures['offline.max_reference_disagreement'] = max(
         figures[f'offline.case{case}.reference_disagreement'] for case in CASES)
     figures.update(_tick_figures())

@@ -31,12 +31,17 @@ the one least disturbed. The figures:
   process involved (for Dask the workers and this one, which runs the scheduler and the
   client), which other jobs disturb less than the wall time;
 - ``sweep.tables_identical``: 1 if the three tables are the same bytes;
+- ``sweep.pure_python.points_per_s``: the plain loop over the first ``PURE_PYTHON_POINTS``
+  points with the kernel not compiled (``NUMBA_DISABLE_JIT=1``, the debugging path), and
+  ``sweep.loop_speedup_vs_pure_python`` / ``sweep.dask_2_speedup_vs_pure_python``: the
+  compiled loop's and the 2-worker rate over it;
 - ``sweep.load_average_*``: the 1-minute load before and after. The machine is shared: other
   jobs slow the 2-worker run most (it needs both cores), so read the scaling with the load.
 """
 
-from contextlib import closing
+from contextlib import closing, contextmanager
 import filecmp
+import itertools
 import multiprocessing
 import os
 import tempfile
@@ -54,6 +59,7 @@ AXES = ('Kv=0:6:20', 'p=0:1:20')
 DURATION = 20.0
 RATE = 1000.0
 ROUNDS = 3
+PURE_PYTHON_POINTS = 10
 
 
 def _spec() -> SweepSpec:
@@ -81,6 +87,24 @@ def _loop(spec: SweepSpec, path: str) -> Tuple[float, float]:
     cpu = _cpu()
     elapsed = _write(serial_batches(spec, batch_size=1), path, spec)
     return elapsed, _cpu() - cpu
+
+
+def _pure_python_loop(spec: SweepSpec, path: str) -> float:
+    """Time the first ``PURE_PYTHON_POINTS`` points in a loop; return the wall time [s]."""
+    return _write(itertools.islice(serial_batches(spec, batch_size=1), PURE_PYTHON_POINTS), path,
+                  spec)
+
+
+@contextmanager
+def _pure_python_pool(context):
+    """Yield a pool of one process in which numba compiles nothing (read at its import)."""
+    os.environ['NUMBA_DISABLE_JIT'] = '1'
+    try:
+        pool = context.Pool(1)
+    finally:
+        del os.environ['NUMBA_DISABLE_JIT']
+    with pool:
+        yield pool
 
 
 def _dask(connection, spec: SweepSpec, path: str) -> Tuple[float, float, float]:
@@ -146,5 +170,14 @@ def run() -> Dict[str, float]:
         figures[f'sweep.{way}.cpu_s'] = min(cpu[way])
     figures['sweep.dask_1.cpu_overhead_vs_loop'] = min(cpu['dask_1']) / min(cpu['loop']) - 1.0
     figures['sweep.tables_identical'] = int(identical)
+    with tempfile.TemporaryDirectory(prefix='bench_sweep_') as folder, \
+            _pure_python_pool(context) as pure:
+        pure.apply(evaluate_batch, (spec, 0, 1))
+        elapsed = pure.apply(_pure_python_loop, (spec, os.path.join(folder, 'pure.csv')))
+    pure_rate = PURE_PYTHON_POINTS / elapsed
+    figures['sweep.pure_python.points_per_s'] = pure_rate
+    figures['sweep.loop_speedup_vs_pure_python'] = figures['sweep.loop.points_per_s'] / pure_rate
+    figures['sweep.dask_2_speedup_vs_pure_python'] = (
+        figures['sweep.dask_2.points_per_s'] / pure_rate)
     figures['sweep.load_average_after'] = os.getloadavg()[0]
     return figures

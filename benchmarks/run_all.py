@@ -51,16 +51,22 @@ class Target:
 
 
 TARGETS: Tuple[Target, ...] = (
-    # The issue's target: >= 10x at equal or better accuracy (our tolerance matched to the
-    # baseline's final error). The same-rtol speedups are reported beside it, untargeted.
-    Target('offline.case*.speedup_at_equal_accuracy_vs_baseline_*', '>=', 10.0,
-           'speedup >= 10 at equal accuracy'),
-    Target('offline.min_speedup_at_equal_accuracy_vs_baseline_*', '>=', 10.0,
-           'speedup >= 10 at equal accuracy'),
+    # Issue 13's targets (the compiled kernel): >= 50x at equal or better accuracy (our tolerance
+    # matched to the baseline's final error) on every case, at most 1 ms per 20 s case with
+    # events only, case-1 V drift <= 1e-10, the plant's tick <= 5 us in free flight and 20 us in
+    # contact. The same-rtol speedups are reported beside them, untargeted.
+    Target('offline.case*.speedup_at_equal_accuracy_vs_baseline_*', '>=', 50.0,
+           'speedup >= 50 at equal accuracy'),
+    Target('offline.min_speedup_at_equal_accuracy_vs_baseline_*', '>=', 50.0,
+           'speedup >= 50 at equal accuracy'),
+    Target('offline.median_speedup_at_equal_accuracy_vs_baseline_*', '>=', 50.0,
+           'speedup >= 50 at equal accuracy'),
     Target('offline.case*.accuracy_at_least_baseline_*', '>=', 1, 'accuracy >= baseline'),
-    Target('offline.case1.V_drift_ours', '<=', 1e-9, 'case-1 V drift <= 1e-9'),
-    Target('offline.tick_us_free_flight*', '<=', 20.0, 'free-flight tick <= 20 us'),
-    Target('offline.tick_us_contact*', '<=', 200.0, 'contact tick <= 200 us'),
+    Target('offline.case*.time_ours_events_only_ms', '<=', 1.0, '<= 1 ms per 20 s case'),
+    Target('offline.max_time_ours_events_only_ms', '<=', 1.0, '<= 1 ms per 20 s case'),
+    Target('offline.case1.V_drift_ours', '<=', 1e-10, 'case-1 V drift <= 1e-10'),
+    Target('offline.tick_us_free_flight*', '<=', 5.0, 'free-flight tick <= 5 us'),
+    Target('offline.tick_us_contact*', '<=', 20.0, 'contact tick <= 20 us'),
     # The ROS loop (bench_ros): lockstep at least 80 % of a bare rclpy ping-pong of the same
     # messages; realtime 1 kHz with a steady timer and every state delivered.
     Target('ros.lockstep_vs_pingpong', '>=', 0.8, 'lockstep >= 0.8 x ping-pong'),
@@ -88,6 +94,7 @@ TARGETS: Tuple[Target, ...] = (
     # The sweep (bench_sweep): a 20 x 20 grid of 20 s case-3 points on Dask, 2 workers at
     # least 1.8x the points per second of 1, and the Dask path under 5 % slower per point than
     # a plain loop; the tables must be the same bytes whatever ran them.
+    Target('sweep.dask_2.points_per_s', '>=', 500.0, 'sweep >= 500 points/s on 2 workers'),
     Target('sweep.scaling_2_vs_1_workers', '>=', 1.8, 'sweep 2 workers >= 1.8 x 1 worker'),
     Target('sweep.dask_overhead_vs_loop', '<=', 0.05, 'sweep Dask overhead <= 5 % per point'),
     Target('sweep.tables_identical', '>=', 1, 'sweep tables identical'),
