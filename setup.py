@@ -26,7 +26,6 @@ for directory, pattern in (('config', '*.yaml'), ('launch', '*')):
         data_files.append((os.path.join('share', package_name, directory), files))
 
 
-
 class InstallWithKernelCache(install):
     """``install``, then compile the integrator kernel into the installed package's cache."""
 
