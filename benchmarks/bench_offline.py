@@ -3,7 +3,8 @@ Offline benchmark: our integrator against SciPy's DOP853 with events, and the sa
 
 ``run()`` returns figures named ``offline.*`` (see ``run_all.py`` for the targets):
 
-- per case 1..5 (20 s each): wall times (median of ``REPEATS``), speedups, final-state errors
+- per case 1..5 (20 s each): wall times (median of ``REPEATS``; with events only also the
+  fastest repeat), speedups, final-state errors
   against a tight SciPy reference, the reference's disagreement with our own tight run, and
   work counters;
 - case 1: the drift of V, which is constant in that case;
@@ -45,9 +46,17 @@ CONTACT_TICKS_FROM = 2.0
 LADDER = tuple((rtol, rtol * 1e-3) for rtol in np.logspace(-5.0, -11.0, 13))
 
 
+# The fastest repeat of the timed calls by label: the one other jobs disturbed least.
+FASTEST: Dict[str, float] = {}
+
+
 def _median_time(label: str, function: Callable[[], object],
                  repeats: int = REPEATS) -> Tuple[float, object]:
-    """Median wall time of ``repeats`` calls after one warm-up call, and the last result."""
+    """
+    Median wall time of ``repeats`` calls after one warm-up call, and the last result.
+
+    The fastest of them goes to ``FASTEST[label]``.
+    """
     result = function()
     times = []
     for _ in range(repeats):
@@ -56,6 +65,7 @@ def _median_time(label: str, function: Callable[[], object],
         start = time.perf_counter()
         result = function()
         times.append(time.perf_counter() - start)
+    FASTEST[label] = min(times)
     if max(times) > SPREAD_WARNING * min(times):
         # Other jobs on this shared machine can stall a run: say so rather than hide it.
         print(f'warning: wall times spread {min(times):.4f} .. {max(times):.4f} s '
@@ -95,6 +105,7 @@ def _case_figures(case: int) -> Dict[str, float]:
         key + 'time_ours_1khz_output_s', lambda: simulate(scenario, DURATION))
     figures[key + 'time_ours_s'] = time_ours
     figures[key + 'time_ours_events_only_ms'] = 1e3 * time_ours
+    figures[key + 'time_ours_events_only_fastest_ms'] = 1e3 * FASTEST[key + 'time_ours_s']
     figures[key + 'time_ours_1khz_output_s'] = time_1khz
     figures[key + 'final_error_ours'] = _error(ours.final_state, ref)
     figures[key + 'final_rel_error_ours'] = figures[key + 'final_error_ours'] / scale
