@@ -16,6 +16,8 @@ Where that directory is not writable (a read-only install) numba falls back to
 directory is writable at all the kernel is compiled in memory at every start. Either way one
 ``KernelCacheWarning`` says so. ``NUMBA_DISABLE_JIT=1`` runs the same source as plain Python,
 with readable tracebacks.
+
+numba itself is imported at the first call of a kernel function, not at the kernel's import.
 """
 
 import glob
@@ -24,8 +26,8 @@ import os
 import tempfile
 import warnings
 
-import numba
-from numba.core.config import DISABLE_JIT
+# numba's own switch (numba.core.config reads it the same way), read without importing numba.
+DISABLE_JIT = os.environ.get('NUMBA_DISABLE_JIT', '0') not in ('', '0')
 
 
 class KernelCacheWarning(UserWarning):
@@ -100,8 +102,68 @@ def _choose_cache() -> bool:
 
 
 CACHE = _choose_cache()
+# The functions decorated before the first call of any of them; None once numba has them.
+_DEFERRED = []
+_DISPATCHERS = {}
+
+
+class _Deferred:
+    """
+    A kernel function until the first call of any kernel function: then numba's dispatcher.
+
+    numba's import costs a process about a second; the many that import the model without
+    integrating anything (the controller, the analysis, ``impact-sim --help``) skip it.
+    """
+
+    def __init__(self, function):
+        self.py_func = function
+        self.__name__ = function.__name__
+        self.__qualname__ = function.__qualname__
+        self.__module__ = function.__module__
+        self.__doc__ = function.__doc__
+        self.__wrapped__ = function
+
+    def __call__(self, *args):
+        return _compiled(self)(*args)
+
+    def __getattr__(self, name):
+        return getattr(_compiled(self), name)
+
+
+def _compiled(deferred: _Deferred):
+    if _DEFERRED:
+        _dispatch_all()
+    return _DISPATCHERS[deferred]
+
+
+def _dispatch_all() -> None:
+    """Hand every deferred function to numba; rebind the package's names of them."""
+    import sys
+    for deferred in _DEFERRED:
+        _DISPATCHERS[deferred] = _numba_njit(deferred.py_func)
+    _DEFERRED.clear()
+    # A compiled caller finds its callees by the names in its module: they must name the
+    # dispatchers, not these stand-ins.
+    for name, module in list(sys.modules.items()):
+        if module is None or not name.startswith('impact_sim_ros.'):
+            continue
+        namespace = vars(module)
+        for key, value in list(namespace.items()):
+            if isinstance(value, _Deferred):
+                namespace[key] = _DISPATCHERS[value]
+
+
+def _numba_njit(function):
+    import numba
+    return numba.njit(cache=CACHE, nogil=True)(function)
 
 
 def njit(function):
     """Compile ``function`` in nopython mode with IEEE semantics (no fastmath), cached."""
-    return numba.njit(cache=CACHE, nogil=True)(function)
+    if DISABLE_JIT:
+        return function
+    if _DISPATCHERS and not _DEFERRED:
+        return _numba_njit(function)  # defined after the first call of the kernel
+    deferred = _Deferred(function)
+    _DEFERRED.append(deferred)
+    return deferred
