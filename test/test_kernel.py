@@ -189,3 +189,11 @@ def test_a_tick_after_a_failed_tick_starts_from_the_kept_state():
     fresh = Plant(scenario.plant, scenario.initial, 1000.0)
     fresh.state, fresh.contact, fresh.tick = before, contact, tick
     np.testing.assert_allclose(after, fresh.step(1.0), rtol=1e-9, atol=1e-12)
+
+
+def test_importing_the_model_does_not_import_numba(tmp_path):
+    # Only a process that integrates pays for numba's import (about a second).
+    script = ('import sys\nimport impact_sim_ros.cli.main\n'
+              'import impact_sim_ros.model.simulation\nimport impact_sim_ros.analysis\n'
+              'print("numba" in sys.modules)\n')
+    assert _run(tmp_path, {}, script).stdout.strip() == 'False'
