@@ -5,8 +5,7 @@ The tests of the condition are compiled (``jit.njit``): the integrator's kernel 
 every step.
 """
 
-from dataclasses import dataclass
-from typing import Sequence, Tuple
+from typing import NamedTuple, Sequence, Tuple
 
 from impact_sim_ros.model.integrate.jit import njit
 
@@ -16,9 +15,8 @@ PENETRATION, VELOCITY = 0, 1
 CAUSES = ('penetration', 'velocity')
 
 
-@dataclass(frozen=True)
-class ContactEvent:
-    """A change of the contact condition, located in time."""
+class ContactEvent(NamedTuple):
+    """A change of the contact condition, located in time (a tuple: cheap to make by the 1000)."""
 
     t: float
     entering: bool

@@ -528,10 +528,11 @@ def _finite(x, t) -> bool:
 
 
 @njit
-def _rows(trace):
-    rows = np.empty((len(trace), 6))
-    for i, entry in enumerate(trace):
-        for j in range(6):
+def _rows(entries, width):
+    # One array for Python: numba hands a list over element by element.
+    rows = np.empty((len(entries), width))
+    for i, entry in enumerate(entries):
+        for j in range(width):
             rows[i, j] = entry[j]
     return rows
 
@@ -550,8 +551,8 @@ def advance_kernel(io, counters, times, states, flags, filled, want_trace):
     Returns
     -------
     (events, trace)
-        The events as ``(t, entering, cause, x1, x1', x2, x2')`` and, if ``want_trace``,
-        every step end as a row ``(t, x1, x1', x2, x2', contact)`` of a (steps, 6) array.
+        Arrays: the events as rows ``(t, entering, cause, x1, x1', x2, x2')`` and, if
+        ``want_trace``, every step end as a row ``(t, x1, x1', x2, x2', contact)``.
 
     """
     events = [(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0) for _ in range(0)]
@@ -565,7 +566,7 @@ def advance_kernel(io, counters, times, states, flags, filled, want_trace):
     counters[STATUS] = OK
     if not _finite(x, t):
         _fail(counters, io, NOT_FINITE_AT_START, t, x)
-        return events, _rows(trace)
+        return _rows(events, 7), _rows(trace, 6)
     stalled = 0
     while t < t1:
         before, start = t, x
@@ -576,19 +577,19 @@ def advance_kernel(io, counters, times, states, flags, filled, want_trace):
             x, t, contact = _free(x, t, t1, c, io, counters, io, out, events, trace,
                                   want_trace)
         if counters[STATUS] != OK:
-            return events, _rows(trace)
+            return _rows(events, 7), _rows(trace, 6)
         if not _finite(x, t):
             _fail(counters, io, NOT_FINITE, t, x, before)
             io[INFO + 6], io[INFO + 7], io[INFO + 8], io[INFO + 9] = start
-            return events, _rows(trace)
+            return _rows(events, 7), _rows(trace, 6)
         # Mode switches that do not move time on would loop for ever: fail loudly instead.
         stalled = stalled + 1 if t == before else 0
         if stalled > _MAX_SWITCHES_IN_PLACE:
             _fail(counters, io, NO_PROGRESS, t, x)
-            return events, _rows(trace)
+            return _rows(events, 7), _rows(trace, 6)
         io[0], io[1], io[2], io[3] = x
         counters[CONTACT] = 1 if contact else 0
-    return events, _rows(trace)
+    return _rows(events, 7), _rows(trace, 6)
 
 
 class Integrator:
@@ -699,10 +700,9 @@ class Integrator:
             new_events, new_trace = advance_kernel(io, counters, sink.times, sink.states,
                                                    sink.contact, sink.progress,
                                                    trace is not None)
-        if new_events and events is not None:
-            events.extend(ContactEvent(t=entry[0], entering=entry[1] == 1.0,
-                                       cause=CAUSES[int(entry[2])], state=entry[3:])
-                          for entry in new_events)
+        if len(new_events) and events is not None:
+            events.extend(ContactEvent(t, entering == 1.0, CAUSES[int(cause)], (x1, v1, x2, v2))
+                          for t, entering, cause, x1, v1, x2, v2 in new_events.tolist())
         if trace is not None:
             trace.append(new_trace)
         if counters[STATUS] != OK:
