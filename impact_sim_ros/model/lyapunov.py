@@ -154,6 +154,21 @@ def equilibrium(plant: PlantParams, gains: ControllerGains) -> Equilibrium:
     return Equilibrium(x1=x1, x2=x2, fw=fw, u=x1 - x2)
 
 
+def positive_power(u: np.ndarray, exponent: float) -> np.ndarray:
+    """
+    Return ``max(u, 0) ** exponent`` elementwise, the power taken only where u > 0 (or NaN).
+
+    The same values as the expression (0 ** exponent is 0 for exponent > 0), but a trajectory
+    is in the wall for a small share of its samples, and a general power costs ten times an
+    add: at the 1 kHz output of a sweep's point it was a quarter of the metrics' time.
+    """
+    u = np.asarray(u, dtype=float)
+    out = np.zeros(u.shape)
+    inside = ~(u <= 0.0)  # NaN stays NaN, as np.maximum keeps it
+    out[inside] = u[inside] ** exponent
+    return out
+
+
 def _hertz_bracket(u: np.ndarray, contact: np.ndarray, hertz: float, rest: float) -> np.ndarray:
     """
     ``Phi(u) [contact] - Phi(u*) - fw* (u - u*)`` for u* = ``rest`` > 0, without cancellation.
@@ -231,7 +246,7 @@ def lyapunov(x1, v1, x2, v2, contact, plant: PlantParams, gains: ControllerGains
         hertz = 2.0 * _hertz_bracket(u, contact, plant.H, rest.u)
     else:
         # u* <= 0 and fw* = 0: the bracket is Phi(u) alone, as in the paper.
-        hertz = np.where(contact, HERTZ_WEIGHT * plant.H * np.maximum(u, 0.0) ** 2.5, 0.0)
+        hertz = np.where(contact, HERTZ_WEIGHT * plant.H * positive_power(u, 2.5), 0.0)
     return scalar_or_array(quadratic + hertz)
 
 
@@ -267,7 +282,7 @@ def dissipation(v1, v2, u, du, fw, contact, plant: PlantParams,
     du = np.asarray(du, dtype=float)
     fw = np.asarray(fw, dtype=float)
     contact = np.asarray(contact, dtype=bool)
-    loss = 2.0 * plant.p * plant.H * np.maximum(u, 0.0) ** 1.5 * du ** 2
+    loss = 2.0 * plant.p * plant.H * positive_power(u, 1.5) * du ** 2
     return Dissipation(
         damping_manipulator=np.asarray(2.0 * (plant.c1 + gains.Kv) * v1 ** 2),
         damping_wall=np.asarray(2.0 * plant.c2 * v2 ** 2),
