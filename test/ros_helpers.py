@@ -150,6 +150,15 @@ class NodeProcess(Child):
                 f'{" ".join(self.argv)}\n--- log ---\n{self.log()}')
 
 
+# The probe's subscriptions hold this many messages: 20 s of a 1 kHz stream. The probe takes
+# one message per spin in Python, and a loaded machine (CI beside other work) starves it for
+# seconds: with the loop's own depth (1000) the reader's history then overflowed and the
+# probe missed states that the lockstep loop did publish (477 of 10,001 once). DDS's own
+# threads fill this history meanwhile, so the plant's writer never overwrites unacknowledged
+# states.
+PROBE_DEPTH = 20000
+
+
 class RecordedMessage(NamedTuple):
     message: object
     arrival: float  # time.monotonic() in the test process
@@ -328,8 +337,9 @@ class Harness:
 
     def record(self, message_type, topic: str, qos=None) -> Recorder:
         if qos is None:
-            from impact_sim_ros.ros.messages import LOOP_QOS
-            qos = LOOP_QOS
+            from impact_sim_ros.contract import QosSpec
+            from impact_sim_ros.ros.messages import qos_profile
+            qos = qos_profile(QosSpec(depth=PROBE_DEPTH))
         return Recorder(self.node, message_type, topic, qos)
 
     def call(self, service_type, name: str, request, timeout: float = 10.0,
