@@ -198,8 +198,14 @@ def simulate(scenario: Scenario, duration: float = 20.0, control: str = 'continu
     else:
         rows = np.vstack([[0.0, *x0, float(contact0)], *trace])
         times, states, contact = rows[:, 0], rows[:, 1:5], rows[:, 5] == 1.0
-    x1, v1, x2, v2 = states.T
-    fw = np.where(contact, contact_force(x1, v1, x2, v2, plant), 0.0)
+    # One contiguous array per state component: the columns of the (samples, 4) array are
+    # strided, and every array pass over them after this (the force, V, the metrics) costs
+    # twice as much as over a contiguous one.
+    x1, v1, x2, v2 = np.ascontiguousarray(states.T)
+    # The force only where the flag says contact: a trajectory is in the wall for a small
+    # share of its samples, and the force law costs a dozen array passes.
+    fw = np.zeros(len(x1))
+    fw[contact] = contact_force(x1[contact], v1[contact], x2[contact], v2[contact], plant)
     if forces is None:
         f = -gains.Kp * (x1 - gains.xd) - gains.Kv * v1 - gains.Kf * fw * v1
     else:
