@@ -131,16 +131,21 @@ def metric(name: str) -> Metric:
 def dissipated_energies(result) -> Tuple[float, float]:
     """Return ``(E_contact, E_damping)`` of ``result`` [J of V] (see the module docstring)."""
     plant, gains = result.scenario.plant, result.scenario.gains
+    contact = result.contact
     u = result.x1 - result.x2
     du = result.v1 - result.v2
-    terms = dissipation(result.v1, result.v2, u, du, result.fw, result.contact, plant, gains)
     n = result.t.size
-    damping = np.broadcast_to(terms.damping_manipulator + terms.damping_wall, (n,))
-    impact = np.broadcast_to(terms.contact_loss + terms.impact_control, (n,))
-    contact = result.contact
+    # The dampers' terms depend on the velocities alone; the contact's vanish outside contact,
+    # so they are evaluated at the contact samples only (a trajectory is in the wall for a
+    # small share of them). The arrays summed are the same as over every sample.
+    free = dissipation(result.v1, result.v2, 0.0, 0.0, 0.0, False, plant, gains)
+    damping = np.broadcast_to(free.damping_manipulator + free.damping_wall, (n,))
+    touching = dissipation(result.v1[contact], result.v2[contact], u[contact], du[contact],
+                           result.fw[contact], True, plant, gains)
+    in_contact = np.zeros(n)
+    in_contact[contact] = touching.contact_loss + touching.impact_control
     h = np.diff(result.t)
     fraction = contact_fraction(contact, u, 1.0 + plant.p * du)
-    in_contact = np.where(contact, impact, 0.0)
     E_contact = float(np.sum(0.5 * h * fraction * (in_contact[:-1] + in_contact[1:])))
     E_damping = float(np.sum(0.5 * h * (damping[:-1] + damping[1:])))
     return E_contact, E_damping
@@ -152,8 +157,8 @@ def _decrease(result) -> Tuple[str, Optional[float], Optional[float]]:
         analysis = analyze(result)
         increase = analysis.max_increase
         return analysis.verdict, increase['dV'], increase['t']
-    check = check_decrease(result.t, result.V, contact=result.contact,
-                           u=result.x1 - result.x2)
+    # Without contact and u: the jump report they enable is no metric.
+    check = check_decrease(result.t, result.V)
     return check.verdict, check.max_increase[1], check.max_increase[0]
 
 
