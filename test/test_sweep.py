@@ -1,8 +1,10 @@
 """The sweep engine without Dask: grid, points, metrics, table, summary and heatmaps."""
 
+import ctypes
 import dataclasses
 import json
 import math
+import resource
 
 from hypothesis import given, settings, strategies
 from impact_sim_ros.analysis.decrease import check_decrease, settle_time
@@ -131,6 +133,24 @@ def test_point_whose_simulation_raises_is_recorded_as_failed(monkeypatch):
     assert batch.rows[0][spec.columns.index('error')] == (
         'FloatingPointError: the integrator gave up')
     assert (batch.start, batch.stop) == (0, 4) and batch.seconds >= 0.0
+
+
+def _minor_faults_of_point_sized_arrays(rounds: int, arrays: int) -> int:
+    """Return the page faults of allocating and freeing ``arrays`` 20001-sample arrays."""
+    start = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    for _ in range(rounds):
+        held = [np.ones(20001) for _ in range(arrays)]
+        del held
+    return resource.getrusage(resource.RUSAGE_SELF).ru_minflt - start
+
+
+@pytest.mark.skipif(not hasattr(ctypes.CDLL(None), 'mallopt'), reason='not glibc')
+def test_point_loop_keeps_the_memory_of_its_arrays():
+    # glibc's default maps or trims such arrays afresh: 100 rounds of 20 fault ~55000 pages.
+    # Kept, only the first round faults its 20 x 40 pages in.
+    points_module.keep_memory()
+    pages = 20 * 20001 * 8 // resource.getpagesize()
+    assert _minor_faults_of_point_sized_arrays(100, 20) < 3 * pages
 
 
 def test_point_row_matches_a_direct_simulation():

@@ -11,6 +11,7 @@ The row of a point depends on nothing but the spec and the index, whichever proc
 it and in whatever batch: that makes the table of a grid the same for any number of workers.
 """
 
+import ctypes
 from dataclasses import dataclass
 import math
 import time
@@ -26,6 +27,11 @@ import numpy as np
 STATUSES = ('ok', 'invalid', 'failed')
 DEFAULT_DURATION = 20.0
 DEFAULT_RATE = 1000.0
+# glibc's mallopt parameters (malloc.h) and the values the point loop sets (see keep_memory).
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
+TRIM_THRESHOLD = 64 << 20
+MMAP_THRESHOLD = 32 << 20  # glibc's largest (HEAP_MAX_SIZE / 2 on 64-bit)
+_memory_kept = False
 
 
 @dataclass(frozen=True)
@@ -119,10 +125,34 @@ def evaluate_point(spec: SweepSpec, index: int) -> tuple:
     return (index, *values, 'ok', '', *(metrics[name] for name in METRIC_NAMES))
 
 
+def keep_memory() -> None:
+    """
+    Have glibc keep the memory a point frees for the next point (once per process).
+
+    A point allocates and frees hundreds of arrays of its 20001 samples (160 kB each). By
+    default glibc maps such arrays afresh or hands the freed top of its heap back to the
+    system, and the next point faults every page of them in again: measured over the
+    benchmark's grid, that was 1.5-1.8 ms of system time per point and more than half of its
+    CPU time. With both thresholds raised the arrays come from the heap it keeps, which holds
+    no more than one point's peak. Elsewhere than glibc (no ``mallopt``) nothing changes.
+    """
+    global _memory_kept
+    if _memory_kept:
+        return
+    _memory_kept = True
+    try:
+        mallopt = ctypes.CDLL(None).mallopt
+    except (AttributeError, OSError):
+        return
+    mallopt(_M_MMAP_THRESHOLD, MMAP_THRESHOLD)
+    mallopt(_M_TRIM_THRESHOLD, TRIM_THRESHOLD)
+
+
 def evaluate_batch(spec: SweepSpec, start: int, stop: int) -> Batch:
     """Evaluate points ``start`` .. ``stop - 1`` (a worker's task)."""
     if not 0 <= start < stop <= spec.size:
         raise ValueError(f'batch {start}..{stop} is outside the grid of {spec.size} points')
+    keep_memory()
     began = time.perf_counter()
     rows = tuple(evaluate_point(spec, index) for index in range(start, stop))
     return Batch(start=start, stop=stop, rows=rows, seconds=time.perf_counter() - began)
