@@ -38,7 +38,9 @@ _LOGGERS = ('distributed', 'tornado', 'asyncio', 'bokeh')
 # - MALLOC_TRIM_THRESHOLD_=65536 in the workers' environment makes glibc hand freed memory
 #   back to the system at once; a point allocates and frees hundreds of 160 kB arrays (20001
 #   samples), which then fault in again page by page: in a worker thread that doubled the
-#   system time. The thread limits of Dask's pre-spawn environment are kept.
+#   system time (glibc's own defaults still trim and map such arrays: the point loop raises
+#   its thresholds, ``points.keep_memory``, in any process). The thread limits of Dask's
+#   pre-spawn environment are kept.
 LOCAL_CONFIG = {
     'distributed.worker.profile.enabled': False,
     'distributed.admin.tick.interval': '1s',
