@@ -44,7 +44,7 @@ from impact_sim_ros.ros.bridge_channels import (
 from impact_sim_ros.ros.messages import INTERFACE_KINDS, message_class, qos_profile
 from impact_sim_ros.ros.parameters import (
     declare, DeclaredTypes, ParameterSpec, validate_change)
-from impact_sim_ros.ros.support import diagnostics, PolledGroup, spin_node
+from impact_sim_ros.ros.support import diagnostics, PolledGroup, spin_node, take_waiting
 from rclpy.clock import Clock, ClockType
 from rclpy.exceptions import InvalidHandle
 from rclpy.node import Node
@@ -260,28 +260,17 @@ class BridgeNode(DeclaredTypes, Node):
             subscription = served.subscription
             if subscription is None:
                 continue
-            log = served.channel.log
-            taken = 0
-            size = 0
             try:
-                handle = subscription.handle
-                with handle:
-                    take = handle.take_message
-                    message_type = subscription.msg_type
-                    while taken < TAKE_LIMIT:
-                        result = take(message_type, True)
-                        if result is None:
-                            break
-                        data = result[0]
-                        log(data if type(data) is bytes else bytes(data),
-                            log_time=result[1]['received_timestamp'] or now_ns())
-                        taken += 1
-                        size += len(data)
+                waiting = take_waiting(subscription, TAKE_LIMIT)
             except InvalidHandle:
                 continue
-            served.messages += taken
-            served.bytes += size
-            total += taken
+            log = served.channel.log
+            for data, info in waiting:
+                log(data if type(data) is bytes else bytes(data),
+                    log_time=info['received_timestamp'] or now_ns())
+                served.bytes += len(data)
+            served.messages += len(waiting)
+            total += len(waiting)
         return total
 
     # -- diagnostics and the end ----------------------------------------------------------

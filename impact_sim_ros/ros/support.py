@@ -180,20 +180,23 @@ class LoopThread(threading.Thread):
             self.join(timeout=1.0)
 
 
-def take_waiting(subscription) -> List[tuple]:
+def take_waiting(subscription, limit: Optional[int] = None) -> List[tuple]:
     """
     Take every message queued on a polled ``subscription``; return (message, info), oldest first.
 
-    The executor's own call (``take_message``), in a row, without a wait per message.
+    The executor's own call (``take_message``), in a row, without a wait per message; at most
+    ``limit`` messages when given (a stream that arrives as fast as it is taken must not hold
+    the caller forever).
     """
     taken = []
     handle = subscription.handle
     with handle:
-        while True:
+        while limit is None or len(taken) < limit:
             message = handle.take_message(subscription.msg_type, subscription.raw)
             if message is None:
-                return taken
+                break
             taken.append(message)
+    return taken
 
 
 class SubscriptionWaiter(LoopThread):
