@@ -162,6 +162,7 @@ PROBE_DEPTH = 20000
 class RecordedMessage(NamedTuple):
     message: object
     arrival: float  # time.monotonic() in the test process
+    received_ns: int  # DDS's reception time (system clock) [ns]: when DDS had it, not Python
 
 
 class Recorder:
@@ -173,8 +174,9 @@ class Recorder:
         self._stamped = 0
         self.subscription = node.create_subscription(message_type, topic, self._on_message, qos)
 
-    def _on_message(self, message):
-        self.messages.append(RecordedMessage(message, time.monotonic()))
+    def _on_message(self, message, info):
+        self.messages.append(RecordedMessage(message, time.monotonic(),
+                                             info['received_timestamp'] or time.time_ns()))
 
     def __len__(self):
         return len(self.messages)

@@ -32,9 +32,10 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 TOPICS = ('/plant/state', '/controller/command', '/clock', '/diagnostics', '/parameter_events')
 # What the recorder records of a running loop: the plant's applied force too.
 LOOP_TOPICS = TOPICS + (APPLIED_TOPIC,)
-# States (at 1 kHz) a SIGKILL may lose beyond one chunk: a poll period and the write of the
-# chunk before.
-SIGKILL_SLACK_STATES = 100
+# What a SIGKILL may lose beyond one chunk, in reception time [s]: a flush check (0.05 s) and a
+# poll period (0.01 s) late, the write of the chunk before, and the recorder's and the probe's
+# DDS threads stamping the same state apart, on a loaded machine.
+SIGKILL_SLACK = 0.25
 # The wall-clock budget of a run of `impact-sim run` [s].
 RUN_TIMEOUT = 90.0
 
@@ -336,6 +337,7 @@ def test_sigkill_loses_at_most_the_last_chunk(ros, tmp_path):
     response = ros.call(SetBool, '/plant/pause', SetBool.Request(data=True))
     published = int(response.message.rsplit('tick ', 1)[1].rstrip(')')) + 1
     recorder.expected_running = False
+    killed_ns = time.time_ns()
     recorder.process.kill()
     recorder.process.wait(10.0)
     log = read_log(str(output))
@@ -344,12 +346,19 @@ def test_sigkill_loses_at_most_the_last_chunk(ros, tmp_path):
     # What the file keeps is the run from its start, without a gap.
     assert recorded == _gapless(recorded[-1])
     _assert_holds_what_the_probe_got(recorded, _stamps(states), '/plant/state')
-    lost = published - len(recorded)
-    print(f'SIGKILL after {published} states: {len(recorded)} recorded, {lost} lost '
-          f'(chunk_duration {chunk_duration} s at {rate:g} Hz)')
+    ros.wait_until(lambda: len(states) >= published, 30.0, 'every state at the probe')
+    lost = [entry.received_ns for entry in states.messages
+            if ros_helpers.stamp_ns(entry.message) > recorded[-1]]
+    assert len(lost) == published - len(recorded)
+    # The chunk is cut by reception time, not by count: a realtime plant that fell behind
+    # catches up faster than its rate, so a chunk may hold more than chunk_duration * rate.
+    span = (killed_ns - min(lost, default=killed_ns)) * 1e-9
+    print(f'SIGKILL after {published} states: {len(recorded)} recorded, {len(lost)} lost, '
+          f'received over the last {span:.3f} s (chunk_duration {chunk_duration} s at '
+          f'{rate:g} Hz)')
     # At most one chunk: the batch being collected, which goes to the writer once its oldest
     # message is chunk_duration old, plus what came while the one before was being written.
-    assert 0 <= lost <= chunk_duration * rate + SIGKILL_SLACK_STATES, lost
+    assert span <= chunk_duration + SIGKILL_SLACK, (span, len(lost))
     assert log.parameters.initial['plant.mode'] == 'realtime'
     # The analysis of what is left: the complete chunks, with a warning, never exit code 2.
     result = subprocess.run(
