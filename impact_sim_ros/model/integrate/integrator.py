@@ -557,7 +557,28 @@ def advance_kernel(io, counters, times, states, flags, filled, want_trace):
     """
     events = [(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0) for _ in range(0)]
     trace = [(0.0, 0.0, 0.0, 0.0, 0.0, 0.0) for _ in range(0)]
-    out = (times, states, flags, filled)
+    _advance(io, counters, (times, states, flags, filled), events, trace, want_trace)
+    return _rows(events, 7), _rows(trace, 6)
+
+
+@njit
+def advance_tick_kernel(io, counters, times, states, flags, filled):
+    """
+    Do what ``advance_kernel`` does for a caller that wants no output, events or trace.
+
+    The sampled tick of the ROS plant: it returns only the number of events, because handing
+    two empty arrays to Python cost about a fifth of a free-flight tick. The empty output
+    arrays come as arguments, not as globals: numba would type globals as read-only arrays
+    and compile the whole loop a second time for them.
+    """
+    events = [(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0) for _ in range(0)]
+    trace = [(0.0, 0.0, 0.0, 0.0, 0.0, 0.0) for _ in range(0)]
+    _advance(io, counters, (times, states, flags, filled), events, trace, False)
+    return len(events)
+
+
+@njit
+def _advance(io, counters, out, events, trace, want_trace):
     x = (io[0], io[1], io[2], io[3])
     t, t1 = io[T0], io[T1]
     c = (io[6], io[7], io[8], io[9], io[10], io[11], io[12], io[13], io[14], io[15])
@@ -566,7 +587,7 @@ def advance_kernel(io, counters, times, states, flags, filled, want_trace):
     counters[STATUS] = OK
     if not _finite(x, t):
         _fail(counters, io, NOT_FINITE_AT_START, t, x)
-        return _rows(events, 7), _rows(trace, 6)
+        return
     stalled = 0
     while t < t1:
         before, start = t, x
@@ -577,19 +598,18 @@ def advance_kernel(io, counters, times, states, flags, filled, want_trace):
             x, t, contact = _free(x, t, t1, c, io, counters, io, out, events, trace,
                                   want_trace)
         if counters[STATUS] != OK:
-            return _rows(events, 7), _rows(trace, 6)
+            return
         if not _finite(x, t):
             _fail(counters, io, NOT_FINITE, t, x, before)
             io[INFO + 6], io[INFO + 7], io[INFO + 8], io[INFO + 9] = start
-            return _rows(events, 7), _rows(trace, 6)
+            return
         # Mode switches that do not move time on would loop for ever: fail loudly instead.
         stalled = stalled + 1 if t == before else 0
         if stalled > _MAX_SWITCHES_IN_PLACE:
             _fail(counters, io, NO_PROGRESS, t, x)
-            return _rows(events, 7), _rows(trace, 6)
+            return
         io[0], io[1], io[2], io[3] = x
         counters[CONTACT] = 1 if contact else 0
-    return _rows(events, 7), _rows(trace, 6)
 
 
 class Integrator:
@@ -693,6 +713,19 @@ class Integrator:
         io[T1] = t1
         counters[CONTACT] = 1 if contact else 0
         counters[STEPS_LEFT] = self.max_steps
+        if sink is None and events is None and trace is None:
+            advance_tick_kernel(io, counters, NO_TIMES, NO_STATES, NO_CONTACT, NO_FILLED)
+        else:
+            self._advance_with_output(sink, events, trace)
+        if counters[STATUS] != OK:
+            raise IntegrationError(self._message(int(counters[STATUS])))
+        self._state_out = tuple(io[STATE].tolist())
+        return self._state_out, bool(counters[CONTACT])
+
+    def _advance_with_output(self, sink: Optional[OutputSink],
+                             events: Optional[List[ContactEvent]],
+                             trace: Optional[list]) -> None:
+        io, counters = self._io, self._counters
         if sink is None:
             new_events, new_trace = advance_kernel(io, counters, NO_TIMES, NO_STATES, NO_CONTACT,
                                                    NO_FILLED, trace is not None)
@@ -705,10 +738,6 @@ class Integrator:
                           for t, entering, cause, x1, v1, x2, v2 in new_events.tolist())
         if trace is not None:
             trace.append(new_trace)
-        if counters[STATUS] != OK:
-            raise IntegrationError(self._message(int(counters[STATUS])))
-        self._state_out = tuple(io[STATE].tolist())
-        return self._state_out, bool(counters[CONTACT])
 
     def _message(self, status: int) -> str:
         info = self._io[INFO:].tolist()
