@@ -3,8 +3,9 @@ Offline benchmark: our integrator against SciPy's DOP853 with events, and the sa
 
 ``run()`` returns figures named ``offline.*`` (see ``run_all.py`` for the targets):
 
-- per case 1..5 (20 s each): wall times (median of ``REPEATS``; with events only also the
-  fastest repeat), speedups, final-state errors
+- per case 1..5 (20 s each): wall times (median of ``REPEATS``, back to back with the garbage
+  collector off as ``timeit`` does; with events only also the fastest repeat and the median
+  of runs each after a full collection, caches cold), speedups, final-state errors
   against a tight SciPy reference, the reference's disagreement with our own tight run, and
   work counters;
 - case 1: the drift of V, which is constant in that case;
@@ -55,22 +56,40 @@ def _median_time(label: str, function: Callable[[], object],
     """
     Median wall time of ``repeats`` calls after one warm-up call, and the last result.
 
+    As ``timeit`` does, the garbage collector runs once before and is off during the calls:
+    a collection triggered by one run's garbage would be billed to the next, and a full
+    collection before each call walks every object of the process and leaves the caches cold
+    (it doubled a 0.6 ms run). ``_cold_median_time`` measures that case.
     The fastest of them goes to ``FASTEST[label]``.
     """
     result = function()
     times = []
-    for _ in range(repeats):
-        # A collection triggered by the previous run's garbage would be billed to this one.
-        gc.collect()
-        start = time.perf_counter()
-        result = function()
-        times.append(time.perf_counter() - start)
+    gc.collect()
+    gc.disable()
+    try:
+        for _ in range(repeats):
+            start = time.perf_counter()
+            result = function()
+            times.append(time.perf_counter() - start)
+    finally:
+        gc.enable()
     FASTEST[label] = min(times)
     if max(times) > SPREAD_WARNING * min(times):
         # Other jobs on this shared machine can stall a run: say so rather than hide it.
         print(f'warning: wall times spread {min(times):.4f} .. {max(times):.4f} s '
               f'({label})', file=sys.stderr)
     return statistics.median(times), result
+
+
+def _cold_median_time(function: Callable[[], object], repeats: int = REPEATS) -> float:
+    """Median wall time of ``repeats`` calls, each right after a full garbage collection."""
+    times = []
+    for _ in range(repeats):
+        gc.collect()
+        start = time.perf_counter()
+        function()
+        times.append(time.perf_counter() - start)
+    return statistics.median(times)
 
 
 def _error(state, reference) -> float:
@@ -106,6 +125,9 @@ def _case_figures(case: int) -> Dict[str, float]:
     figures[key + 'time_ours_s'] = time_ours
     figures[key + 'time_ours_events_only_ms'] = 1e3 * time_ours
     figures[key + 'time_ours_events_only_fastest_ms'] = 1e3 * FASTEST[key + 'time_ours_s']
+    # A run that comes alone, its caches cold (a user's single run): not the target's figure.
+    figures[key + 'time_ours_events_only_after_collect_ms'] = 1e3 * _cold_median_time(
+        lambda: simulate(scenario, DURATION, output_rate=None))
     figures[key + 'time_ours_1khz_output_s'] = time_1khz
     figures[key + 'final_error_ours'] = _error(ours.final_state, ref)
     figures[key + 'final_rel_error_ours'] = figures[key + 'final_error_ours'] / scale
