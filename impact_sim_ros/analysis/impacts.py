@@ -145,3 +145,15 @@ def contact_intervals(trajectory, contact: np.ndarray, V: np.ndarray) -> List[Im
     u = trajectory.x1 - trajectory.x2
     du = trajectory.v1 - trajectory.v2
     return _impacts(trajectory.t, u, du, contact, trajectory.fw, V, p)
+
+
+def simulation_impacts(result) -> List[Impact]:
+    """
+    Return the contact intervals of a ``SimulationResult`` of one parameter set.
+
+    The same interpolation as a log's (``contact_intervals``), from the result's samples, its
+    contact flags and V; for continuous control too, which a ``Trajectory`` does not take.
+    """
+    p = np.full(result.t.size, result.scenario.plant.p)
+    return _impacts(result.t, result.x1 - result.x2, result.v1 - result.v2, result.contact,
+                    result.fw, result.V, p)
