@@ -194,3 +194,34 @@ def test_length_mismatch_is_value_error(bad):
 def test_panel_rejects_unknown_scale():
     with pytest.raises(ValueError, match='yscale'):
         plotting.Panel('y', [('a', [1.0])], yscale='symlog')
+
+
+def test_paper_figure_has_positions_and_force_only(no_warnings):
+    t, x1, x2, fw, _, contact = bouncing()
+    figure = plotting.paper_figure(t, x1, x2, fw, plotting.intervals_from_flags(t, contact))
+    axes = figure.get_axes()
+    assert [ax.get_ylabel() for ax in axes] == ['x [m]', 'fw [N]']
+    assert axes[1].get_xlim() == pytest.approx((0.0, 2.0))
+    assert all(len(ax.patches) > 0 for ax in axes)
+
+
+@dataclass(frozen=True)
+class FakeRun:
+    """Has the attributes of a reproduction.CaseRun that plot_case_figure reads."""
+
+    case: int
+    figure: int
+    result: FakeResult
+
+
+def test_case_figure_is_small_and_the_same_bytes_twice(tmp_path, no_warnings):
+    t, x1, x2, fw, V, contact = bouncing()
+    result = FakeResult(t=t, x1=x1, x2=x2, fw=fw, V=V,
+                        contact_intervals=tuple(plotting.intervals_from_flags(t, contact)),
+                        scenario=preset(3))
+    paths = [tmp_path / 'a' / 'fig4-case3.png', tmp_path / 'b' / 'fig4-case3.png']
+    for path in paths:
+        plotting.plot_case_figure(FakeRun(case=3, figure=4, result=result), path)
+    assert png_size(paths[0]) == (1200, 600)
+    assert paths[0].read_bytes() == paths[1].read_bytes()
+    assert b'Software' not in paths[0].read_bytes()

@@ -294,6 +294,50 @@ def plot_arrays(path, t, x1, x2, fw, V, intervals=(), *, title: Optional[str] = 
     save_png(figure, path)
 
 
+def paper_figure(t, x1, x2, fw, intervals=(), *, title: Optional[str] = None) -> Figure:
+    """
+    Build the figure as the paper draws Figs. 2-6: x1 and x2 [m], then fw [N], against t [s].
+
+    The arguments are those of ``figure_from_arrays`` without V, which the paper does not plot.
+    """
+    t = np.asarray(t, dtype=float)
+    if t.ndim != 1 or t.size == 0:
+        raise ValueError(f't must be a non-empty 1-D array, got shape {t.shape}')
+    _check_lengths(t, x1=x1, x2=x2, fw=fw)
+    bounds = interval_bounds(intervals)
+    figure = Figure(figsize=(WIDTH_IN, 2 * PANEL_HEIGHT_IN), dpi=DPI, layout='constrained')
+    FigureCanvasAgg(figure)
+    axes = figure.subplots(2, 1, sharex=True)
+    draw_positions(axes[0], t, x1, x2)
+    draw_force(axes[1], t, fw)
+    for ax in axes:
+        shade_contacts(ax, bounds)
+        ax.grid(True, which='major', color='0.85', linewidth=0.6)
+    axes[0].legend(loc='upper right', fontsize='small')
+    axes[1].set_xlim(t[0], t[-1])
+    axes[1].set_xlabel('t [s]')
+    if title:
+        figure.suptitle(title)
+    return figure
+
+
+def plot_case_figure(run, path) -> None:
+    """
+    Write the paper's figure of one reproduced case (``analysis.reproduction.CaseRun``).
+
+    The PNG carries no software version, so the same figure gives the same bytes.
+    """
+    result = run.result
+    title = (f'Fig. {run.figure}: case {run.case}, continuous control\n'
+             f'{scenario_caption(result.scenario)}')
+    figure = paper_figure(result.t, result.x1, result.x2, result.fw,
+                          result.contact_intervals, title=title)
+    directory = os.path.dirname(os.fspath(path))
+    if directory:
+        os.makedirs(directory, exist_ok=True)
+    figure.canvas.print_png(os.fspath(path), metadata={'Software': None})
+
+
 def _format_number(value: float) -> str:
     return f'{value:g}' if math.isfinite(value) else str(value)
 
