@@ -12,12 +12,13 @@ import os
 import sys
 from typing import List, Optional
 
-from impact_sim_ros.cli import analyze, ArgumentParser, replay, run, simulate, sweep, USAGE_ERROR
+from impact_sim_ros.cli import (
+    analyze, ArgumentParser, replay, reproduce, run, simulate, sweep, USAGE_ERROR)
 from impact_sim_ros.errors import ImpactSimError, one_line, UsageError
 
 PROG = 'impact-sim'
 # One module per verb (see impact_sim_ros.cli); `impact-sim --help` lists them in this order.
-COMMANDS = (simulate, run, analyze, replay, sweep)
+COMMANDS = (simulate, run, analyze, replay, sweep, reproduce)
 
 DESCRIPTION = """\
 Simulation and control of a robot manipulator striking a deformable wall (Shoji, Inaba,
@@ -36,6 +37,7 @@ examples:
   impact-sim analyze recording.mcap --json runs/analysis.json --plot runs/analysis.png
   impact-sim replay recording.mcap --topics /plant/state --fast --pace-topic /controller/command
   impact-sim sweep --case 3 --grid Kv=0:6:13 --grid p=0:1:11 --duration 20 --out runs/kv-p
+  impact-sim reproduce --out runs/paper
 
 Run 'impact-sim COMMAND --help' for the options of a command."""
 
