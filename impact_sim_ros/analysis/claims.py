@@ -96,7 +96,9 @@ def periodic(case: int, result, spread: float = PERIOD_SPREAD) -> Claim:
     period = float(np.mean(intervals)) if intervals.size else math.nan
     measured = (float(np.ptp(intervals)) / period) if intervals.size > 1 else math.inf
     plant, gains = result.scenario.plant, result.scenario.gains
-    half_swing = math.pi * math.sqrt(plant.m1 / (plant.k1 + gains.Kp))
+    manipulator = math.sqrt((plant.k1 + gains.Kp) / plant.m1)
+    wall = math.sqrt(plant.k2 / plant.m2)
+    half_swing = math.pi / manipulator
     contact = float(np.mean([interval.duration for interval in result.contact_intervals]))
     return Claim(
         str(case), 'the motion is periodic',
@@ -104,9 +106,9 @@ def periodic(case: int, result, spread: float = PERIOD_SPREAD) -> Claim:
         f'of the manipulator plus the contact: {half_swing + contact:.4g} s); spread of the '
         f'intervals {measured:.3g} T',
         f'spread <= {spread:g} T',
-        'the wall, once struck, rings at its own frequency (sqrt(k2/m2) = 5.48 rad/s against '
-        "the manipulator's 5 rad/s), so the impacts recur with a small jitter; 2 % of T is "
-        'under a line width of a 20 s figure',
+        f'the wall, once struck, rings at its own frequency (sqrt(k2/m2) = {wall:.3g} rad/s '
+        f"against the manipulator's {manipulator:.3g} rad/s), so the impacts recur with a "
+        'small jitter; 2 % of T is under a line width of a 20 s figure',
         measured <= spread)
 
 
@@ -177,8 +179,8 @@ def faster_with_larger_p(slow_case: int, slow, fast_case: int, fast) -> Claim:
         f'({p[1]:g} against {p[0]:g} s/m)',
         f"V(20)/V(0) = {ratios[1]:.4g} against {ratios[0]:.4g}; the contact term of -V' "
         f'took {losses[1]:.4g} J against {losses[0]:.4g} J',
-        f'case {fast_case} below case {slow_case} in both',
-        'a strict comparison: the claim is an order, not a size',
+        f"V(20)/V(0) of case {fast_case} below, its contact loss above case {slow_case}'s",
+        'strict comparisons: the claim is an order, not a size',
         ratios[1] < ratios[0] and losses[1] > losses[0])
 
 
@@ -204,8 +206,8 @@ def permanent_contact_within(case: int, result, bound: float = PERMANENT_WITHIN)
     measured = ('no permanent contact' if since is None
                 else f'permanent contact from t = {since:.4g} s')
     return Claim(
-        str(case), f'pushing: continuous contact is reached much sooner, within about '
-        f'1-{bound:g} s (MODEL.md), while cases 3 and 4 still bounce at 20 s',
+        str(case), f'pushing: continuous contact is reached much sooner (than in cases 3 and '
+        f'4), within about 1-{bound:g} s (MODEL.md)',
         f'{measured} ({len(result.contact_intervals) - 1} impacts before)',
         f'permanent from t <= {bound:g} s', "MODEL.md's upper figure",
         since is not None and since <= bound)
