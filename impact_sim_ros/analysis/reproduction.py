@@ -245,16 +245,27 @@ control law (3), from rest at x1 = -0.1 m (MODEL.md), and each claim the paper a
 make about it judged against a stated tolerance. Regenerate with `impact-sim reproduce`.
 """
 
-A15_NOTE = """\
-## A note on (A15) in the closed loop
 
-(A16) is the restitution of two free masses, and the free-collision claim of each case holds
-it to 1e-8. In the loop, MODEL.md expects a measured e to differ from it "by a small amount".
-That holds where no damper acts during contact (cases 1 and 2: within 0.02). In cases 3-5 the
-manipulator's damping c1 + Kv = 3.2 N s/m acts through contacts of 0.09-0.3 s and takes
-another 0.1-0.4 off e, which is not small: there the report holds only the order
-(e below (A16)'s), and MODEL.md's sentence should say so.
-"""
+def _a15_note(runs: Sequence[CaseRun]) -> List[str]:
+    """Return the paragraph on (A15) in the loop, with the figures of the damped cases."""
+    damped = [run for run in runs if run.case not in UNDAMPED]
+    impacts = [impact for run in damped for impact in run.impacts
+               if impact.e_measured is not None and impact.e_predicted is not None]
+    if not impacts:
+        return []
+    gaps = [impact.e_predicted - impact.e_measured for impact in impacts]
+    durations = [impact.duration for impact in impacts]
+    cases = ', '.join(str(run.case) for run in damped)
+    return [
+        '## A note on (A15) in the closed loop', '',
+        '(A16) is the restitution of two free masses, and the free-collision claim of each case '
+        'holds it to 1e-8. In the loop, MODEL.md expects a measured e to differ from it "by a '
+        'small amount". That holds where no damper acts during contact (cases '
+        f'{", ".join(map(str, UNDAMPED))}: within {claims.RESTITUTION_TOLERANCE:g}). In cases '
+        f'{cases} the dampers act through contacts of {min(durations):.2g}-'
+        f'{max(durations):.2g} s and take another {min(gaps):.2g}-{max(gaps):.2g} off e, '
+        "which is not small: there the report holds only the order (e below (A16)'s), and "
+        "MODEL.md's sentence should say so.", '']
 
 
 def render_report(runs: Sequence[CaseRun], judged: Sequence[claims.Claim],
@@ -269,5 +280,5 @@ def render_report(runs: Sequence[CaseRun], judged: Sequence[claims.Claim],
     shared = [claim for claim in judged if ',' in claim.case]
     if shared:
         lines += ['## Cases 3 and 4 compared', '', *_claim_table(shared), '']
-    lines.append(A15_NOTE)
+    lines += _a15_note(runs)
     return '\n'.join(lines)
