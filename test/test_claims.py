@@ -21,6 +21,14 @@ def growing(result, rate=1e-3):
     return dataclasses.replace(result, V=result.V * (1.0 + rate * result.t))
 
 
+def returning(result):
+    """Return ``result`` with one contact sample flagged noncontact: a return at u > 0 next."""
+    contact = result.contact.copy()
+    inside = np.flatnonzero(contact[:-2] & contact[1:-1] & contact[2:])[5] + 1
+    contact[inside] = False
+    return dataclasses.replace(result, contact=contact)
+
+
 HOLDS = [
     ('v_conserved', lambda r: claims.v_conserved(1, r[1])),
     ('periodic', lambda r: claims.periodic(1, r[1])),
@@ -43,7 +51,10 @@ BREAKS = [
     ('tolerance below the drift', lambda r: claims.v_conserved(1, r[1], tolerance=1e-12)),
     ('spread tolerance too tight', lambda r: claims.periodic(1, r[1], spread=1e-3)),
     ('V grows between samples', lambda r: claims.v_never_increases(3, growing(r[3]))),
+    ('a return into contact at u > 0', lambda r: claims.v_never_increases(3, returning(r[3]))),
     ('dampers lose V between contacts', lambda r: claims.lossless_between_contacts(3, r[3])),
+    ('an elastic contact stabilises nothing', lambda r: claims.lossless_between_contacts(
+        1, r[1])),
     ('case 3 is not near 0.1', lambda r: claims.ratio_rounds_to(3, r[3])),
     ('case 2 does not settle', lambda r: claims.ratio_below(2, r[2])),
     ('the order swapped', lambda r: claims.faster_with_larger_p(4, r[4], 3, r[3])),

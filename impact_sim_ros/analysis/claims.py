@@ -120,11 +120,12 @@ def v_never_increases(case: int, result) -> Claim:
     return Claim(
         str(case), "V never increases (V' <= 0, (14) and (20))",
         f'largest change of V between samples {increase:.3g} J (t = {t_max:.4g} s); '
-        f'{len(check.violations)} sample(s) above the tolerance',
-        f'increase <= {check.tolerance:.3g} J (1e-9 V(0) + rounding)',
+        f'{len(check.violations)} sample(s) above the tolerance; {len(check.jumps_up)} '
+        'return(s) into contact at u > 0 (Appendix 2: none)',
+        f'increase <= {check.tolerance:.3g} J (1e-9 V(0) + rounding), no return',
         "the decrease check of `impact-sim analyze`: the integrator's truncation per sample is "
         'far below 1e-9 V(0), and 64 ulps of max V cover the rounding of V itself',
-        check.ok)
+        check.ok and not check.jumps_up)
 
 
 def lossless_between_contacts(case: int, result, tolerance: float = DRIFT_TOLERANCE) -> Claim:
@@ -137,9 +138,10 @@ def lossless_between_contacts(case: int, result, tolerance: float = DRIFT_TOLERA
         str(case), 'the collisions alone stabilise: V is lost in contact only',
         f'V(0) - V(20) = {drop:.4g} V(0) over {impacts} contacts; sum of |dV| between '
         f'contacts {change:.3g} V(0)',
-        f'between contacts <= {tolerance:g} V(0)', 'as case 1: the integrator conserves V '
-        'between contacts (c1 = c2 = Kv = 0) to about 2e-10 V(0)',
-        change <= tolerance)
+        f'between contacts <= {tolerance:g} V(0), and V(20) below V(0) by more',
+        'as case 1: the integrator conserves V between contacts (c1 = c2 = Kv = 0) to about '
+        '2e-10 V(0); an elastic contact, which stabilises nothing, loses no more than that',
+        change <= tolerance < drop)
 
 
 def ratio_rounds_to(case: int, result, target: float = CASE2_RATIO) -> Claim:
