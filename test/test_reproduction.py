@@ -1,6 +1,7 @@
 """analysis.reproduction: every claim of the paper holds, and doc/REPRODUCTION.md is current."""
 
 import dataclasses
+import math
 import os
 import re
 
@@ -12,6 +13,9 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 DOC = os.path.join(ROOT, 'doc', 'REPRODUCTION.md')
 DOC_FIGURES = os.path.join(ROOT, 'doc', 'reproduction')
 MAX_FIGURE_BYTES = 200_000
+NUMBER = re.compile(r'[-+]?\d+(?:\.\d+)?(?:e[-+]?\d+)?')
+# Below this, a printed figure is rounding noise (V's drift, its largest rise): any two match.
+NOISE = 1e-9
 
 
 @pytest.fixture(scope='module')
@@ -44,6 +48,33 @@ def test_a_broken_case_fails_its_claims_and_the_report_says_so(runs):
     assert any(statement.startswith('stably controlled') for statement in failed)
     report = reproduction.render_report(broken, judged)
     assert f'({len(failed)} FAIL)' in report and '**FAIL**' in report
+
+
+def _last_digit(text: str) -> float:
+    """Return the unit of the last printed digit of a number as written, e.g. 1e-4."""
+    mantissa, _, exponent = text.partition('e')
+    decimals = len(mantissa.partition('.')[2])
+    return 10.0 ** (int(exponent or 0) - decimals)
+
+
+def test_the_committed_doc_is_what_the_code_generates(runs, judged):
+    generated = reproduction.render_report(runs, judged, 'reproduction')
+    with open(DOC, encoding='utf-8') as stream:
+        committed = stream.read()
+    assert NUMBER.sub('#', generated) == NUMBER.sub('#', committed), (
+        'doc/REPRODUCTION.md is stale: regenerate it (README, "impact-sim reproduce")')
+    for new, old in zip(NUMBER.findall(generated), NUMBER.findall(committed)):
+        allowed = 1.01 * _last_digit(old) + NOISE + 1e-4 * abs(float(old))
+        assert math.isclose(float(new), float(old), rel_tol=0.0, abs_tol=allowed), (new, old)
+
+
+def test_the_committed_figures_are_the_linked_ones_and_small(runs):
+    with open(DOC, encoding='utf-8') as stream:
+        linked = re.findall(r'\]\(reproduction/([^)]+)\)', stream.read())
+    assert linked == [run.figure_file for run in runs]
+    for name in linked:
+        size = os.path.getsize(os.path.join(DOC_FIGURES, name))
+        assert 0 < size < MAX_FIGURE_BYTES, f'{name}: {size} bytes'
 
 
 def fake_draw(run, path):
