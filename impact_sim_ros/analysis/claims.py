@@ -190,16 +190,17 @@ def still_bouncing(case: int, result, near: float = LAST_BOUNCE_NEAR,
                    within: float = LAST_BOUNCE_WITHIN) -> Claim:
     """No permanent contact within the run: the last contact ends, and starts near ``near``."""
     last = result.contact_intervals[-1] if result.contact_intervals else None
-    start = last.start if last is not None else math.nan
-    ongoing = last is not None and last.ongoing
+    if last is None:
+        measured, passed = 'no contact at all', False
+    elif last.ongoing:
+        measured, passed = f'last contact from t = {last.start:.4g} s, ongoing at the end', False
+    else:
+        measured = f'last contact from t = {last.start:.4g} s, ended at t = {last.end:.4g} s'
+        passed = abs(last.start - near) <= within
     return Claim(
         str(case), f'still bounces near t = {near:g} s (MODEL.md): no permanent contact',
-        f'last contact from t = {start:.4g} s, '
-        + ('ongoing at the end' if ongoing else f'ended at t = {last.end:.4g} s'
-           if last is not None else 'none'),
-        f'starts within {within:g} s of {near:g} s and ends before 20 s',
-        'MODEL.md says "near"; one second is the spacing of the late impacts',
-        last is not None and not ongoing and abs(start - near) <= within)
+        measured, f'starts within {within:g} s of {near:g} s and ends before 20 s',
+        'MODEL.md says "near"; one second is the spacing of the late impacts', passed)
 
 
 def permanent_contact_within(case: int, result, bound: float = PERMANENT_WITHIN) -> Claim:
@@ -266,10 +267,11 @@ def free_collision(case: int, scenario: Scenario, v0: float,
     e_model = _event_restitution(events)
     e_a16 = restitution_coefficient(plant.p, v0)
     error = abs(e_model - e_a16) if e_model is not None else math.inf
+    measured = 'no complete contact' if e_model is None else f'e = {e_model:.10g}'
     return Claim(
         str(case), '(A15): two free masses separate at -e v0, e from (A16)',
         f'm1 = {plant.m1:g} kg, m2 = {plant.m2:g} kg, p = {plant.p:g} s/m, v0 = {v0:.4g} m/s: '
-        f'e = {e_model:.10g} against (A16) {e_a16:.10g}', f'|difference| <= {tolerance:g}',
+        f'{measured} against (A16) {e_a16:.10g}', f'|difference| <= {tolerance:g}',
         "the contact integrator's relative tolerance is 1e-11", error <= tolerance)
 
 
