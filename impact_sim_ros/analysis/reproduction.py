@@ -213,9 +213,12 @@ def _impact_table(run: CaseRun) -> List[str]:
              '|---|---|---|---|---|---|']
     for number, impact in enumerate(run.impacts, start=1):
         if impact.e_measured is None or impact.e_predicted is None:
+            # A contact still open at 20 s has no rebound; one open at t = 0, no approach.
+            approach = '' if impact.v_approach is None else f'{impact.v_approach:.4g}'
+            predicted = '' if impact.e_predicted is None else f'{impact.e_predicted:.4f}'
             ending = 'ongoing at 20 s' if impact.ongoing else 'no approach'
-            lines.append(f'| {number} | {impact.t_start:.4f} | {impact.v_approach or 0.0:.4g} '
-                         f'| ({ending}) | {impact.e_predicted or 1.0:.4f} | |')
+            lines.append(f'| {number} | {impact.t_start:.4f} | {approach} | ({ending}) | '
+                         f'{predicted} | |')
             continue
         lines.append(f'| {number} | {impact.t_start:.4f} | {impact.v_approach:.4g} | '
                      f'{impact.e_measured:.4f} | {impact.e_predicted:.4f} | '
@@ -277,7 +280,8 @@ def render_report(runs: Sequence[CaseRun], judged: Sequence[claims.Claim],
     for run in runs:
         own = [claim for claim in judged if claim.case == str(run.case)]
         lines += _case_section(run, own, folder)
-    shared = [claim for claim in judged if ',' in claim.case]
+    single = {str(run.case) for run in runs}
+    shared = [claim for claim in judged if claim.case not in single]
     if shared:
         lines += ['## Cases 3 and 4 compared', '', *_claim_table(shared), '']
     lines += _a15_note(runs)
