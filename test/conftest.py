@@ -3,7 +3,10 @@ Shared fixtures, the DDS isolation of the node tests (ros_helpers.py), the hypot
 
 At configure time, before any test module imports rclpy, this session gets a random
 ``ROS_DOMAIN_ID`` (1..101) and ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` in ``os.environ``;
-every node subprocess gets them too (``ros_helpers.node_environment``).
+every node subprocess gets them too (``ros_helpers.node_environment``). A session started
+with SIGINT ignored (a background job of a shell without job control, as some CI runners
+start it) catches SIGINT again: an ignored signal is inherited through exec, so every node
+and child the tests start would ignore the SIGINT that the tests stop them with.
 
 ``launch/`` holds launch_testing tests: ``launch_test`` runs them (test_ros2_launch.py); pytest
 collects them only where launch_testing's pytest plugin is, as in a ROS workspace.
@@ -13,6 +16,7 @@ import importlib.util
 import json
 import os
 import shutil
+import signal
 import subprocess
 import sys
 
@@ -34,6 +38,8 @@ if importlib.util.find_spec('launch_testing') is None:
 
 def pytest_configure(config):
     config.ros_domain_id = ros_helpers.isolate_dds(os.environ)
+    if signal.getsignal(signal.SIGINT) == signal.SIG_IGN:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 def pytest_report_header(config):
