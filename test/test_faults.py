@@ -124,15 +124,16 @@ def test_controller_restart_in_realtime(ros, tmp_path):
     log = read_log(str(output))
     assert not log.truncated
     analysis = analyze(log)
-    # The episode: from the last command of the first controller to the first of the second
-    # (a loaded machine may add one at the start, before the first command came).
-    outages = [outage for outage in analysis.to_json()['command_outages']
-               if outage['t_start'] > 0.3]
-    # The first is the episode. A plant starved of CPU afterwards catches up on the wall clock
-    # in bursts of ticks that no command can answer in time: more outages, later, are then
-    # true too, and the test does not forbid them.
-    assert outages, analysis.to_json()['command_outages']
-    outage = outages[0]
+    # The episode: from the last command of the first controller to the first of the second.
+    # It is the outage that covers a moment the controller was surely dead. A plant starved of
+    # CPU catches up on the wall clock in bursts of ticks that no command can answer in time:
+    # more outages, before and after, are then true too, and the test does not forbid them.
+    dead = last_command_stamp / 1e9 + 0.5 * COMMAND_TIMEOUT
+    outages = analysis.to_json()['command_outages']
+    covering = [outage for outage in outages
+                if outage['t_start'] <= dead <= outage['t_end']]
+    assert len(covering) == 1, outages
+    outage = covering[0]
     assert outage['t_start'] == pytest.approx(last_command_stamp / 1e9, abs=0.05)
     assert outage['duration'] > COMMAND_TIMEOUT and not outage['ongoing']
     assert outage['wall_s'] > COMMAND_TIMEOUT
