@@ -252,3 +252,58 @@ def test_sampled_output_at_the_loop_rate_is_the_plant_tick_bit_for_bit(case):
         states.append(plant.state)
     np.testing.assert_array_equal(np.column_stack([result.x1, result.v1, result.x2, result.v2]),
                                   np.array(states))
+
+
+def _delayed_loop(scenario, duration, rate, delay):
+    """Run the loop of MODEL.md, "The digital loop", by hand: f_k = law(x(t_k-d)), 0 for k < d."""
+    plant = Plant(scenario.plant, scenario.initial, rate)
+    states, laws, held = [plant.state], [], []
+    for k in range(int(round(duration * rate))):
+        laws.append(control_force(plant.state[0], plant.state[1], plant.fw, scenario.gains))
+        held.append(laws[k - delay] if k >= delay else 0.0)
+        plant.step(held[k])
+        states.append(plant.state)
+    return np.array(states), np.array(laws), np.array(held)
+
+
+@pytest.mark.parametrize('case, rate, delay', [
+    (3, 1000.0, 0), (5, 200.0, 0), (3, 1000.0, 1), (3, 1000.0, 7), (5, 200.0, 3), (2, 500.0, 40),
+])
+def test_sampled_delay_is_the_hand_written_delayed_loop_state_by_state(case, rate, delay):
+    scenario = preset(case)
+    result = simulate(scenario, 0.6, control='sampled', sample_rate=rate, output_rate=rate,
+                      delay=delay)
+    states, laws, held = _delayed_loop(scenario, 0.6, rate, delay)
+    simulated = np.column_stack([result.x1, result.v1, result.x2, result.v2])
+    np.testing.assert_allclose(simulated, states, rtol=0.0, atol=1e-12)
+    np.testing.assert_allclose(result.f[:-1], held, rtol=0.0, atol=1e-12)
+    assert result.delay == delay and len(result.contact_intervals) >= 1
+    if delay == 0:
+        # Lockstep is the loop it always was, to the bit.
+        np.testing.assert_array_equal(simulated, states)
+        np.testing.assert_array_equal(result.f[:-1], held)
+        assert result.law is None
+    else:
+        np.testing.assert_allclose(result.law[:-1], laws, rtol=0.0, atol=1e-12)
+        np.testing.assert_array_equal(result.f[:delay], 0.0)
+        assert not np.allclose(simulated, _delayed_loop(scenario, 0.6, rate, 0)[0])
+
+
+def test_delay_zero_is_todays_sampled_simulation_bit_for_bit():
+    before = simulate(preset(4), 2.0, control='sampled', sample_rate=500.0, output_rate=1000.0)
+    after = simulate(preset(4), 2.0, control='sampled', sample_rate=500.0, output_rate=1000.0,
+                     delay=0)
+    for name in ('t', 'x1', 'v1', 'x2', 'v2', 'fw', 'f', 'V', 'contact'):
+        assert np.array_equal(getattr(before, name), getattr(after, name)), name
+    assert before.contact_intervals == after.contact_intervals
+
+
+@pytest.mark.parametrize('kwargs, message', [
+    ({'delay': -1}, r'delay = -1 must be a whole number of ticks >= 0'),
+    ({'delay': 1.5}, r'delay = 1.5 must be a whole number'),
+    ({'delay': True}, r'delay = True must be a whole number'),
+    ({'delay': 2, 'control': 'continuous'}, r'delay = 2 needs sampled control'),
+])
+def test_invalid_delay(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        simulate(preset(3), 0.1, **{'control': 'sampled', **kwargs})

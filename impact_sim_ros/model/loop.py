@@ -27,6 +27,9 @@ Every tick's decision goes on ``/plant/applied`` (``geometry_msgs/msg/Vector3Sta
 
 With it a log says exactly which force each tick held, so the analysis of a realtime log is as
 exact as that of a lockstep one.
+
+The offline sampled loop (``simulation.simulate(control='sampled', delay=d)``) holds the law of
+a fixed delay exactly: ``held_force``, with ``check_delay`` for its rule.
 """
 
 from dataclasses import dataclass
@@ -34,9 +37,39 @@ import math
 from typing import Callable, List, NamedTuple, Optional, Sequence, Tuple, TypeVar
 
 from impact_sim_ros.contract import APPLIED_FRESH, APPLIED_NONE, APPLIED_STALE
+from impact_sim_ros.errors import ParameterError
+import numpy as np
 
 Message = TypeVar('Message')
 Parsed = TypeVar('Parsed')
+
+
+def check_delay(delay) -> int:
+    """
+    Return a loop delay as the whole number of ticks it must be.
+
+    The delay d of ``MODEL.md`` counts ticks between a state and the tick that first holds the
+    command answering it: an integer >= 0 (0 is lockstep).
+
+    Raises
+    ------
+    ParameterError
+        Naming the value and the rule.
+
+    """
+    if isinstance(delay, bool) or not isinstance(delay, (int, np.integer)) or delay < 0:
+        raise ParameterError(f'delay = {delay!r} must be a whole number of ticks >= 0')
+    return int(delay)
+
+
+def held_force(laws, tick: int, delay: int) -> float:
+    """
+    Return the force a loop of ``delay`` ticks holds over tick ``tick`` (``MODEL.md``).
+
+    ``laws[j]`` is the control law at the state of tick j: the force held over
+    ``[t_k, t_k+1)`` is the law at tick k - d, and 0 while k < d (no command has come yet).
+    """
+    return laws[tick - delay] if tick >= delay else 0.0
 
 
 def newest_valid(taken: Sequence[Message], parse: Callable[[Message], Parsed]

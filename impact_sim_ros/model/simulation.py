@@ -18,6 +18,7 @@ from impact_sim_ros.model.integrate.dense_output import OutputSink
 from impact_sim_ros.model.integrate.events import ContactEvent, in_contact
 from impact_sim_ros.model.integrate.integrator import (
     continuous_constants, DEFAULT_ATOL, DEFAULT_RTOL, Integrator, IntegratorStats)
+from impact_sim_ros.model.loop import check_delay, held_force
 from impact_sim_ros.model.lyapunov import lyapunov
 from impact_sim_ros.model.plant import Plant
 from impact_sim_ros.model.scenario import Scenario
@@ -58,6 +59,12 @@ class SimulationResult:
         The contact condition (7) at each sample.
     contact_intervals : tuple of ContactInterval
         Contact intervals with their exact event times.
+    delay : int
+        Sampled control: the loop delay [ticks] (0: lockstep).
+    law : numpy.ndarray or None
+        Sampled control with a delay: the control law at the state of the tick each sample
+        lies in, i.e. the command answering that state (``f`` holds it ``delay`` ticks later);
+        None otherwise (without a delay it is ``f``).
 
     """
 
@@ -74,6 +81,8 @@ class SimulationResult:
     scenario: Scenario
     control: str
     sample_rate: Optional[float]
+    delay: int = 0
+    law: Optional[np.ndarray] = field(default=None, repr=False)
     events: Tuple[ContactEvent, ...] = field(default=(), repr=False)
     stats: IntegratorStats = field(default_factory=IntegratorStats, repr=False)
 
@@ -130,7 +139,8 @@ def output_grid(duration: float, rate: float) -> np.ndarray:
 
 def simulate(scenario: Scenario, duration: float = 20.0, control: str = 'continuous',
              sample_rate: float = 1000.0, output_rate: Optional[float] = 1000.0,
-             rtol: float = DEFAULT_RTOL, atol: float = DEFAULT_ATOL) -> SimulationResult:
+             rtol: float = DEFAULT_RTOL, atol: float = DEFAULT_ATOL,
+             delay: int = 0) -> SimulationResult:
     """
     Simulate the closed loop of ``scenario``.
 
@@ -150,6 +160,10 @@ def simulate(scenario: Scenario, duration: float = 20.0, control: str = 'continu
         points instead (the cheapest output).
     rtol, atol : float
         The contact integrator's tolerances (``Integrator``).
+    delay : int
+        Sampled control: the loop delay d [whole ticks] of ``MODEL.md``, "The digital loop":
+        the force held over tick k is the law at the state of tick k - d, and 0 while k < d
+        (``loop.held_force``). 0 is lockstep.
 
     Returns
     -------
@@ -160,6 +174,10 @@ def simulate(scenario: Scenario, duration: float = 20.0, control: str = 'continu
     if control not in CONTROL_MODES:
         raise ParameterError(f'control = {control!r} must be one of {", ".join(CONTROL_MODES)}')
     sample_rate = _positive('sample_rate', sample_rate)
+    delay = check_delay(delay)
+    if delay and control != 'sampled':
+        raise ParameterError(f'delay = {delay} needs sampled control (control = {control!r} '
+                             'holds no force)')
     output_rate = _positive('output_rate', output_rate, allow_none=True)
     plant, gains = scenario.plant, scenario.gains
     x0 = scenario.initial.as_tuple()
@@ -182,10 +200,10 @@ def simulate(scenario: Scenario, duration: float = 20.0, control: str = 'continu
         integrator.advance(x0, contact0, 0.0, duration, continuous_constants(plant, gains),
                            sink, events, trace)
         stats = integrator.stats
-        forces = None
+        forces = laws = None
     else:
-        stats, forces = _run_sampled(scenario, duration, sample_rate, rtol, atol, sink, events,
-                                     trace, tick_states)
+        stats, forces, laws = _run_sampled(scenario, duration, sample_rate, delay, rtol, atol,
+                                           sink, events, trace, tick_states)
         if tick_states is not None:
             if len(tick_states.states) != len(times) - 1:
                 raise AssertionError(f'{len(tick_states.states)} ticks for {len(times) - 1} '
@@ -213,6 +231,8 @@ def simulate(scenario: Scenario, duration: float = 20.0, control: str = 'continu
         index = np.clip(np.searchsorted(ticks, times * (1.0 + 1e-12) + 1e-15, side='right') - 1,
                         0, len(tick_forces) - 1)
         f = tick_forces[index]
+        if laws is not None:
+            laws = laws[index]
     try:
         V = lyapunov(x1, v1, x2, v2, contact, plant, gains)
     except ValueError:
@@ -223,7 +243,7 @@ def simulate(scenario: Scenario, duration: float = 20.0, control: str = 'continu
         V=np.asarray(V, dtype=float), contact=contact,
         contact_intervals=contact_intervals(events, contact0, duration),
         scenario=scenario, control=control,
-        sample_rate=sample_rate if control == 'sampled' else None,
+        sample_rate=sample_rate if control == 'sampled' else None, delay=delay, law=laws,
         events=tuple(events), stats=stats)
 
 
@@ -239,20 +259,32 @@ class TickStates:
         self.contact.append(plant.contact)
 
 
-def _run_sampled(scenario: Scenario, duration: float, sample_rate: float, rtol: float,
-                 atol: float, sink, events, trace, tick_states: Optional[TickStates] = None):
-    """Zero-order-hold loop; returns the stats and the tick times with the force from each."""
+def _run_sampled(scenario: Scenario, duration: float, sample_rate: float, delay: int,
+                 rtol: float, atol: float, sink, events, trace,
+                 tick_states: Optional[TickStates] = None):
+    """
+    Zero-order-hold loop of ``delay`` ticks.
+
+    Returns the stats, the tick times with the force held from each, and the law at each
+    tick's state (None for delay 0, where it is the force held).
+    """
     plant = Plant(scenario.plant, scenario.initial, sample_rate, rtol=rtol, atol=atol)
     ticks = int(math.ceil(duration * sample_rate * (1.0 - 1e-12)))
     forces = np.empty(ticks + 1)
+    # Lockstep holds each tick's own law: one array, and the loop of delay 0 as it always was.
+    laws = forces if delay == 0 else np.empty(ticks + 1)
     for k in range(ticks):
-        forces[k] = control_force(plant.state[0], plant.state[1], plant.fw, scenario.gains)
+        laws[k] = control_force(plant.state[0], plant.state[1], plant.fw, scenario.gains)
+        if delay:
+            forces[k] = held_force(laws, k, delay)
         plant.step(forces[k], end_time=duration, sink=sink, events=events, trace=trace)
         if tick_states is not None:
             tick_states.take(plant)
-    forces[ticks] = control_force(plant.state[0], plant.state[1], plant.fw, scenario.gains)
+    laws[ticks] = control_force(plant.state[0], plant.state[1], plant.fw, scenario.gains)
+    if delay:
+        forces[ticks] = held_force(laws, ticks, delay)
     tick_times = np.minimum(np.arange(ticks + 1) / sample_rate, duration)
-    return plant.integrator.stats, (tick_times, forces)
+    return plant.integrator.stats, (tick_times, forces), (laws if delay else None)
 
 
 def contact_intervals(events, contact0: bool, duration: float) -> Tuple[ContactInterval, ...]:
