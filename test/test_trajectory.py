@@ -13,7 +13,7 @@ from impact_sim_ros.bag.reader import (
 from impact_sim_ros.errors import AnalysisError
 from impact_sim_ros.model.scenario import preset
 from impact_sim_ros.model.simulation import simulate
-from mcap_fixtures import case_run, write_log
+from mcap_fixtures import case_run, delayed_run, write_log
 import numpy as np
 import pytest
 
@@ -61,6 +61,28 @@ def test_a_simulation_and_its_recorded_log_agree(tmp_path):
     for key in ('verdict', 'V0', 'V_end', 'tolerance', 'max_excess', 'energy_balance',
                 'impacts', 'convergence', 'loop'):
         assert recorded[key] == simulated[key], key
+
+
+@pytest.mark.parametrize('delay', [1, 6])
+def test_a_delayed_simulation_is_the_log_of_a_plant_holding_each_command_late(tmp_path, delay):
+    """The log: the core Plant under the plant node's rule (MODEL.md's start: f = 0, code none)."""
+    run = delayed_run(preset(3), 1.0, 200.0, delay, max_command_delay=1.0, wait_for_first=False)
+    write_log(tmp_path / 'delayed.mcap', run)
+    from_log = Trajectory.from_log(read_log(str(tmp_path / 'delayed.mcap')))
+    result = simulate(preset(3), 1.0, control='sampled', sample_rate=200.0, output_rate=200.0,
+                      delay=delay)
+    from_result = Trajectory.from_simulation(result)
+    for name in ('t', 'x1', 'v1', 'x2', 'v2', 'fw', 'stamp_ns'):
+        np.testing.assert_allclose(getattr(from_log, name), getattr(from_result, name),
+                                   rtol=0.0, atol=1e-12)
+    np.testing.assert_allclose(from_log.commands.f, from_result.commands.f, rtol=0.0, atol=1e-12)
+    for name in ('stamp_ns', 'f', 'delay_s', 'code'):
+        np.testing.assert_allclose(getattr(from_log.applied, name),
+                                   getattr(from_result.applied, name), rtol=0.0, atol=1e-12)
+    np.testing.assert_array_equal(from_result.applied.code[:delay], 1)  # none: f = 0
+    loop = analyze(from_result).loop
+    assert loop['command_delay_max_ticks'] == pytest.approx(delay, rel=1e-12)
+    assert loop['none_ticks'] == delay and loop['source'] == '/plant/applied'
 
 
 def test_another_scenario_replaces_the_simulations():

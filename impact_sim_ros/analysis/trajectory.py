@@ -6,7 +6,10 @@ The input of every check: a trajectory, from a recorded log or a sampled-control
 scenario, which wins) and a new segment at every parameter change on ``/parameter_events``.
 ``Trajectory.from_simulation`` takes a ``SimulationResult`` of sampled control as the lockstep
 run the ROS loop would record: one state per output sample and the command it answered (the
-force held from it on), stamped with the sample time.
+force held from it on), stamped with the sample time. A loop of delay d > 0 is the run of a plant
+that holds each command d ticks after its state: the commands are the law at each state, and
+``/plant/applied`` says what each tick held (code none and f = 0 while k < d, then fresh with
+the delay d ticks), as a plant node records it.
 """
 
 from dataclasses import dataclass, field
@@ -15,7 +18,7 @@ from typing import Dict, List, Optional, Tuple
 
 from impact_sim_ros.bag.reader import (
     AppliedSamples, CommandSamples, no_applied, ParameterChange, RecordedLog)
-from impact_sim_ros.contract import DEFAULT_COMMAND_TIMEOUT
+from impact_sim_ros.contract import APPLIED_FRESH, APPLIED_NONE, DEFAULT_COMMAND_TIMEOUT
 from impact_sim_ros.errors import AnalysisError
 from impact_sim_ros.model.params import ControllerGains, PlantParams
 from impact_sim_ros.model.simulation import SimulationResult
@@ -183,12 +186,29 @@ class Trajectory:
         stamp = np.round(result.t * 1e9).astype(np.int64)
         t = stamp / 1e9
         segment = _segment(0, 0, n, t, scenario.plant, scenario.gains, [])
+        commands, applied = result.f, no_applied()
+        if result.delay:
+            commands, applied = result.law, _delayed_applied(result, stamp, t)
         return cls(
             t=t, x1=result.x1, v1=result.v1, x2=result.x2, v2=result.v2, fw=result.fw,
             stamp_ns=stamp, log_time_ns=stamp,
-            commands=CommandSamples(stamp_ns=stamp, t=t, f=result.f, log_time_ns=stamp),
-            applied=no_applied(), segments=(segment,), source='scenario', mode='lockstep',
+            commands=CommandSamples(stamp_ns=stamp, t=t, f=commands, log_time_ns=stamp),
+            applied=applied, segments=(segment,), source='scenario', mode='lockstep',
             rate_hz=float(result.sample_rate), command_timeout=DEFAULT_COMMAND_TIMEOUT)
+
+
+def _delayed_applied(result: SimulationResult, stamp: np.ndarray,
+                     t: np.ndarray) -> AppliedSamples:
+    """Return what each tick of a delayed sampled simulation held, as ``/plant/applied``."""
+    ticks, delay = stamp.size - 1, result.delay
+    answered = np.arange(ticks) - delay
+    held = answered >= 0
+    delay_s = np.full(ticks, np.nan)
+    delay_s[held] = (stamp[:ticks][held] - stamp[answered[held]]) / 1e9
+    return AppliedSamples(
+        stamp_ns=stamp[:ticks], t=t[:ticks], f=result.f[:ticks], delay_s=delay_s,
+        code=np.where(held, APPLIED_FRESH, APPLIED_NONE).astype(np.int64),
+        log_time_ns=stamp[:ticks])
 
 
 def trajectory_of(source, scenario=None) -> Trajectory:
