@@ -7,19 +7,30 @@ import math
 import resource
 
 from hypothesis import given, settings, strategies
+from impact_sim_ros.analysis import analyze
 from impact_sim_ros.analysis.decrease import check_decrease, settle_time
+from impact_sim_ros.analysis.loop_figures import DEGRADED_SHARE
+from impact_sim_ros.bag.reader import read_log
+from impact_sim_ros.bag.writer import McapRecording
+from impact_sim_ros.contract import (
+    APPLIED_TOPIC, COMMAND_TOPIC, PARAMETERS_METADATA, STATE_TOPIC, TOPIC_TYPES)
+from impact_sim_ros.errors import ParameterError
 from impact_sim_ros.model.scenario import preset
 from impact_sim_ros.model.simulation import simulate
 from impact_sim_ros.plotting.heatmap import draw_heatmap
 from impact_sim_ros.sweeps import points as points_module
-from impact_sim_ros.sweeps.grid import apply, Axis, base_value, Grid, PARAMETERS, parse_axis
+from impact_sim_ros.sweeps.grid import (
+    apply, Axis, base_value, check_loop_axes, Grid, LOOP, loop_values, PARAMETERS, parse_axis)
 from impact_sim_ros.sweeps.metrics import metric, METRIC_NAMES
 from impact_sim_ros.sweeps.metrics import trajectory_metrics
 from impact_sim_ros.sweeps.points import evaluate_batch, evaluate_point, Settings, SweepSpec
 from impact_sim_ros.sweeps.runner import BatchSizer, serial_batches
 from impact_sim_ros.sweeps.slices import HeatmapCollector, slice_indices
-from impact_sim_ros.sweeps.summary import SummaryCollector, write_summary
+from impact_sim_ros.sweeps.summary import boundary_lines, SummaryCollector, write_summary
 from impact_sim_ros.sweeps.table import format_cell, read_table, TableWriter
+from mcap_fixtures import (
+    applied_payloads, command_payloads, delayed_run, parameters_metadata, state_payloads,
+    WALL_START_NS)
 import numpy as np
 from PIL import Image
 import pytest
@@ -63,12 +74,16 @@ def test_parse_axis_names_what_is_wrong(text, fragment):
 
 def test_every_parameter_can_be_an_axis_and_has_a_unit():
     base = preset(5)
+    physical = [name for name, parameter in PARAMETERS.items() if parameter.section != LOOP]
+    assert set(PARAMETERS) - set(physical) == {'rate', 'delay'}
     for name, parameter in PARAMETERS.items():
         assert parameter.unit
+        if name not in physical:
+            continue
         value = base_value(base, name)
         changed = apply(base, {name: value + 1.0})
         assert base_value(changed, name) == value + 1.0
-        others = [other for other in PARAMETERS if other != name]
+        others = [other for other in physical if other != name]
         assert all(base_value(changed, other) == base_value(base, other) for other in others)
 
 
@@ -359,3 +374,133 @@ def test_heatmap_png_has_the_grid_shape(tmp_path, name):
         assert image.text['x axis'] == 'Kv=0.0:6.0:4' and image.text['y axis'] == 'p=0.0:1.0:3'
     with pytest.raises(ValueError, match=r'values of shape \(4, 3\) for a 3 x 4 grid'):
         draw_heatmap(str(path), metric(name), x, y, values.T, errors.T)
+
+
+# -- the digital loop's axes: rate and delay ---------------------------------------------------
+
+def test_rate_and_delay_axes_parse_with_their_units():
+    rate, delay = parse_axis('rate=100:2000:20'), parse_axis('delay=0:10:11')
+    assert (rate.label, rate.values[0], rate.values[-1], rate.count) == (
+        'rate [Hz]', 100.0, 2000.0, 20)
+    assert delay.label == 'delay [ticks]' and delay.values == tuple(map(float, range(11)))
+    assert loop_values(Grid((delay, rate)), (3.0, 250.0), 1000.0) == (250.0, 3)
+    assert loop_values(Grid.parse(['Kv=0:1:2', 'p=0:1:2']), (1.0, 0.0), 500.0) == (500.0, 0)
+
+
+@pytest.mark.parametrize('axes, control, rate_given, message', [
+    (['rate=100:200:2', 'H=1e3:1e4:2'], 'continuous', False,
+     r'rate axis: the rate of the digital loop needs sampled control \(--control sampled\)'),
+    (['Kv=0:3:2', 'delay=0:2:3'], 'continuous', False,
+     r'delay axis: the delay of the digital loop needs sampled control'),
+    (['Kv=0:3:2', 'delay=0:1:3'], 'sampled', False,
+     r'delay axis: delay = 0.5 must be a whole number of ticks >= 0'),
+    (['Kv=0:3:2', 'delay=-2:2:5'], 'sampled', False,
+     r'delay axis: delay = -2.0 must be a whole number of ticks >= 0'),
+    (['rate=0:200:3', 'H=1e3:1e4:2'], 'sampled', False, r'rate axis: rate = 0.0 Hz must be > 0'),
+    (['rate=100:200:2', 'H=1e3:1e4:2'], 'sampled', True,
+     r'rate axis: give the controller rate either as an axis or as --rate, not both'),
+])
+def test_loop_axes_break_their_rules_with_a_clear_error(axes, control, rate_given, message):
+    grid = Grid.parse(axes)
+    with pytest.raises(ParameterError, match=message):
+        check_loop_axes(grid, control, rate_given)
+    if not rate_given:
+        with pytest.raises(ParameterError, match=message):
+            SweepSpec(base=preset(3), grid=grid, settings=Settings(control=control))
+
+
+def test_delay_zero_axis_gives_the_rows_of_a_sweep_without_it():
+    plain = small_spec('Kv=2:3:2', 'p=0.1:0.1:1', control='sampled', rate=250.0)
+    digital = small_spec('Kv=2:3:2', 'delay=0:0:1', control='sampled', rate=250.0)
+    rated = small_spec('Kv=2:3:2', 'rate=250:250:1', control='sampled', rate=1000.0)
+    assert not plain.digital and digital.digital and rated.digital
+    first = plain.columns.index('status')
+    for index in range(2):
+        expected = evaluate_point(plain, index)[first:]
+        assert evaluate_point(digital, index)[first:] == expected
+        assert evaluate_point(rated, index)[first:] == expected
+
+
+def test_delay_axis_simulates_the_delayed_loop():
+    spec = small_spec('rate=200:200:1', 'delay=0:10:2', control='sampled')
+    rows = [dict(zip(spec.columns, evaluate_point(spec, index))) for index in range(2)]
+    for row in rows:
+        result = simulate(preset(3), 1.0, control='sampled', sample_rate=200.0,
+                          output_rate=200.0, delay=int(row['delay']))
+        assert row['V_end'] == float(result.V[-1])
+    assert rows[1]['hold_share'] > 5.0 * rows[0]['hold_share']
+
+
+def _decreasing_rows(axes, duration=2.0):
+    spec = small_spec(*axes, duration=duration, control='sampled')
+    summary = SummaryCollector(spec)
+    rows = [row for batch in serial_batches(spec, 4) for row in batch.rows]
+    for row in rows:
+        summary.add(row)
+    verdicts = [row[spec.columns.index('verdict')] for row in rows]
+    return summary.to_json(status='complete', wall_time=1.0, cluster='test', files=[]), verdicts
+
+
+def test_a_stiffer_wall_needs_a_faster_loop():
+    # Case 3, delay 1 (a realtime loop's best), 2 s: the lowest rate at which V decreases is
+    # 40 Hz at H = 1e3 and 50 Hz at H = 1e5 (hold share 0.21 and 0.22 there, 0.29 at 40 Hz).
+    summary, verdicts = _decreasing_rows(['H=1e3:1e5:2', 'delay=1:1:1', 'rate=30:60:4'])
+    boundary = {entry['H']: entry['lowest_rate'] for entry in summary['loop_boundaries']['rate']}
+    assert boundary[1e5] > boundary[1e3] >= 40.0
+    assert verdicts[0] == 'degraded' and verdicts[-1] == 'decrease'
+    assert summary['loop_boundaries']['delay'] == [
+        {'H': H, 'rate': rate, 'largest_delay': 1.0 if rate >= boundary[H] else None}
+        for H in (1e3, 1e5) for rate in (30.0, 40.0, 50.0, 60.0)]
+    lines = boundary_lines(summary)
+    assert f'lowest rate where V decreases: {boundary[1e3]:g} at H = 1000, delay = 1' in lines
+
+
+def test_largest_delay_ends_at_the_first_delay_that_does_not_decrease():
+    summary, verdicts = _decreasing_rows(['rate=200:200:1', 'delay=0:15:4'])
+    assert verdicts == ['decrease', 'decrease', 'degraded', 'degraded']
+    assert summary['loop_boundaries'] == {
+        'rate': [{'delay': float(delay), 'lowest_rate': None if delay >= 10 else 200.0}
+                 for delay in (0, 5, 10, 15)],
+        'delay': [{'rate': 200.0, 'largest_delay': 5.0}]}
+
+
+def _record(path, run) -> None:
+    """Write ``run`` as the recorder does (``bag.writer``): state, command, applied per tick."""
+    recording = McapRecording(str(path))
+    for key, topic in enumerate((STATE_TOPIC, COMMAND_TOPIC, APPLIED_TOPIC)):
+        recording.add_topic(key, topic, TOPIC_TYPES[topic])
+    recording.add_metadata(PARAMETERS_METADATA, parameters_metadata(
+        run.scenario, run.rate, 'realtime', run.max_command_delay))
+    states, commands, applied = state_payloads(run), command_payloads(run), applied_payloads(run)
+    received = []
+    for k, stamp in enumerate(run.stamp_ns.tolist()):
+        wall = WALL_START_NS + stamp
+        received += [(0, wall, states[k].tobytes()), (1, wall + 60_000, commands[k].tobytes())]
+        if k < len(applied):
+            received.append((2, wall + 70_000, applied[k].tobytes()))
+    recording.write(received)
+    recording.flush()
+    recording.close()
+
+
+@pytest.mark.parametrize('delay, verdict', [(2, 'decrease'), (10, 'degraded')])
+def test_hold_share_and_verdict_agree_with_the_analysis_of_a_recorded_log(tmp_path, delay,
+                                                                          verdict):
+    # Case 3 at 200 Hz for 2 s: hold share 0.065 at d = 2, 0.37 at d = 10.
+    spec = small_spec('rate=200:200:1', f'delay={delay}:{delay}:1', duration=2.0,
+                      control='sampled')
+    row = dict(zip(spec.columns, evaluate_point(spec, 0)))
+    run = delayed_run(preset(3), 2.0, 200.0, delay, max_command_delay=1.0, wait_for_first=False)
+    _record(tmp_path / 'loop.mcap', run)
+    analysis = analyze(read_log(str(tmp_path / 'loop.mcap')))
+    assert analysis.loop['command_delay_max_ticks'] == pytest.approx(delay, rel=1e-12)
+    assert row['verdict'] == analysis.verdict == verdict
+    np.testing.assert_allclose(row['hold_share'], analysis.loop['hold_share'], rtol=1e-9)
+    np.testing.assert_allclose(row['hold_work'], analysis.loop['hold_work'], rtol=1e-9)
+    assert (row['hold_share'] > DEGRADED_SHARE) == (verdict == 'degraded')
+
+
+def test_continuous_control_has_no_hold_figures():
+    row = dict(zip(small_spec('Kv=3:3:1', 'p=0.1:0.1:1').columns,
+                   evaluate_point(small_spec('Kv=3:3:1', 'p=0.1:0.1:1'), 0)))
+    assert row['hold_share'] is None and row['hold_work'] is None

@@ -3,7 +3,11 @@ The grid of a parameter study: axes ``NAME=START:STOP:COUNT`` and the scenario a
 
 An axis takes COUNT evenly spaced values from START to STOP, both included (``numpy.linspace``;
 COUNT = 1 gives START alone). Any parameter of the plant, the controller or the initial state
-can be an axis, by the name a ROS parameter file gives it (``x1_0`` for the initial x1).
+can be an axis, by the name a ROS parameter file gives it (``x1_0`` for the initial x1). So can
+the digital loop's ``rate`` (the controller's sample rate [Hz]) and ``delay`` (whole ticks from a
+state to the tick that holds its command), which are no part of the scenario: ``loop_values``
+takes them out of a point, and ``check_loop_axes`` holds them to their rules (sampled control,
+rate > 0, delay a whole number >= 0).
 
 The points are the cartesian product of the axes in row-major order over the axes as given:
 the last axis varies fastest, and point ``index`` has the axis values
@@ -20,11 +24,12 @@ from impact_sim_ros.model.params import ControllerGains, PlantParams
 from impact_sim_ros.model.scenario import INITIAL_STATE_NAMES, Scenario
 import numpy as np
 
-PLANT, CONTROLLER, INITIAL = 'plant', 'controller', 'initial'
+PLANT, CONTROLLER, INITIAL, LOOP = 'plant', 'controller', 'initial', 'loop'
+RATE, DELAY = 'rate', 'delay'
 UNITS = {
     'm1': 'kg', 'k1': 'N/m', 'c1': 'N s/m', 'm2': 'kg', 'k2': 'N/m', 'c2': 'N s/m',
     'H': 'N/m^1.5', 'p': 's/m', 'Kp': 'N/m', 'Kv': 'N s/m', 'Kf': 's/m', 'xd': 'm',
-    'x1_0': 'm', 'v1_0': 'm/s', 'x2_0': 'm', 'v2_0': 'm/s',
+    'x1_0': 'm', 'v1_0': 'm/s', 'x2_0': 'm', 'v2_0': 'm/s', RATE: 'Hz', DELAY: 'ticks',
 }
 # The issue asks for maps over two or more axes: a heatmap needs a pair.
 MIN_AXES = 2
@@ -50,6 +55,8 @@ def _parameters() -> Dict[str, Parameter]:
         table[name] = Parameter(name, CONTROLLER, name, UNITS[name])
     for name, field_name in INITIAL_STATE_NAMES.items():
         table[name] = Parameter(name, INITIAL, field_name, UNITS[name])
+    for name in (RATE, DELAY):
+        table[name] = Parameter(name, LOOP, name, UNITS[name])
     return table
 
 
@@ -247,9 +254,62 @@ class Grid:
         return tuple(axis.values[i] for axis, i in zip(self.axes, self.indices(index)))
 
 
+def check_loop_axes(grid: Grid, control: str, rate_given: bool = False) -> None:
+    """
+    Hold the grid's ``rate`` and ``delay`` axes to their rules.
+
+    Parameters
+    ----------
+    grid : Grid
+        The sweep's grid.
+    control : str
+        The sweep's control law: the loop axes need ``'sampled'``.
+    rate_given : bool
+        Whether a single rate was given too (``--rate``), which a rate axis replaces.
+
+    Raises
+    ------
+    ParameterError
+        Naming the axis, the value and the rule it broke.
+
+    """
+    loop = [axis for axis in grid.axes if axis.parameter.section == LOOP]
+    for axis in loop:
+        if control != 'sampled':
+            raise ParameterError(f'{axis.name} axis: the {axis.name} of the digital loop needs '
+                                 f'sampled control (--control sampled), not {control}')
+    for axis in loop:
+        if axis.name == RATE:
+            if rate_given:
+                raise ParameterError('rate axis: give the controller rate either as an axis '
+                                     'or as --rate, not both')
+            bad = [value for value in axis.values if not value > 0.0]
+            if bad:
+                raise ParameterError(f'rate axis: rate = {bad[0]!r} Hz must be > 0')
+        else:
+            bad = [value for value in axis.values if value < 0.0 or value != round(value)]
+            if bad:
+                raise ParameterError(f'delay axis: delay = {bad[0]!r} must be a whole number '
+                                     'of ticks >= 0 (choose START, STOP and COUNT so that '
+                                     'the step is a whole number)')
+
+
+def loop_values(grid: Grid, values: Sequence[float], rate: float) -> Tuple[float, int]:
+    """Return ``(rate, delay)`` of a point: its axis values, else ``rate`` and 0."""
+    delay = 0
+    for name, value in zip(grid.names, values):
+        if name == RATE:
+            rate = value
+        elif name == DELAY:
+            delay = int(round(value))
+    return rate, delay
+
+
 def apply(base: Scenario, values: Mapping[str, float]) -> Scenario:
     """
     Return ``base`` with the parameters ``values`` (name -> value) replaced and validated.
+
+    The loop's ``rate`` and ``delay`` are no part of the scenario: they are left out.
 
     Raises
     ------
@@ -257,7 +317,7 @@ def apply(base: Scenario, values: Mapping[str, float]) -> Scenario:
         From the parameter classes, naming the field and the rule it broke.
 
     """
-    changes: Dict[str, Dict[str, float]] = {PLANT: {}, CONTROLLER: {}, INITIAL: {}}
+    changes: Dict[str, Dict[str, float]] = {PLANT: {}, CONTROLLER: {}, INITIAL: {}, LOOP: {}}
     for name, value in values.items():
         parameter = PARAMETERS[name]
         changes[parameter.section][parameter.field] = value

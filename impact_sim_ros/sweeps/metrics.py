@@ -34,6 +34,14 @@ E_contact, E_damping, contact_share
     term, which is in neither). contact_share = E_contact / (E_contact + E_damping).
 violated_conditions
     The paper's stability conditions (13), (15), (18) that the point's parameters violate.
+hold_work, hold_share
+    Sampled control: the energy the hold (and the loop's delay) put in, against what the
+    model dissipated, as the analysis's ``degraded`` verdict counts it (``loop_figures``, the
+    ``loop`` section of ``analyze``): ``hold_work`` = the sum over the ticks of the held
+    force's mismatch work M_k [J of V], ``hold_share`` = hold_work over the dissipation's sum
+    (inf when nothing dissipates but the hold puts energy in). The point is ``'degraded'``
+    when hold_share > ``loop_figures.DEGRADED_SHARE`` (or V grew), so the map of hold_share
+    and that of the verdict agree. Empty in continuous control (nothing is held).
 """
 
 from dataclasses import dataclass
@@ -42,6 +50,7 @@ from typing import Dict, Optional, Tuple
 
 from impact_sim_ros.analysis import analyze
 from impact_sim_ros.analysis.decrease import check_decrease, SETTLE_FRACTION, settle_time
+from impact_sim_ros.analysis.loop_figures import DEGRADED_SHARE
 from impact_sim_ros.analysis.report import finite_or_none
 from impact_sim_ros.analysis.sampled_check import contact_fraction
 from impact_sim_ros.errors import ParameterError
@@ -115,6 +124,10 @@ METRICS: Tuple[Metric, ...] = (
     Metric('contact_share', '', 'E_contact / (E_contact + E_damping)'),
     Metric('violated_conditions', '', 'stability conditions (13), (15), (18) violated '
            '(empty: all hold)', heatmap=False),
+    Metric('hold_work', 'J', 'sampled control: mismatch work of the held force against the '
+           'law, summed over the ticks (of V)', heatmap=False),
+    Metric('hold_share', '', 'sampled control: hold_work over the energy dissipated; '
+           f'degraded above {DEGRADED_SHARE:g}', better='lower', log=True),
 )
 METRIC_NAMES: Tuple[str, ...] = tuple(metric.name for metric in METRICS)
 HEATMAP_METRICS: Tuple[str, ...] = tuple(metric.name for metric in METRICS if metric.heatmap)
@@ -151,15 +164,21 @@ def dissipated_energies(result) -> Tuple[float, float]:
     return E_contact, E_damping
 
 
-def _decrease(result) -> Tuple[str, Optional[float], Optional[float]]:
-    """Return (verdict, largest increase, its time) of a trajectory with a finite V."""
+def _decrease(result, values: Dict[str, object]) -> None:
+    """Set the verdict, the largest increase and the hold's figures of a finite trajectory."""
     if result.control == 'sampled':
         analysis = analyze(result)
-        increase = analysis.max_increase
-        return analysis.verdict, increase['dV'], increase['t']
+        increase, loop = analysis.max_increase, analysis.loop
+        values['verdict'], values['max_increase'] = analysis.verdict, increase['dV']
+        values['t_max_increase'] = increase['t']
+        # The loop section's own figures: the map and the verdict count the same energy.
+        values['hold_work'] = finite_or_none(loop['hold_work'])
+        values['hold_share'] = loop['hold_share']
+        return
     # Without contact and u: the jump report they enable is no metric.
     check = check_decrease(result.t, result.V)
-    return check.verdict, check.max_increase[1], check.max_increase[0]
+    values['verdict'] = check.verdict
+    values['t_max_increase'], values['max_increase'] = check.max_increase
 
 
 def trajectory_metrics(result) -> Dict[str, object]:
@@ -192,7 +211,7 @@ def trajectory_metrics(result) -> Dict[str, object]:
     elif undefined:
         values['verdict'] = 'undefined'
     else:
-        values['verdict'], values['max_increase'], values['t_max_increase'] = _decrease(result)
+        _decrease(result, values)
     if not undefined:
         V0, V_end = float(V[0]), float(V[-1])
         values['V0'] = finite_or_none(V0)

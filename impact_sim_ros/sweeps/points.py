@@ -7,20 +7,25 @@ simulation settings, a few hundred bytes pickled); a batch is the index range
 and the validation error; one whose simulation or analysis raises gets ``'failed'`` and the
 exception. Either way the row is written, never dropped, and the sweep goes on.
 
+A grid with a ``rate`` or ``delay`` axis (the digital loop's, ``grid.check_loop_axes``) simulates
+each point at its own controller rate and delay; a grid without one takes the settings' rate and
+delay 0, as before, without looking for them.
+
 The row of a point depends on nothing but the spec and the index, whichever process computes
 it and in whatever batch: that makes the table of a grid the same for any number of workers.
 """
 
 import ctypes
 from dataclasses import dataclass
+import functools
 import math
 import time
-from typing import Tuple
+from typing import Optional, Tuple
 
 from impact_sim_ros.errors import ParameterError
 from impact_sim_ros.model.scenario import Scenario
 from impact_sim_ros.model.simulation import CONTROL_MODES, simulate
-from impact_sim_ros.sweeps.grid import apply, Grid
+from impact_sim_ros.sweeps.grid import apply, check_loop_axes, Grid, LOOP, loop_values
 from impact_sim_ros.sweeps.metrics import METRIC_NAMES, trajectory_metrics
 import numpy as np
 
@@ -47,7 +52,8 @@ class Settings:
         Control law (3) in continuous time, or sampled and held at ``rate``.
     rate : float
         Rate of the samples the metrics are computed from [Hz], > 0; with sampled control
-        also the controller's rate (the samples are its ticks, as a lockstep log has them).
+        also the controller's rate (the samples are its ticks, as a lockstep log has them),
+        unless the grid has a ``rate`` axis.
 
     """
 
@@ -69,11 +75,27 @@ class Settings:
 
 @dataclass(frozen=True)
 class SweepSpec:
-    """The base scenario, the grid over it and the simulation settings of a sweep."""
+    """
+    The base scenario, the grid over it and the simulation settings of a sweep.
+
+    Raises
+    ------
+    ParameterError
+        If a ``rate`` or ``delay`` axis breaks its rules (``grid.check_loop_axes``).
+
+    """
 
     base: Scenario
     grid: Grid
     settings: Settings
+
+    def __post_init__(self):
+        check_loop_axes(self.grid, self.settings.control)
+
+    @functools.cached_property
+    def digital(self) -> bool:
+        """Whether the grid has a ``rate`` or ``delay`` axis."""
+        return any(axis.parameter.section == LOOP for axis in self.grid.axes)
 
     @property
     def columns(self) -> Tuple[str, ...]:
@@ -95,11 +117,18 @@ class Batch:
     seconds: float
 
 
-def simulate_point(spec: SweepSpec, scenario: Scenario):
-    """Run the simulation of one point as the sweep does (see ``Settings``)."""
+def simulate_point(spec: SweepSpec, scenario: Scenario, rate: Optional[float] = None,
+                   delay: int = 0):
+    """
+    Run the simulation of one point as the sweep does (see ``Settings``).
+
+    ``rate`` and ``delay``: the point's controller rate [Hz] (default the settings') and loop
+    delay [ticks]; the metrics' samples are the controller's ticks.
+    """
     settings = spec.settings
+    rate = settings.rate if rate is None else rate
     return simulate(scenario, duration=settings.duration, control=settings.control,
-                    sample_rate=settings.rate, output_rate=settings.rate)
+                    sample_rate=rate, output_rate=rate, delay=delay)
 
 
 def evaluate_point(spec: SweepSpec, index: int) -> tuple:
@@ -117,7 +146,11 @@ def evaluate_point(spec: SweepSpec, index: int) -> tuple:
     try:
         # A diverging point overflows on its way to inf: that is its verdict, not a warning.
         with np.errstate(over='ignore', invalid='ignore', divide='ignore'):
-            result = simulate_point(spec, scenario)
+            if spec.digital:
+                result = simulate_point(spec, scenario, *loop_values(spec.grid, values,
+                                                                     spec.settings.rate))
+            else:
+                result = simulate_point(spec, scenario)
             metrics = trajectory_metrics(result)
     except Exception as error:  # noqa: B902 - one failing point must not stop the sweep
         return (index, *values, 'failed', f'{type(error).__name__}: {error}',

@@ -9,15 +9,28 @@ decreases (verdict ``'decrease'``), since a point where it does not (``'violated
 ``'degraded'``: the sampled loop undoes the damping) is no candidate for tuning.
 ``SummaryCollector.to_json`` adds what only the caller knows (wall time, cluster, files, how
 the run ended).
+
+A grid with a ``rate`` or ``delay`` axis (the digital loop's) also gets ``loop_boundaries``: for
+every value of the other axes, the lowest rate and the largest delay at which V still decreases
+(verdict ``'decrease'``: the sampled check holds and the hold does not undo the damping). The
+boundary is where the map's stable region ends: the lowest rate from which every higher rate of
+the axis decreases, the largest delay up to which every smaller one does (None if even the
+highest rate, or delay 0, does not; a point not computed ends the walk, as unknown).
 """
 
 import json
 import math
 from typing import Dict, List, Optional, Sequence
 
-from impact_sim_ros.sweeps.grid import base_value
+from impact_sim_ros.sweeps.grid import base_value, DELAY, RATE
 from impact_sim_ros.sweeps.metrics import METRICS
 from impact_sim_ros.sweeps.points import STATUSES, SweepSpec
+import numpy as np
+
+# The boundary of each loop axis: its name in the summary and which end of the axis is safe.
+BOUNDARIES = {RATE: ('lowest_rate', 'high'), DELAY: ('largest_delay', 'low')}
+# Boundary lines the command prints (the summary has them all).
+MAX_BOUNDARY_LINES = 40
 
 
 def _json_number(value):
@@ -43,6 +56,8 @@ class SummaryCollector:
         # The same over the points where V decreases: a best point must be a stable one.
         self.best_low = dict.fromkeys(self.lowest)
         self.best_high = dict.fromkeys(self.highest)
+        # Per point, whether V decreases (-1: not computed), for the loop axes' boundaries.
+        self.decreasing = np.full(spec.size, -1, dtype=np.int8) if spec.digital else None
 
     def add(self, row: Sequence) -> None:
         """Take one table row."""
@@ -51,6 +66,8 @@ class SummaryCollector:
         verdict = row[self._column['verdict']]
         if verdict is not None:
             self.verdicts[verdict] = self.verdicts.get(verdict, 0) + 1
+        if self.decreasing is not None:
+            self.decreasing[row[0]] = verdict == 'decrease'
         for entry in self._numeric:
             value = row[self._column[entry.name]]
             if value is None or (isinstance(value, float) and math.isnan(value)):
@@ -79,6 +96,34 @@ class SummaryCollector:
         return {entry.name: self._point(self.best_low[entry.name] if entry.better == 'lower'
                                         else self.best_high[entry.name])
                 for entry in self._numeric if entry.better is not None}
+
+    def loop_boundaries(self) -> Optional[Dict[str, List[dict]]]:
+        """Return the boundary of every loop axis (module docstring); None without one."""
+        if self.decreasing is None:
+            return None
+        grid = self.spec.grid
+        flags = self.decreasing.reshape(grid.shape)
+        boundaries = {}
+        for position, axis in enumerate(grid.axes):
+            if axis.name not in BOUNDARIES:
+                continue
+            key, safe = BOUNDARIES[axis.name]
+            order = np.argsort(axis.values, kind='stable')
+            if safe == 'high':
+                order = order[::-1]
+            others = [other for other in grid.axes if other is not axis]
+            lines = np.moveaxis(flags, position, -1).reshape(-1, axis.count)
+            entries = []
+            for indices, line in zip(np.ndindex(*[other.count for other in others]), lines):
+                value = None
+                for index in order:
+                    if line[index] != 1:
+                        break
+                    value = axis.values[index]
+                entries.append({**{other.name: other.values[i]
+                                   for other, i in zip(others, indices)}, key: value})
+            boundaries[axis.name] = entries
+        return boundaries
 
     def to_json(self, *, status: str, wall_time: float, cluster: str,
                 files: Sequence[str], error: Optional[str] = None,
@@ -131,6 +176,9 @@ class SummaryCollector:
                         for entry in METRICS},
             'files': list(files),
         }
+        boundaries = self.loop_boundaries()
+        if boundaries is not None:
+            summary['loop_boundaries'] = boundaries
         if extra:
             summary.update(extra)
         return summary
@@ -141,6 +189,23 @@ def write_summary(path: str, summary: dict) -> None:
     with open(path, 'w', encoding='utf-8') as stream:
         json.dump(summary, stream, indent=2, allow_nan=False)
         stream.write('\n')
+
+
+def boundary_lines(summary: dict) -> List[str]:
+    """Return one line per loop-axis boundary for the command's report (at most 40)."""
+    lines = []
+    for name, entries in summary.get('loop_boundaries', {}).items():
+        key = BOUNDARIES[name][0]
+        for entry in entries:
+            where = ', '.join(f'{other} = {value:.6g}' for other, value in entry.items()
+                              if other != key)
+            value = entry[key]
+            shown = 'none on the axis' if value is None else f'{value:.6g}'
+            lines.append(f'{key.replace("_", " ")} where V decreases: {shown} at {where}')
+    if len(lines) > MAX_BOUNDARY_LINES:
+        more = len(lines) - MAX_BOUNDARY_LINES
+        lines = lines[:MAX_BOUNDARY_LINES] + [f'... {more} more in the summary']
+    return lines
 
 
 def best_lines(summary: dict) -> List[str]:
