@@ -11,11 +11,14 @@ from impact_sim_ros.cli.main import main
 from impact_sim_ros.model.scenario import preset
 from impact_sim_ros.sweeps.grid import apply
 from impact_sim_ros.sweeps.metrics import HEATMAP_METRICS
+from impact_sim_ros.sweeps.study import heatmap_metrics
 from impact_sim_ros.sweeps.table import read_table
 from PIL import Image
 import pytest
 
 GRID = ['--case', '3', '--grid', 'Kv=0:6:4', '--grid', 'p=-0.5:1:4', '--duration', '2']
+# Of continuous control: every heatmap metric but the hold's, which only sampled control has.
+CONTINUOUS_HEATMAPS = heatmap_metrics(None, 'continuous')
 ERROR_PREFIX = 'impact-sim sweep: error: '
 
 
@@ -87,7 +90,8 @@ def test_known_point_matches_simulate(sweeps, tmp_path):
 
 def test_heatmaps_have_the_grid_shape(sweeps):
     folder = sweeps[2][0]
-    for name in HEATMAP_METRICS:
+    assert set(HEATMAP_METRICS) - set(CONTINUOUS_HEATMAPS) == {'hold_share'}
+    for name in CONTINUOUS_HEATMAPS:
         path = os.path.join(folder, f'heatmap-{name}-Kv-p.png')
         with Image.open(path) as image:
             assert image.format == 'PNG'
@@ -110,7 +114,7 @@ def test_summary_and_report(sweeps):
         assert summary['settings'] == {'duration': 2.0, 'control': 'continuous', 'rate': 1000.0}
         assert summary['best']['V_ratio']['parameters'] == {'Kv': 6.0, 'p': 1.0}
         assert all(os.path.exists(path) for path in summary['files'])
-        assert len(summary['files']) == 2 + len(HEATMAP_METRICS)
+        assert len(summary['files']) == 2 + len(CONTINUOUS_HEATMAPS)
         assert summary['wall_time'] > 0.0
         assert 'points:         16 done: 12 ok, 4 invalid, 0 failed' in out
         assert f'wrote:          {os.path.join(folder, "sweep.csv")}' in out
@@ -142,6 +146,20 @@ def test_summary_and_report(sweeps):
      "argument --duration: must be a finite number > 0 [s], got '0'"),
     (['--grid', 'Kv=0:1:2', '--grid', 'p=0:1:2'],
      'one of the arguments --case --params-file is required'),
+    (['--case', '3', '--grid', 'rate=100:200:2', '--grid', 'H=1e3:1e4:2'],
+     '--grid: rate axis: the rate of the digital loop needs sampled control (--control '
+     'sampled), not continuous'),
+    (['--case', '3', '--grid', 'Kv=0:1:2', '--grid', 'delay=0:2:3'],
+     '--grid: delay axis: the delay of the digital loop needs sampled control'),
+    (['--case', '3', '--control', 'sampled', '--grid', 'Kv=0:1:2', '--grid', 'delay=0:3:3'],
+     '--grid: delay axis: delay = 1.5 must be a whole number of ticks >= 0'),
+    (['--case', '3', '--control', 'sampled', '--grid', 'Kv=0:1:2', '--grid', 'delay=-1:1:3'],
+     '--grid: delay axis: delay = -1.0 must be a whole number of ticks >= 0'),
+    (['--case', '3', '--control', 'sampled', '--grid', 'rate=-100:100:3', '--grid',
+      'Kv=0:1:2'], '--grid: rate axis: rate = -100.0 Hz must be > 0'),
+    (['--case', '3', '--control', 'sampled', '--rate', '500', '--grid', 'rate=100:200:2',
+      '--grid', 'Kv=0:1:2'],
+     '--grid: rate axis: give the controller rate either as an axis or as --rate, not both'),
 ])
 def test_argument_errors_are_one_line(argv, message, tmp_path):
     code, out, err = run_cli(['sweep', *argv, '--out', str(tmp_path / 'out')])
@@ -150,6 +168,31 @@ def test_argument_errors_are_one_line(argv, message, tmp_path):
     assert len(err.splitlines()) == 1, err
     assert err.startswith(ERROR_PREFIX) and message in err, err
     assert not os.path.exists(tmp_path / 'out' / 'sweep.csv')
+
+
+def test_rate_and_delay_axes_end_to_end(tmp_path):
+    folder = str(tmp_path / 'loop')
+    code, out, err = run_cli(['sweep', '--case', '3', '--control', 'sampled', '--grid',
+                              'rate=30:50:2', '--grid', 'delay=0:1:2', '--duration', '2',
+                              '--workers', '1', '--metrics', 'hold_share', '--out', folder,
+                              '--no-progress'])
+    assert code == 0, err
+    _, rows = read_table(os.path.join(folder, 'sweep.csv'))
+    verdicts = {(float(row['rate']), float(row['delay'])): row['verdict'] for row in rows}
+    # Case 3 for 2 s: at delay 1 the hold undoes the damping at 30 Hz, not at 50 Hz.
+    assert verdicts == {(30.0, 0.0): 'decrease', (30.0, 1.0): 'degraded',
+                        (50.0, 0.0): 'decrease', (50.0, 1.0): 'decrease'}
+    assert all(float(row['hold_share']) > 0.0 for row in rows)
+    with open(os.path.join(folder, 'summary.json')) as stream:
+        summary = json.load(stream)
+    assert summary['settings']['rate'] is None
+    assert summary['loop_boundaries']['rate'] == [
+        {'delay': 0.0, 'lowest_rate': 30.0}, {'delay': 1.0, 'lowest_rate': 50.0}]
+    assert summary['loop_boundaries']['delay'] == [
+        {'rate': 30.0, 'largest_delay': 0.0}, {'rate': 50.0, 'largest_delay': 1.0}]
+    assert 'sampled at the rate axis control' in out
+    assert 'largest delay where V decreases: 0 at rate = 30' in out
+    assert os.path.exists(os.path.join(folder, 'heatmap-hold_share-rate-delay.png'))
 
 
 def test_out_folder_holding_a_sweep_is_refused(tmp_path):

@@ -24,13 +24,13 @@ from impact_sim_ros.errors import ClusterError, CommandError, ParameterError
 from impact_sim_ros.model.simulation import CONTROL_MODES
 from impact_sim_ros.plotting.heatmap import write_heatmaps
 from impact_sim_ros.sweeps.cluster import default_workers
-from impact_sim_ros.sweeps.grid import Grid, PARAMETERS, parse_axis
+from impact_sim_ros.sweeps.grid import check_loop_axes, Grid, PARAMETERS, parse_axis
 from impact_sim_ros.sweeps.metrics import HEATMAP_METRICS, METRICS
 from impact_sim_ros.sweeps.points import DEFAULT_DURATION, DEFAULT_RATE, Settings, SweepSpec
 from impact_sim_ros.sweeps.slices import slice_indices
 from impact_sim_ros.sweeps.study import check_folder, heatmap_metrics, SUMMARY_FILE, sweep
 from impact_sim_ros.sweeps.study import SweepResult, TABLE_FILE
-from impact_sim_ros.sweeps.summary import best_lines
+from impact_sim_ros.sweeps.summary import best_lines, boundary_lines
 
 NAME = 'sweep'
 NO_HEATMAPS = 'none'
@@ -42,7 +42,11 @@ Simulate the closed loop at every point of a grid over plant, controller or init
 parameters and map where it settles fast, where it chatters and where V stops decreasing.
 Each --grid NAME=START:STOP:COUNT adds an axis of COUNT evenly spaced values from START to
 STOP (both included); two or more axes are needed. Parameters: {', '.join(
-    f'{name} [{parameter.unit}]' for name, parameter in PARAMETERS.items())}.
+    f'{name} [{parameter.unit}]' for name, parameter in PARAMETERS.items())}. The last two are
+the digital loop's, with --control sampled: rate, the controller's sample rate (instead of
+--rate), and delay, the whole ticks from a state to the tick that first holds the command
+answering it (0: lockstep; 1: the best a realtime loop does); the summary names, for every
+value of the other axes, the lowest rate and the largest delay at which V still decreases.
 
 The points run in batches on Dask: a local cluster of --workers processes (default one per
 core) started and stopped here, or the existing cluster of --scheduler. Written to DIR:
@@ -124,9 +128,9 @@ def add_parser(subparsers):
         help='control law (3) evaluated continuously, or sampled and held at --rate '
              '(default continuous)')
     parser.add_argument(
-        '--rate', type=positive_float('Hz'), default=DEFAULT_RATE, metavar='HZ',
+        '--rate', type=positive_float('Hz'), metavar='HZ',
         help=f'rate of the samples the metrics are computed from [Hz]; with --control sampled '
-             f'also the controller rate (default {DEFAULT_RATE:g})')
+             f'also the controller rate (default {DEFAULT_RATE:g}; not with a rate axis)')
     parser.add_argument(
         '--metrics', type=_metric_list, metavar='NAME[,NAME...]',
         help=f'metrics to draw heatmaps of, or {NO_HEATMAPS} (default all: '
@@ -160,9 +164,11 @@ def add_parser(subparsers):
 
 def _grid(args) -> Grid:
     try:
-        return Grid(tuple(args.grid))
+        grid = Grid(tuple(args.grid))
+        check_loop_axes(grid, args.control, rate_given=args.rate is not None)
     except ValueError as error:
         raise CommandError(f'--grid: {error}') from None
+    return grid
 
 
 def _held(args, grid: Grid) -> Dict[str, float]:
@@ -201,17 +207,19 @@ def _describe(spec: SweepSpec) -> str:
     settings = spec.settings
     axes = ' x '.join(f'{axis.name} {axis.count}' for axis in spec.grid.axes)
     control = settings.control
+    rate = 'the rate axis' if 'rate' in spec.grid.names else f'{settings.rate:g} Hz'
     if control == 'sampled':
-        control += f' at {settings.rate:g} Hz'
+        control += f' at {rate}'
     return (f'{spec.base.name}: {axes} = {spec.size} points, {control} control, '
-            f'{settings.duration:g} s each, metrics from samples at {settings.rate:g} Hz')
+            f'{settings.duration:g} s each, metrics from samples at {rate}')
 
 
 def run(args) -> int:
     """Carry out ``impact-sim sweep`` (see the module docstring) and return the exit code."""
     grid = _grid(args)
     held = _held(args, grid)
-    settings = Settings(duration=args.duration, control=args.control, rate=args.rate)
+    settings = Settings(duration=args.duration, control=args.control,
+                        rate=DEFAULT_RATE if args.rate is None else args.rate)
     scenario = scenario_from_args(args)
     folder = _folder(args, scenario.name)
     bar = _progress_bar(args, grid.size)
@@ -250,6 +258,7 @@ def _report(prog: str, result: SweepResult) -> int:
         f'wall time:      {wall_time:.3g} s ({rate:.3g} points/s)',
     ]
     lines += [f'                {line}' for line in best_lines(result.summary)]
+    lines += [f'                {line}' for line in boundary_lines(result.summary)]
     heatmaps = result.heatmaps
     lines += [f'wrote:          {path}' for path in result.files if path not in heatmaps]
     if heatmaps:

@@ -84,6 +84,8 @@ class Metric:
         Draw on a logarithmic colour scale (when all values are positive).
     categories : tuple of str
         For a categorical column, its values in colour order; empty for a number.
+    sampled : bool
+        Whether it exists in sampled control only (no heatmap of it by default otherwise).
 
     """
 
@@ -94,6 +96,7 @@ class Metric:
     better: Optional[str] = None
     log: bool = False
     categories: Tuple[str, ...] = ()
+    sampled: bool = False
 
     @property
     def label(self) -> str:
@@ -125,9 +128,9 @@ METRICS: Tuple[Metric, ...] = (
     Metric('violated_conditions', '', 'stability conditions (13), (15), (18) violated '
            '(empty: all hold)', heatmap=False),
     Metric('hold_work', 'J', 'sampled control: mismatch work of the held force against the '
-           'law, summed over the ticks (of V)', heatmap=False),
+           'law, summed over the ticks (of V)', heatmap=False, sampled=True),
     Metric('hold_share', '', 'sampled control: hold_work over the energy dissipated; '
-           f'degraded above {DEGRADED_SHARE:g}', better='lower', log=True),
+           f'degraded above {DEGRADED_SHARE:g}', better='lower', log=True, sampled=True),
 )
 METRIC_NAMES: Tuple[str, ...] = tuple(metric.name for metric in METRICS)
 HEATMAP_METRICS: Tuple[str, ...] = tuple(metric.name for metric in METRICS if metric.heatmap)

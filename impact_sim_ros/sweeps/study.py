@@ -25,7 +25,7 @@ from impact_sim_ros.errors import ClusterError, ParameterError, SweepError
 from impact_sim_ros.signals import StopSignals
 from impact_sim_ros.sweeps.cluster import connect
 from impact_sim_ros.sweeps.grid import Grid
-from impact_sim_ros.sweeps.metrics import HEATMAP_METRICS
+from impact_sim_ros.sweeps.metrics import HEATMAP_METRICS, metric
 from impact_sim_ros.sweeps.points import Settings, SweepSpec
 from impact_sim_ros.sweeps.runner import BatchRunner
 from impact_sim_ros.sweeps.slices import HeatmapCollector, slice_indices
@@ -118,9 +118,12 @@ def check_folder(folder: str) -> None:
                                  'folder')
 
 
-def heatmap_metrics(names: Optional[Sequence[str]]) -> List[str]:
+def heatmap_metrics(names: Optional[Sequence[str]], control: str = 'sampled') -> List[str]:
     """
     Return the metrics to draw: ``names``, or every heatmap metric when None.
+
+    By default a sweep in continuous control draws no map of a metric that only sampled
+    control has (``Metric.sampled``: the hold's): it would be empty.
 
     Raises
     ------
@@ -129,7 +132,8 @@ def heatmap_metrics(names: Optional[Sequence[str]]) -> List[str]:
 
     """
     if names is None:
-        return list(HEATMAP_METRICS)
+        return [name for name in HEATMAP_METRICS
+                if control == 'sampled' or not metric(name).sampled]
     unknown = [name for name in names if name not in HEATMAP_METRICS]
     if unknown:
         listed = ', '.join(name for name in unknown if name) or '(none given)'
@@ -255,7 +259,8 @@ def sweep(scenario, grid: Grid, *, folder: str, settings: Optional[Settings] = N
         indices = slice_indices(grid, held or {})
     except ValueError as error:
         raise ParameterError(f'held: {error}') from None
-    heatmaps = HeatmapCollector(grid, spec.columns, heatmap_metrics(metrics), indices)
+    drawn = heatmap_metrics(metrics, spec.settings.control)
+    heatmaps = HeatmapCollector(grid, spec.columns, drawn, indices)
     check_folder(folder)
     os.makedirs(folder, exist_ok=True)
     table_path = os.path.join(folder, TABLE_FILE)

@@ -162,7 +162,8 @@ class SummaryCollector:
                       'stop': axis.stop, 'count': axis.count, 'values': list(axis.values)}
                      for axis in spec.grid.axes],
             'settings': {'duration': settings.duration, 'control': settings.control,
-                         'rate': settings.rate},
+                         # A rate axis gives each point its own rate.
+                         'rate': None if RATE in spec.grid.names else settings.rate},
             'counts': {'points': spec.size, 'done': self.rows, **self.counts},
             'verdicts': dict(sorted(self.verdicts.items())),
             'wall_time': wall_time,
