@@ -190,7 +190,7 @@ def test_rate_and_delay_axes_end_to_end(tmp_path):
         {'delay': 0.0, 'lowest_rate': 30.0}, {'delay': 1.0, 'lowest_rate': 50.0}]
     assert summary['loop_boundaries']['delay'] == [
         {'rate': 30.0, 'largest_delay': 0.0}, {'rate': 50.0, 'largest_delay': 1.0}]
-    assert 'sampled at the rate axis control' in out
+    assert "sampled (each point's rate) control" in out
     assert 'largest delay where V decreases: 0 at rate = 30' in out
     assert os.path.exists(os.path.join(folder, 'heatmap-hold_share-rate-delay.png'))
 

@@ -207,9 +207,9 @@ def _describe(spec: SweepSpec) -> str:
     settings = spec.settings
     axes = ' x '.join(f'{axis.name} {axis.count}' for axis in spec.grid.axes)
     control = settings.control
-    rate = 'the rate axis' if 'rate' in spec.grid.names else f'{settings.rate:g} Hz'
+    rate = "each point's rate" if 'rate' in spec.grid.names else f'{settings.rate:g} Hz'
     if control == 'sampled':
-        control += f' at {rate}'
+        control += f' ({rate})'
     return (f'{spec.base.name}: {axes} = {spec.size} points, {control} control, '
             f'{settings.duration:g} s each, metrics from samples at {rate}')
 
