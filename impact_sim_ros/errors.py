@@ -10,8 +10,9 @@ so that ``except ValueError`` code keeps working.
 
 __all__ = [
     'AnalysisError', 'BridgeError', 'ClusterError', 'CommandError', 'DefinitionNotFoundError',
-    'ImpactSimError', 'IntegrationError', 'LogError', 'MessageError', 'ParameterError',
-    'RecorderError', 'ReplayError', 'RunError', 'SweepError', 'UsageError', 'one_line',
+    'ImpactSimError', 'IntegrationError', 'LogError', 'LoopError', 'MessageError',
+    'ParameterError', 'RecorderError', 'ReplayError', 'RunError', 'SweepError', 'UsageError',
+    'one_line',
 ]
 
 
@@ -35,6 +36,10 @@ class IntegrationError(ImpactSimError, ValueError):
 
 class MessageError(ImpactSimError, ValueError):
     """A message breaks the topic contract (``impact_sim_ros.contract``)."""
+
+
+class LoopError(ImpactSimError):
+    """The closed loop cannot go on as its peers behave (a controller that skips states)."""
 
 
 class LogError(ImpactSimError, ValueError):

@@ -1,10 +1,17 @@
-"""The realtime loop's rules without ROS: newest state, freshness, the delay window."""
+"""
+The digital loop's rules without ROS (``model.loop``).
+
+Realtime: newest state, freshness, the delay window. Lockstep: the answer each tick holds with
+a fixed delay of d ticks (``LockstepAnswers``).
+"""
 
 import math
 
 from impact_sim_ros.contract import APPLIED_FRESH, APPLIED_NONE, APPLIED_STALE
+from impact_sim_ros.errors import LoopError
 from impact_sim_ros.model.loop import (
-    Applied, Command, CommandFreshness, DelayWindow, max_delay_ns, newest_valid)
+    Applied, Command, CommandFreshness, DelayWindow, held_force, LockstepAnswers, max_delay_ns,
+    newest_valid)
 import pytest
 
 TICK = 1_000_000  # 1 kHz [ns]
@@ -100,3 +107,98 @@ def test_the_delay_window_reports_quantiles_and_counts_then_starts_anew():
     empty = window.report()
     assert empty['window_ticks'] == 0 and math.isnan(empty['command_delay_p50_s'])
     assert math.isnan(empty['fresh_share'])
+
+
+# -- lockstep with a fixed delay ---------------------------------------------------------------
+
+
+def _law(tick: int) -> float:
+    """Return the controller's answer to the state of ``tick`` in these tests [N]."""
+    return 1.0 + 0.5 * tick
+
+
+def _run_lockstep(rule: LockstepAnswers, ticks: int, first_tick: int = 0) -> list:
+    """
+    Step ``ticks`` ticks the way the plant node does, answering each state once it is sent.
+
+    The controller answers every state in order, one step behind (the answer to a state comes
+    after the plant published it): so the plant steps d ticks at once, then one per answer.
+    Return what each tick held.
+    """
+    held = []
+    tick = first_tick
+    rule.publish(tick * TICK, f'state {tick}')
+    answered = first_tick
+    while len(held) < ticks:
+        applied = rule.held(tick * TICK)
+        if applied is None:
+            assert rule.awaited_ns == answered * TICK
+            assert rule.offer(Command(answered * TICK, _law(answered - first_tick)))
+            answered += 1
+            continue
+        held.append(applied)
+        rule.stepped()
+        tick += 1
+        rule.publish(tick * TICK, f'state {tick}')
+    return held
+
+
+@pytest.mark.parametrize('delay', [0, 1, 3])
+def test_each_tick_holds_zero_then_the_answer_to_the_state_d_ticks_back(delay):
+    held = _run_lockstep(LockstepAnswers(delay), 12)
+    laws = [_law(tick) for tick in range(12)]
+    assert [applied.force for applied in held] == [held_force(laws, k, delay) for k in range(12)]
+    assert held[:delay] == [Applied(0.0, None, APPLIED_NONE)] * delay
+    # Delay 0 is plain lockstep: each tick holds its own state's answer, delay 0, fresh.
+    assert held[delay:] == [Applied(_law(k - delay), delay * TICK, APPLIED_FRESH)
+                            for k in range(delay, 12)]
+
+
+def test_the_plant_runs_d_states_ahead_of_the_controller():
+    rule = LockstepAnswers(3)
+    rule.publish(0, 'state 0')
+    for tick in range(3):
+        assert rule.held(tick * TICK) == Applied(0.0, None, APPLIED_NONE)
+        rule.stepped()
+        rule.publish((tick + 1) * TICK, f'state {tick + 1}')
+    # Tick 3 needs the answer to state 0: the plant waits, with states 0-3 unanswered.
+    assert rule.held(3 * TICK) is None and rule.awaited_ns == 0
+    assert rule.waiting() == ['state 0', 'state 1', 'state 2', 'state 3']
+    assert rule.offer(Command(0, 2.0)) and rule.waiting() == ['state 1', 'state 2', 'state 3']
+    # An answer that comes before its tick needs it is kept for that tick.
+    assert rule.offer(Command(TICK, 3.0))
+    assert rule.held(3 * TICK) == Applied(2.0, 3 * TICK, APPLIED_FRESH)
+    rule.stepped()
+    rule.publish(4 * TICK, 'state 4')
+    assert rule.held(4 * TICK) == Applied(3.0, 3 * TICK, APPLIED_FRESH)
+    rule.stepped()
+    rule.publish(5 * TICK, 'state 5')
+    assert rule.held(5 * TICK) is None and rule.awaited_ns == 2 * TICK
+
+
+def test_a_restart_counts_the_ticks_afresh_and_ignores_the_old_answers():
+    rule = LockstepAnswers(2)
+    _run_lockstep(rule, 5)  # ticks 0-4 stepped, state 5 sent, states 3-5 unanswered
+    rule.restart()
+    assert rule.newest_ns is None and rule.waiting() == []
+    assert not rule.offer(Command(3 * TICK, 9.0)), 'an answer from before the reset counts'
+    # After the restart the initial state takes the next stamp: f = 0 for 2 ticks again.
+    held = _run_lockstep(rule, 4, first_tick=6)
+    assert [applied.code for applied in held] == [APPLIED_NONE] * 2 + [APPLIED_FRESH] * 2
+    assert [applied.force for applied in held] == [0.0, 0.0, _law(0), _law(1)]
+
+
+def test_an_answer_twice_is_ignored_and_a_skipped_state_is_a_clear_error():
+    rule = LockstepAnswers(2)
+    _run_lockstep(rule, 3)  # state 3 sent; states 1-3 unanswered, tick 3 needs state 1's
+    assert not rule.offer(Command(0, 1.0)), 'a second answer to state 0 counts'
+    # The newest-state controller answers state 3 and never 1: no hang, an error.
+    with pytest.raises(LoopError, match=r'answered the state stamped 0\.003000 s before the '
+                       r'state stamped 0\.001000 s.*delay_ticks = 2.*answer_every_state:=true'):
+        rule.offer(Command(3 * TICK, 4.0))
+
+
+@pytest.mark.parametrize('delay', [-1, 1.0, True, '2'])
+def test_a_delay_that_is_no_whole_number_of_ticks_is_refused(delay):
+    with pytest.raises(ValueError, match=r'delay = .* must be a whole number of ticks >= 0'):
+        LockstepAnswers(delay)

@@ -29,19 +29,23 @@ With it a log says exactly which force each tick held, so the analysis of a real
 exact as that of a lockstep one.
 
 The offline sampled loop (``simulation.simulate(control='sampled', delay=d)``) holds the law of
-a fixed delay exactly: ``held_force``, with ``check_delay`` for its rule.
+a fixed delay exactly: ``held_force``, with ``check_delay`` for its rule. The lockstep plant
+holds the same (``LockstepAnswers``): the command answering the state of tick k - d over tick
+k, f = 0 while k < d (code none), so that a lockstep recording with ``delay_ticks`` = d is the
+offline loop of delay d, state by state.
 """
 
 from dataclasses import dataclass
 import math
-from typing import Callable, List, NamedTuple, Optional, Sequence, Tuple, TypeVar
+from typing import Callable, Dict, Generic, List, NamedTuple, Optional, Sequence, Tuple, TypeVar
 
 from impact_sim_ros.contract import APPLIED_FRESH, APPLIED_NONE, APPLIED_STALE
-from impact_sim_ros.errors import ParameterError
+from impact_sim_ros.errors import LoopError, ParameterError
 import numpy as np
 
 Message = TypeVar('Message')
 Parsed = TypeVar('Parsed')
+Payload = TypeVar('Payload')
 
 
 def check_delay(delay) -> int:
@@ -158,6 +162,109 @@ class CommandFreshness:
         if delay > self.max_delay_ns:
             return Applied(0.0, delay, APPLIED_STALE)
         return Applied(held.force, delay, APPLIED_FRESH)
+
+
+class LockstepAnswers(Generic[Payload]):
+    """
+    The lockstep plant's rule: which command each tick holds, with a fixed delay of d ticks.
+
+    Ticks count from the start or the last reset (``restart``): the force held over tick k is
+    the command answering the state of tick k - d, and 0 while k < d (``held_force``). So the
+    plant steps a tick k < d at once and a later one once it holds the answer to state k - d:
+    it runs d states ahead of the controller, d + 1 states waiting for their answers. d = 0 is
+    plain lockstep: each state waits for its own answer.
+
+    The answers must come in the order of the states. The package's controller answers only the
+    newest of the states waiting for it unless ``answer_every_state`` is true; with d > 0 it
+    would so skip states, and the plant would wait for ever for an answer that never comes. An
+    answer to a later waiting state while an earlier one has none is that skip: ``offer``
+    raises ``LoopError`` saying so, instead of a silent hang.
+    """
+
+    def __init__(self, delay: int):
+        self.delay = check_delay(delay)
+        self.restart()
+
+    def restart(self) -> None:
+        """Start counting ticks afresh (the start, a reset): no state published, none answered."""
+        self.tick = 0  # the tick the plant steps next, since the start or the last reset
+        self.published = 0  # states published since then (the state of tick j is the j-th)
+        self.answered = 0  # the states answered, in order: 0 .. answered - 1
+        self.stamps: Dict[int, int] = {}  # tick -> stamp [ns], until its answer is held
+        self.payloads: Dict[int, Payload] = {}  # tick -> its message, until answered
+        self.ticks_of: Dict[int, int] = {}  # stamp -> tick of the states waiting for an answer
+        self.laws: Dict[int, float] = {}  # tick -> the force answering its state, until held
+
+    @property
+    def newest_ns(self) -> Optional[int]:
+        """Return the stamp of the newest state published since the restart (None: none)."""
+        return self.stamps.get(self.published - 1) if self.published else None
+
+    @property
+    def awaited_ns(self) -> Optional[int]:
+        """Return the stamp of the state whose answer the next tick needs and lacks, or None."""
+        needed = self.tick - self.delay
+        if needed < 0 or needed in self.laws or needed >= self.published:
+            return None
+        return self.stamps[needed]
+
+    def waiting(self) -> List[Payload]:
+        """Return the messages of the states published and not answered, oldest first."""
+        return [self.payloads[tick] for tick in range(self.answered, self.published)]
+
+    def publish(self, stamp_ns: int, payload: Payload) -> None:
+        """Note that the state of the next tick went out, stamped ``stamp_ns``."""
+        tick = self.published
+        self.stamps[tick] = stamp_ns
+        self.payloads[tick] = payload
+        self.ticks_of[stamp_ns] = tick
+        self.published += 1
+
+    def offer(self, command: Command) -> bool:
+        """
+        Take a command in; return False if it answers no state waiting for an answer.
+
+        Raises
+        ------
+        LoopError
+            If it answers a later state than the oldest one waiting: the controller skipped
+            that one (the class docstring).
+
+        """
+        tick = self.ticks_of.get(command.stamp_ns)
+        if tick is None:
+            # A state answered already (a re-sent one answered twice), or from before a reset.
+            return False
+        if tick != self.answered:
+            skipped = self.stamps[self.answered]
+            raise LoopError(
+                f'the controller answered the state stamped {command.stamp_ns * 1e-9:.6f} s '
+                f'before the state stamped {skipped * 1e-9:.6f} s: with delay_ticks = '
+                f'{self.delay} the plant holds the answer to every state, in order; set the '
+                "controller's answer_every_state:=true")
+        del self.ticks_of[command.stamp_ns]
+        del self.payloads[tick]
+        self.laws[tick] = command.force
+        self.answered += 1
+        return True
+
+    def held(self, tick_ns: int) -> Optional[Applied]:
+        """Return what the next tick (from the state stamped ``tick_ns``) holds; None: wait."""
+        needed = self.tick - self.delay
+        if needed >= 0 and needed not in self.laws:
+            return None
+        force = held_force(self.laws, self.tick, self.delay)
+        if needed < 0:
+            return Applied(force, None, APPLIED_NONE)
+        return Applied(force, tick_ns - self.stamps[needed], APPLIED_FRESH)
+
+    def stepped(self) -> None:
+        """Note that the plant stepped the tick ``held`` gave the force of."""
+        needed = self.tick - self.delay
+        if needed >= 0:
+            del self.laws[needed]
+            del self.stamps[needed]
+        self.tick += 1
 
 
 def max_delay_ns(seconds: float) -> int:
