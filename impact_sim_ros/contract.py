@@ -132,6 +132,9 @@ class QosSpec(NamedTuple):
 # rclpy timer occasionally does loses nothing.
 LOOP_QOS = QosSpec(depth=1000)
 CLOCK_QOS = QosSpec(depth=1000)
+# The largest fixed delay of the lockstep plant [ticks]: d + 1 states wait for their answers,
+# and the reliable keep-last queues of LOOP_QOS must hold them all.
+MAX_DELAY_TICKS = LOOP_QOS.depth - 1
 # The scene node's state subscription: 1 s of states at 1 kHz may wait for its next poll (its
 # process runs at a lower priority, and a busy machine may hold it back that long).
 # Reliable: a best-effort reader lost the first state of a lockstep run (its side of the

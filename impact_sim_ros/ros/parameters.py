@@ -21,6 +21,7 @@ import re
 import sys
 from typing import Callable, Dict, Iterable, List, NamedTuple, Optional
 
+from impact_sim_ros.contract import MAX_DELAY_TICKS
 from impact_sim_ros.errors import ParameterError
 from rcl_interfaces.msg import (
     FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult)
@@ -28,6 +29,7 @@ from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValu
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 
+DELAY_RULE = f'0..{MAX_DELAY_TICKS}'
 _RULES = {
     '> 0': (lambda value: value > 0.0, 0.0),
     '>= 0': (lambda value: value >= 0.0, 0.0),
@@ -36,13 +38,15 @@ _RULES = {
     '0..99': (lambda value: 0 <= value <= 99, 0),
     # A TCP port (0: any free port).
     '0..65535': (lambda value: 0 <= value <= 65535, 0),
+    # The lockstep plant's delay [ticks] (contract.MAX_DELAY_TICKS).
+    DELAY_RULE: (lambda value: 0 <= value <= MAX_DELAY_TICKS, 0),
 }
 # The rules that are a closed range of whole numbers: rule -> (lowest, highest).
-_INTEGER_RANGES = {'0..99': (0, 99), '0..65535': (0, 65535)}
+_INTEGER_RANGES = {'0..99': (0, 99), '0..65535': (0, 65535), DELAY_RULE: (0, MAX_DELAY_TICKS)}
 
 
 class ParameterSpec(NamedTuple):
-    """One parameter: ``rule`` is '> 0', '>= 0', 'finite', '0..99', '0..65535' or None."""
+    """One parameter: ``rule`` is '> 0', '>= 0', 'finite', a range of ``_RULES`` or None."""
 
     name: str
     default: object

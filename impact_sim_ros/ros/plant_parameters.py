@@ -8,7 +8,7 @@ from impact_sim_ros.errors import IntegrationError, ParameterError
 from impact_sim_ros.model.integrate.integrator import free_flight_problem
 from impact_sim_ros.model.params import InitialState, PlantParams
 from impact_sim_ros.model.scenario import INITIAL_STATE_NAMES
-from impact_sim_ros.ros.parameters import ParameterSpec
+from impact_sim_ros.ros.parameters import DELAY_RULE, ParameterSpec
 
 PHYSICS = (
     ParameterSpec('m1', 1.0, 'manipulator mass', 'kg', 'm1', '> 0'),
@@ -34,6 +34,11 @@ LOOP = (
     ParameterSpec('rate_hz', DEFAULT_RATE_HZ, 'plant tick rate', 'Hz', '', '> 0', read_only=True),
     ParameterSpec('mode', 'realtime', 'loop mode', '', '', None, read_only=True,
                   choices=('realtime', 'lockstep')),
+    ParameterSpec('delay_ticks', 0,
+                  'lockstep: the loop delay, the force held over tick k being the command '
+                  'answering the state of tick k - d (f = 0 while k < d); needs a controller '
+                  'with answer_every_state true when > 0 (0: plain lockstep; realtime: 0 only, '
+                  'its delay is measured, not set)', 'ticks', 'd', DELAY_RULE, read_only=True),
     ParameterSpec('max_command_delay', DEFAULT_MAX_COMMAND_DELAY,
                   'realtime: a command is applied only while the state it answers is at most '
                   'this old (simulation time); an older one is stale and f = 0 is held', 's',
@@ -77,6 +82,9 @@ def initial_from(values: Dict[str, object]) -> InitialState:
 
 def plant_problem(values: Dict[str, object]) -> Optional[str]:
     """Why the plant's values are unusable (a rule, or a tick too stiff to integrate), or None."""
+    if values['delay_ticks'] and values['mode'] != 'lockstep':
+        return (f"delay_ticks = {values['delay_ticks']} needs mode lockstep (mode is "
+                f"{values['mode']}: a realtime loop's delay is measured, not set)")
     try:
         plant = plant_from(values)
         initial_from(values)
