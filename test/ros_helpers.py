@@ -564,25 +564,28 @@ def run_lockstep(harness: Harness, params_file: str, duration: float, rate_hz: f
     return loop
 
 
-def offline_simulation(params_file: str, duration: float, rate_hz: float = 1000.0):
-    """Return the offline sampled simulation that a lockstep loop must reproduce."""
+def offline_simulation(params_file: str, duration: float, rate_hz: float = 1000.0,
+                       delay: int = 0):
+    """Return the offline sampled simulation (of ``delay`` ticks) a lockstep loop reproduces."""
     from impact_sim_ros.model.scenario import load_scenario
     from impact_sim_ros.model.simulation import simulate
     return simulate(load_scenario(params_file), duration, control='sampled',
-                    sample_rate=rate_hz, output_rate=rate_hz)
+                    sample_rate=rate_hz, output_rate=rate_hz, delay=delay)
 
 
 def check_lockstep_run(loop: ClosedLoop, params_file: str, duration: float,
-                       rate_hz: float = 1000.0, tolerance: float = 0.0) -> list:
+                       rate_hz: float = 1000.0, tolerance: float = 0.0, delay: int = 0) -> list:
     """
-    Check a finished lockstep run against the offline sampled simulation.
+    Check a finished lockstep run (plant ``delay_ticks`` = ``delay``) against ``simulate``.
 
-    Every state 0..N appears exactly once and in order, each matches the simulation within
-    ``tolerance`` in x1, v1, x2, v2 (default 0: on one machine, bit for bit), and every command
-    equals the control law (3) of the state it answers (and the force the simulation held).
-    Return the states.
+    Every state 0..N appears exactly once and in order, each matches the offline sampled
+    simulation of that delay within ``tolerance`` in x1, v1, x2, v2 (default 0: on one
+    machine, bit for bit), every command equals the control law (3) of the state it answers,
+    and the force the simulation held over tick k is the command answering state k - d (0
+    while k < d). Return the states.
     """
     from impact_sim_ros.model.control import control_force
+    from impact_sim_ros.model.loop import held_force
     from impact_sim_ros.model.scenario import load_scenario
 
     scenario = load_scenario(params_file)
@@ -592,7 +595,7 @@ def check_lockstep_run(loop: ClosedLoop, params_file: str, duration: float,
     stamps = [state.stamp_ns for state in states]
     assert stamps == expected, _stamp_report(stamps, expected)
 
-    sim = offline_simulation(params_file, duration, rate_hz)
+    sim = offline_simulation(params_file, duration, rate_hz, delay)
     assert len(sim.t) == ticks + 1
     worst = 0.0
     for k, state in enumerate(states):
@@ -617,9 +620,11 @@ def check_lockstep_run(loop: ClosedLoop, params_file: str, duration: float,
         answered.setdefault(stamp, force)
     missing = [stamp for stamp in expected[:-1] if stamp not in answered]
     assert not missing, f'no command recorded for {len(missing)} states, first {missing[:5]}'
-    for k, stamp in enumerate(expected[:-1]):
-        assert abs(answered[stamp] - sim.f[k]) <= tolerance * (1.0 + abs(sim.f[k])), (
-            f'command {k}: {answered[stamp]!r} vs the force held offline {sim.f[k]!r}')
+    laws = [answered[stamp] for stamp in expected[:-1]]
+    for k in range(ticks):
+        held = held_force(laws, k, delay)
+        assert abs(held - sim.f[k]) <= tolerance * (1.0 + abs(sim.f[k])), (
+            f'tick {k}: the command held {held!r} vs the force held offline {sim.f[k]!r}')
     return states
 
 

@@ -31,6 +31,7 @@ pytestmark = pytest.mark.ros
 RATE = 1000.0
 PLANT_STATUS = 'plant: loop'
 WARN = ord(DiagnosticStatus.WARN)
+ERROR = ord(DiagnosticStatus.ERROR)
 
 
 def _diagnostics(ros):
@@ -54,13 +55,41 @@ def case3_run():
     return {}
 
 
-def test_lockstep_case3_matches_offline_simulation(ros, case3_run):
+@pytest.mark.parametrize('delay', [0, 3])
+def test_lockstep_case3_matches_offline_simulation(ros, case3_run, delay):
+    # With a delay the plant holds the answer to the state d ticks back: the controller must
+    # answer every state, in order.
     duration = 1.5
-    loop = run_lockstep(ros, config_file(3), duration)
-    states = check_lockstep_run(loop, config_file(3), duration)
-    case3_run['states'] = states
+    loop = run_lockstep(ros, config_file(3), duration,
+                        plant_arguments=['-p', f'delay_ticks:={delay}'],
+                        controller_arguments=['-p', f'answer_every_state:={bool(delay)}'.lower()])
+    states = check_lockstep_run(loop, config_file(3), duration, delay=delay)
+    if delay == 0:
+        case3_run['states'] = states
     # The run exercised contact: the manipulator reached the wall.
     assert any(state.fw > 0.0 for state in states)
+
+
+def test_a_controller_that_skips_states_stops_a_delayed_loop_with_a_clear_error(ros):
+    # The package's controller answers only the newest state waiting unless
+    # answer_every_state is true: with the plant 3 states ahead it skips some, and the answer
+    # the plant needs never comes. The plant says so at once instead of waiting for ever.
+    diagnostics = _diagnostics(ros)
+    loop = start_closed_loop(ros, config_file(3), plant_arguments=['-p', 'delay_ticks:=3'])
+
+    def stopped():
+        return [message for level, message, _ in diagnostics_of(diagnostics, PLANT_STATUS)
+                if level == ERROR]
+
+    ros.wait_until(stopped, 20.0, 'the plant reporting the skipped state')
+    message = stopped()[-1]
+    assert 'with delay_ticks = 3 the plant holds the answer to every state' in message
+    assert "set the controller's answer_every_state:=true" in message
+    assert loop.plant.alive() and loop.controller.alive()
+    # The loop stopped: no state follows the last one, re-sent or new.
+    count = len(loop.states)
+    ros.spin_for(0.7)  # longer than the plant's re-send period
+    assert len(loop.states) == count
 
 
 def test_lockstep_diagnostics_report_the_wall_time_of_a_step(ros):
@@ -312,6 +341,8 @@ def test_invalid_start_up_values_exit_with_one_clear_line():
     cases = [
         ('plant', ['-p', 'm1:=-1.0'], ('m1',)),
         ('plant', ['-p', 'm1:=1'], ('m1', 'float')),
+        # The default mode is realtime, whose delay is measured, not set.
+        ('plant', ['-p', 'delay_ticks:=2'], ('delay_ticks = 2 needs mode lockstep',)),
         ('controller', ['-p', 'Kv:=-10.0'], ('(15)', 'Kv', 'allow_unstable')),
     ]
     env = node_environment()

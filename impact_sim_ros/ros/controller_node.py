@@ -7,8 +7,10 @@ state subscription, outside the executor, and at each wake takes every state wai
 answers only the newest (valid) one: a controller that fell behind skips the backlog (counted
 as ``skipped_states``) instead of answering states that are long gone. In lockstep only one
 state is outstanding at a time, so every state is answered. ``answer_every_state`` answers
-each one in order instead, for a replayed log. ``realtime_priority`` runs the node's threads
-with SCHED_FIFO. Gains are tunable at run time
+each one in order instead, for a replayed log and for a lockstep plant with a delay
+(``delay_ticks`` > 0: it runs that many states ahead and needs every answer, in order; it stops
+with an error naming this parameter if one is skipped). ``realtime_priority`` runs the node's
+threads with SCHED_FIFO. Gains are tunable at run time
 (``ros2 param set /controller Kp 20.0``: a double, an integer is refused); a change applies to
 the next state received. Gains that break the paper's stability conditions for the plant's k1,
 c1 are rejected with the condition named, unless ``allow_unstable`` is true. A state that
@@ -58,9 +60,9 @@ OPTIONS = (
                   'change (empty: none, k1 and c1 as set)', '', '', None, read_only=True),
     ParameterSpec('answer_every_state', False,
                   'answer every state waiting, in order, not only the newest: for replaying a '
-                  'recorded state stream into the controller (a regression test), never for a '
-                  'live loop, which must not work through a backlog', '', '', None,
-                  read_only=True),
+                  'recorded state stream into the controller (a regression test) and for a '
+                  'lockstep plant with delay_ticks > 0, never for a realtime loop, which must '
+                  'not work through a backlog', '', '', None, read_only=True),
     ParameterSpec('realtime_priority', 0,
                   'SCHED_FIFO priority of every thread of the node, the loop and the middleware '
                   'threads, with memory locked (0: normal scheduling)', '', '', '0..99',

@@ -18,6 +18,12 @@ Modes (``mode``, read-only):
   the diagnostics; ``lock`` keeps them and the ticks apart.
 - ``lockstep``: deterministic. Publish state k and /clock, wait for the command stamped k, then
   advance. It runs as fast as the loop allows, and waits (without spinning) for a controller.
+  With ``delay_ticks`` = d > 0 the force held over tick k is the command answering the state of
+  tick k - d, f = 0 while k < d (``model.loop.LockstepAnswers``; ticks count from the start or
+  the last reset): the plant runs d states ahead of the controller, which must answer every
+  state in order (its ``answer_every_state``). A controller that skips one stops the loop with
+  an error saying so (diagnostics ERROR, until a reset). Commands are taken in while the loop is
+  paused (or a tick failed), so that none in flight is lost; only a finished plant ignores them.
   A thread of its own (``support.SubscriptionWaiter``) waits on the command subscription alone
   and steps the plant for each command: the node's executor, with its nine services, timers and
   QoS event handlers in every wait, cost 2.5 times the CPU of a step (415 us against 166 us a
@@ -46,10 +52,11 @@ from typing import Optional
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import Vector3Stamped, WrenchStamped
 from impact_sim_ros.contract import (
-    APPLIED_FRESH, APPLIED_NONE, APPLIED_STALE, APPLIED_TOPIC, CLOCK_TOPIC, COMMAND_TOPIC,
-    DIAGNOSTICS_TOPIC, FRAME, STATE_TOPIC)
-from impact_sim_ros.errors import MessageError, ParameterError
-from impact_sim_ros.model.loop import Applied, Command, CommandFreshness, DelayWindow, max_delay_ns
+    APPLIED_NONE, APPLIED_STALE, APPLIED_TOPIC, CLOCK_TOPIC, COMMAND_TOPIC, DIAGNOSTICS_TOPIC,
+    FRAME, STATE_TOPIC)
+from impact_sim_ros.errors import LoopError, MessageError, ParameterError
+from impact_sim_ros.model.loop import (
+    Applied, Command, CommandFreshness, DelayWindow, LockstepAnswers, max_delay_ns)
 from impact_sim_ros.model.params import InitialState
 from impact_sim_ros.model.plant import Plant
 from impact_sim_ros.ros.loop_statistics import LoopStatistics, plant_status
@@ -136,6 +143,9 @@ class PlantNode(DeclaredTypes, Node):
         self.plant.integrator.max_steps = MAX_STEPS_PER_TICK
         self.command_timeout = values['command_timeout']
         self.freshness = CommandFreshness(max_delay_ns(values['max_command_delay']))
+        self.delay_ticks = values['delay_ticks']
+        # Lockstep: the states waiting for their answers, and which answer each tick holds.
+        self.answers = LockstepAnswers(self.delay_ticks)
         self.max_force = values['max_force']
         self.duration = values['duration']
         self.min_subscribers = values['min_subscribers']
@@ -181,8 +191,11 @@ class PlantNode(DeclaredTypes, Node):
         self.last_step_at: Optional[float] = None
         # Realtime, before the first tick: the state subscribers when the first state went out.
         self.gate_matched = 0
-        # Why the last tick could not be integrated (the loop waits for a reset), or None.
+        # Why the loop stopped (a tick that could not be integrated, a controller that skipped
+        # a state: it waits for a reset), or None; whether a change of the plant's parameters
+        # tries the failed tick again (not after a skipped state).
         self.failure: Optional[str] = None
+        self.retry_on_change = True
         self.status = 'starting'
         self.wall_start: Optional[float] = None
         self.tick_at_start = 0
@@ -199,8 +212,9 @@ class PlantNode(DeclaredTypes, Node):
             self.tick_timer = self.create_timer(0.02, self._on_lockstep_watchdog,
                                                 clock=self.steady)
         self.create_timer(DIAGNOSTICS_PERIOD, self._publish_diagnostics, clock=self.steady)
+        delay = f', delay {self.delay_ticks} ticks' if self.delay_ticks else ''
         self.get_logger().info(
-            f'plant ready: mode {self.mode}, {self.rate_hz:g} Hz, '
+            f'plant ready: mode {self.mode}, {self.rate_hz:g} Hz{delay}, '
             f'{"paused" if self.paused else "running"}')
         if self.ticker is not None:
             self.ticker.start()
@@ -234,7 +248,8 @@ class PlantNode(DeclaredTypes, Node):
         self.max_force = values['max_force']
         self.duration = values['duration']
         resume = False
-        if self.failure is not None and names & {spec.name for spec in PHYSICS}:
+        if (self.failure is not None and self.retry_on_change
+                and names & {spec.name for spec in PHYSICS}):
             self.get_logger().info('plant parameters changed: trying the failed tick again')
             self.failure = None
             resume = True
@@ -246,13 +261,13 @@ class PlantNode(DeclaredTypes, Node):
             self._resume()
 
     def _resume(self) -> None:
-        """Go on after a stop (pause, finish, failure): re-anchor wall time, re-send the state."""
+        """Go on after a stop (finish, failure): re-anchor wall time, go on or re-send."""
         self.status = 'running' if not self.paused else 'paused'
         # Re-anchor wall time so that the stop is not integrated as missed ticks.
         self.wall_start = None
         self.heard_at = None
-        if self.mode == 'lockstep' and self.started and not self.paused and not self.finished:
-            self._publish_state()
+        if self.mode == 'lockstep' and self.started and not self.finished:
+            self._lockstep_go(resend=True)
 
     # -- services -------------------------------------------------------------------------
 
@@ -271,13 +286,15 @@ class PlantNode(DeclaredTypes, Node):
         # Realtime: a command answering a state from before the reset must not act on the
         # initial state; the controller's answer to the next state will.
         self.freshness.restart(self.plant.stamp_ns + 1)
+        # Lockstep: the ticks count afresh, f = 0 for the first delay_ticks of them again.
+        self.answers.restart()
         response.success = True
         response.message = f'reset to the initial state at t = {self.plant.time:.6f} s'
         if failed is not None:
             self.wall_start = None
             self.status = 'running'
-        if self.mode == 'lockstep' and self.started and not self.paused:
-            self._publish_state()
+        if self.mode == 'lockstep' and self.started:
+            self._lockstep_go()
         return response
 
     def _on_pause(self, request, response):
@@ -298,7 +315,7 @@ class PlantNode(DeclaredTypes, Node):
             self.wall_start = None
             self.heard_at = None
             if self.mode == 'lockstep' and self.started:
-                self._publish_state()
+                self._lockstep_go(resend=True)
         return response
 
     # -- commands -------------------------------------------------------------------------
@@ -323,21 +340,71 @@ class PlantNode(DeclaredTypes, Node):
             self.heard_at = received_at if self.heard_at is None else max(self.heard_at,
                                                                           received_at)
             return
-        if (stamp_ns != self.pending_stamp_ns or self.paused or self.finished
-                or self.failure is not None):
-            # An answer to a state already advanced past (a re-sent state answered twice).
+        try:
+            taken = not self.finished and self.answers.offer(Command(stamp_ns, force))
+        except LoopError as error:
+            self._stop_loop(str(error))
+            return
+        if not taken:
+            # An answer to a state already advanced past (a re-sent state answered twice), to
+            # one from before a reset, or to a finished plant.
             self.stats.ignored_commands += 1
             return
-        now = time.monotonic()
-        if self.last_step_at is not None:
-            # Lockstep's period: the wall time of one step of the loop, state to state.
-            self.stats.periods.append(now - self.last_step_at)
-        self.last_step_at = now
-        self._publish_applied(Applied(force, 0, APPLIED_FRESH))
-        if self._advance(force):
-            self._publish_state()
+        self._lockstep_ticks()
 
     # -- the loops ------------------------------------------------------------------------
+
+    def _lockstep_go(self, resend: bool = False) -> None:
+        """
+        Lockstep: publish the current state unless it went out, then step what the plant holds.
+
+        ``resend``: if the plant then still waits for an answer, send the states waiting for
+        one again (after a pause or a finish: a controller may have missed them, or answered
+        them to a finished plant, which ignored the answers).
+        """
+        if self.paused or self.failure is not None:
+            return
+        if self.answers.newest_ns != self.plant.stamp_ns:
+            self._publish_state()
+        self._lockstep_ticks()
+        if resend and not self.finished and self.answers.awaited_ns is not None:
+            self._resend_waiting()
+
+    def _lockstep_ticks(self) -> None:
+        """Lockstep: step every tick whose force the plant holds (``LockstepAnswers``)."""
+        while not (self.paused or self.finished or self.failure is not None):
+            applied = self.answers.held(self.plant.stamp_ns)
+            if applied is None:
+                return  # the answer to the state of tick k - d has not come yet
+            now = time.monotonic()
+            if self.last_step_at is not None:
+                # Lockstep's period: the wall time of one step of the loop, state to state.
+                self.stats.periods.append(now - self.last_step_at)
+            self.last_step_at = now
+            self._publish_applied(applied)
+            if not self._advance(applied.force):
+                return
+            self.answers.stepped()
+            self._publish_state()
+
+    def _resend_waiting(self) -> None:
+        """Lockstep: send the states that wait for an answer again (a controller missed them)."""
+        clock = ClockMessage()
+        clock.clock = stamp_from_ns(self.plant.stamp_ns)
+        self.clock_publisher.publish(clock)
+        for message in self.answers.waiting():
+            self.state_publisher.publish(message)
+        self.pending_since = time.monotonic()
+
+    def _stop_loop(self, reason: str) -> None:
+        """Stop the lockstep loop for a controller that skipped a state, until a reset."""
+        self.failure = reason
+        self.retry_on_change = False
+        # Every answer from now on is ignored: the states waiting are forgotten.
+        self.answers.restart()
+        self.status = f'stopped at t = {self.plant.time:.6f} s: {reason}'
+        self.get_logger().error(f'the loop is stopped at t = {self.plant.time:.6f} s (call '
+                                f'~/reset to start again): {reason}')
 
     def _advance(self, force: float) -> bool:
         """Step the plant one tick; on a failure stop the loop at the last good state."""
@@ -347,6 +414,7 @@ class PlantNode(DeclaredTypes, Node):
             # Whatever the integrator or NumPy raise for values they cannot handle, the node
             # must stay up: report it and wait for a reset or new parameters.
             self.failure = f'{type(error).__name__}: {error}'
+            self.retry_on_change = True
             self.status = f'stopped at t = {self.plant.time:.6f} s: {self.failure}'
             self.get_logger().error(
                 f'the tick from t = {self.plant.time:.6f} s with f = {force!r} N cannot be '
@@ -376,7 +444,10 @@ class PlantNode(DeclaredTypes, Node):
         clock = ClockMessage()
         clock.clock = stamp_from_ns(stamp_ns)
         self.clock_publisher.publish(clock)
-        self.state_publisher.publish(state_message(stamp_ns, self.plant.state, self.plant.fw))
+        message = state_message(stamp_ns, self.plant.state, self.plant.fw)
+        self.state_publisher.publish(message)
+        if self.mode == 'lockstep':
+            self.answers.publish(stamp_ns, message)
         self.pending_stamp_ns = stamp_ns
         self.pending_since = time.monotonic()
         if self._done() and not self.finished:
@@ -402,7 +473,7 @@ class PlantNode(DeclaredTypes, Node):
             if matched >= self.min_subscribers and controllers >= 1:
                 self.started = True
                 self._set_status('running')
-                self._publish_state()
+                self._lockstep_go()
             elif controllers == 0:
                 self._set_status(f'waiting for a controller (no publisher on {COMMAND_TOPIC}; '
                                  f'{matched} of {self.min_subscribers} subscribers on '
@@ -411,17 +482,18 @@ class PlantNode(DeclaredTypes, Node):
                 self._set_status(f'waiting for subscribers: {matched} of '
                                  f'{self.min_subscribers} on {STATE_TOPIC}')
             return
-        if time.monotonic() - self.pending_since > RESEND_PERIOD:
-            stamp = f'{self.pending_stamp_ns / 1e9:.6f} s'
+        awaited = self.answers.awaited_ns
+        if awaited is not None and time.monotonic() - self.pending_since > RESEND_PERIOD:
+            stamp = f'{awaited / 1e9:.6f} s'
             if controllers == 0:
                 self._set_status(f'waiting for a controller to answer the state stamped {stamp} '
                                  f'(no publisher on {COMMAND_TOPIC})')
             else:
                 self._set_status(f'waiting for the command stamped {stamp} from the '
                                  f'controller ({controllers} publisher(s) on {COMMAND_TOPIC})')
-                self._publish_state()
-            self.waiting_for_ns = self.pending_stamp_ns
-        elif self.pending_stamp_ns != self.waiting_for_ns:
+                self._resend_waiting()
+            self.waiting_for_ns = awaited
+        elif awaited != self.waiting_for_ns:
             # Running again once a command advanced the loop, not merely after a re-send.
             self.waiting_for_ns = None
             self._set_status('running')
