@@ -9,6 +9,7 @@ installs them into .venv, which is used when AMENT_PREFIX_PATH is not set).
 
 import ast
 import csv
+import json
 import os
 import py_compile
 import queue
@@ -26,6 +27,8 @@ from impact_sim_ros.model.scenario import load_scenario, preset
 from impact_sim_ros.model.simulation import simulate
 from impact_sim_ros.orchestration import run as run_library
 from impact_sim_ros.orchestration.processes import find_executable
+from impact_sim_ros.sweeps.grid import Grid, parse_axis
+from impact_sim_ros.sweeps.points import evaluate_point, Settings, SweepSpec
 import numpy as np
 import pytest
 
@@ -150,6 +153,11 @@ def test_cli_import_stays_free_of_ros():
     (['--case', '3', '--duration', 'nan'], ['--duration']),
     (['--case', '3', '--rate', '0'], ['--rate', '> 0 [Hz]']),
     (['--case', '3', '--mode', 'fast'], ['--mode', 'invalid choice']),
+    (['--case', '3', '--delay', '-1'], ['--delay', 'whole number of ticks from 0 to 999']),
+    (['--case', '3', '--delay', '1000'], ['--delay', 'whole number of ticks from 0 to 999']),
+    (['--case', '3', '--delay', '2.0'], ['--delay', 'whole number of ticks from 0 to 999']),
+    (['--case', '3', '--mode', 'realtime', '--delay', '2'],
+     ['--delay 2: only with --mode lockstep', 'measured, not set']),
     (['--case', '3', '--params-file', 'x.yaml'], ['not allowed with']),
     ([], ['one of the arguments --case --params-file is required']),
 ])
@@ -388,6 +396,45 @@ def test_lockstep_run_matches_simulate(tmp_path):
     for text in ('states:         1001 received (t = 0 .. 1 s)', 'achieved:', 'steps/s',
                  'contact:        1 interval(s)', 'final state:    t = 1 s', 'wrote:'):
         assert text in stdout, stdout
+
+
+@pytest.mark.ros
+@needs_nodes
+@pytest.mark.parametrize('delay, verdict', [(2, 'decrease'), (10, 'degraded')])
+def test_a_delayed_lockstep_recording_agrees_with_the_sweeps_point(tmp_path, capsys, delay,
+                                                                   verdict):
+    # Case 3 at 200 Hz for 2 s, the point of test_sweep's agreement test on a log written by
+    # bag.writer: hold share 0.065 at d = 2, 0.37 at d = 10. Here the nodes record it.
+    out = tmp_path / 'run'
+    code, _, stderr = Running(['--case', '3', '--mode', 'lockstep', '--rate', '200',
+                               '--duration', '2', '--delay', str(delay), '--out', str(out)],
+                              tmp_path).finish()
+    assert code == 0, stderr
+    # The recording is the offline loop of that delay, state by state, bit for bit.
+    offline = simulate(preset(3), 2.0, control='sampled', sample_rate=200.0, output_rate=200.0,
+                       delay=delay)
+    header, data = read_csv(out / 'states.csv')
+    assert header == HEADER
+    np.testing.assert_array_equal(data, np.column_stack([getattr(offline, name)
+                                                         for name in HEADER]))
+    # impact-sim analyze of the recording: exit 1 for a degraded loop.
+    report = tmp_path / 'analysis.json'
+    assert main(['analyze', str(out / 'recording.mcap'), '--json', str(report)]) == (
+        1 if verdict == 'degraded' else 0), capsys.readouterr().err
+    analysis = json.loads(report.read_text(encoding='utf-8'))
+    loop = analysis['loop']
+    # /plant/applied says the delay: d ticks with a command, f = 0 without for the first d.
+    assert loop['command_delay_p50_ticks'] == loop['command_delay_max_ticks'] == delay
+    assert (loop['none_ticks'], loop['stale_ticks'], loop['fresh_ticks']) == (
+        delay, 0, 400 - delay)
+    # The sweep's evaluation of the same point gives the same verdict and figures.
+    spec = SweepSpec(base=preset(3), grid=Grid((parse_axis('rate=200:200:1'),
+                                                parse_axis(f'delay={delay}:{delay}:1'))),
+                     settings=Settings(duration=2.0, control='sampled'))
+    row = dict(zip(spec.columns, evaluate_point(spec, 0)))
+    assert analysis['verdict'] == row['verdict'] == verdict
+    np.testing.assert_allclose(loop['hold_share'], row['hold_share'], rtol=1e-9)
+    np.testing.assert_allclose(loop['hold_work'], row['hold_work'], rtol=1e-9)
 
 
 @pytest.mark.ros

@@ -77,6 +77,19 @@ def test_sampled_control_uses_sample_rate(tmp_path, capsys):
     assert 'sampled at 250 Hz' in captured.out
 
 
+def test_sampled_control_with_a_delay_is_the_delayed_loop(tmp_path, capsys):
+    out = tmp_path / 'delayed.csv'
+    code = main(['simulate', '--case', '3', '--duration', '0.5', '--control', 'sampled',
+                 '--sample-rate', '200', '--rate', '200', '--delay', '4', '--out', str(out)])
+    captured = capsys.readouterr()
+    assert code == 0, captured.err
+    expected = simulate(preset(3), duration=0.5, control='sampled', sample_rate=200.0,
+                        output_rate=200.0, delay=4)
+    assert_matches(read_csv(out)[1], expected)
+    np.testing.assert_array_equal(expected.f[:4], 0.0)
+    assert 'sampled at 200 Hz, delay 4 ticks' in captured.out
+
+
 def test_params_file_equals_preset(tmp_path, capsys):
     out = tmp_path / 'case5.csv'
     path = os.path.join(CONFIG_DIR, 'case5.yaml')
@@ -185,6 +198,12 @@ ERROR_CASES = {
     'sample rate -5': (['--case', '3', '--control', 'sampled', '--sample-rate', '-5'],
                        '--sample-rate'),
     'unknown control': (['--case', '3', '--control', 'fuzzy'], '--control'),
+    'delay -1': (['--case', '3', '--control', 'sampled', '--delay', '-1'],
+                 '--delay: must be a whole number of ticks >= 0'),
+    'delay 1.5': (['--case', '3', '--control', 'sampled', '--delay', '1.5'],
+                  '--delay: must be a whole number of ticks >= 0'),
+    'delay in continuous control': (['--case', '3', '--delay', '2'],
+                                    '--delay 2: only with --control sampled'),
     'out under a regular file': (
         lambda d: ['--case', '3', '--out', os.path.join(_regular_file(d), 'x.csv')], '--out'),
     'out is a directory': (lambda d: ['--case', '3', '--out', str(d)], 'directory'),

@@ -18,7 +18,7 @@ cleanly.
 
 import argparse
 import math
-from typing import Callable
+from typing import Callable, Optional
 
 from impact_sim_ros.errors import CommandError, UsageError
 from impact_sim_ros.model.scenario import CASES, load_scenario, preset
@@ -71,6 +71,36 @@ def positive_float(unit: str):
                 f'must be a finite number > 0 [{unit}], got {text!r}')
         return value
     convert.__name__ = f'number [{unit}]'
+    return convert
+
+
+def delay_ticks(highest: Optional[int] = None):
+    """
+    Return an argparse type accepting a loop delay: a whole number of ticks >= 0.
+
+    Parameters
+    ----------
+    highest : int or None
+        The largest delay accepted (the lockstep plant's ``contract.MAX_DELAY_TICKS``); None:
+        no bound (the offline loop).
+
+    Returns
+    -------
+    callable
+        ``str -> int``, raising ``argparse.ArgumentTypeError`` with the rule.
+
+    """
+    def convert(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            value = -1
+        if value < 0 or (highest is not None and value > highest):
+            rule = '>= 0' if highest is None else f'from 0 to {highest}'
+            raise argparse.ArgumentTypeError(f'must be a whole number of ticks {rule}, got '
+                                             f'{text!r}')
+        return value
+    convert.__name__ = 'number of ticks'
     return convert
 
 

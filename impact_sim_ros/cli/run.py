@@ -10,8 +10,10 @@ import os
 import signal
 import sys
 
-from impact_sim_ros.cli import add_scenario_arguments, positive_float, scenario_from_args
+from impact_sim_ros.cli import (
+    add_scenario_arguments, delay_ticks, positive_float, scenario_from_args)
 from impact_sim_ros.cli.analyze import analyze_log, AnalyzeOptions
+from impact_sim_ros.contract import MAX_DELAY_TICKS
 from impact_sim_ros.errors import CommandError, one_line, ParameterError
 from impact_sim_ros.orchestration.run import (
     ANALYSIS_JSON, ANALYSIS_PLOT, run_closed_loop, RunOptions, RunResult, summary, ViewOptions)
@@ -59,6 +61,12 @@ def add_parser(subparsers):
         '--rate', type=positive_float('Hz'), default=DEFAULT_RATE, metavar='HZ',
         help=f'plant tick rate [Hz], one state and one command per tick '
              f'(default {DEFAULT_RATE:g})')
+    parser.add_argument(
+        '--delay', type=delay_ticks(MAX_DELAY_TICKS), default=0, metavar='D',
+        help=f'lockstep: the loop delay d [ticks], 0 to {MAX_DELAY_TICKS}: the plant holds over '
+             'tick k the command answering the state of tick k - d, f = 0 while k < d (its '
+             'delay_ticks), and the controller answers every state; the run is the offline '
+             "loop of 'impact-sim simulate --control sampled --delay D' (default 0)")
     parser.add_argument(
         '--realtime-priority', type=_priority, default=0, metavar='N',
         help='SCHED_FIFO priority 1-99 for the loop threads of the plant and the controller, '
@@ -146,9 +154,12 @@ def view_options(args):
 
 def run_options(args) -> RunOptions:
     """Return the options of the run that the parsed arguments ``args`` ask for."""
+    if args.delay and args.mode != 'lockstep':
+        raise CommandError(f'--delay {args.delay}: only with --mode lockstep (a realtime '
+                           "loop's delay is measured, not set)")
     return RunOptions(
         scenario=scenario_from_args(args), params_file=args.params_file, out=args.out,
-        duration=args.duration, mode=args.mode, rate=args.rate,
+        duration=args.duration, mode=args.mode, rate=args.rate, delay=args.delay,
         realtime_priority=args.realtime_priority, max_command_delay=args.max_command_delay,
         verbose=args.verbose, scene=args.scene, view=view_options(args))
 

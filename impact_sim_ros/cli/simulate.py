@@ -8,7 +8,8 @@ the format of ``impact_sim_ros.model.scenario``).
 import time
 
 from impact_sim_ros.cli import (
-    add_scenario_arguments, positive_float, prepare_outputs, scenario_from_args, write_file)
+    add_scenario_arguments, delay_ticks, positive_float, prepare_outputs, scenario_from_args,
+    write_file)
 from impact_sim_ros.errors import CommandError
 from impact_sim_ros.model.params import stability_conditions
 from impact_sim_ros.model.simulation import simulate
@@ -48,6 +49,11 @@ def add_parser(subparsers):
         help=f'controller sampling rate with --control sampled [Hz]; ignored otherwise '
              f'(default {DEFAULT_SAMPLE_RATE:g})')
     parser.add_argument(
+        '--delay', type=delay_ticks(), default=0, metavar='D',
+        help='the loop delay d with --control sampled [ticks]: the force held over tick k is '
+             'the law at the state of tick k - d, f = 0 while k < d; what '
+             "'impact-sim run --mode lockstep --delay D' records (default 0)")
+    parser.add_argument(
         '--out', metavar='FILE.csv',
         help='write the trajectory as CSV (header t,x1,v1,x2,v2,fw,f,V); parent directories '
              'are created')
@@ -82,6 +88,8 @@ def summary(result, duration: float, rate: float) -> str:
     control = result.control
     if control == 'sampled':
         control += f' at {result.sample_rate:g} Hz'
+        if result.delay:
+            control += f', delay {result.delay} ticks'
     v_start, v_end = float(result.V[0]), float(result.V[-1])
     ratio = f'{v_end / v_start:.6g}' if v_start > 0.0 else 'n/a (V(0) = 0)'
     lines = [
@@ -104,12 +112,15 @@ def summary(result, duration: float, rate: float) -> str:
 def run(args) -> int:
     """Carry out ``impact-sim simulate`` (see ``add_parser``) and return the exit code."""
     # Output paths first: a typo there should not cost a whole simulation.
+    if args.delay and args.control != 'sampled':
+        raise CommandError(f'--delay {args.delay}: only with --control sampled (a continuous '
+                           'law is held over no tick)')
     prepare_outputs([('--out', args.out, None), ('--plot', args.plot, '.png')])
     scenario = scenario_from_args(args)
     started = time.perf_counter()
     try:
         result = simulate(scenario, duration=args.duration, control=args.control,
-                          sample_rate=args.sample_rate, output_rate=args.rate)
+                          sample_rate=args.sample_rate, output_rate=args.rate, delay=args.delay)
     except ValueError as error:
         raise CommandError(error) from None
     elapsed = time.perf_counter() - started

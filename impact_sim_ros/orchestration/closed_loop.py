@@ -127,13 +127,17 @@ def loop_processes(args, scenario, params_path: str) -> List[Process]:
             # wall time; its commands carry the stamps of the states they answer.
             # The plant's k1 and c1, for the controller's check of the stability conditions.
             'k1': float(scenario.plant.k1), 'c1': float(scenario.plant.c1),
-            'realtime_priority': args.realtime_priority}),
+            'realtime_priority': args.realtime_priority,
+            # A plant with a delay runs that many states ahead and needs every one answered.
+            **({'answer_every_state': True} if args.delay else {})}),
         CONTROLLER_ENDPOINTS)
     after_plant = [controller]
     state_subscribers = 1 + sum(  # 1: this node
         1 for process in before_plant + after_plant for endpoint in process.ready
         if endpoint.topic == STATE_TOPIC and endpoint.kind == 'subscription')
     loop = {'realtime_priority': args.realtime_priority}
+    if args.delay:
+        loop['delay_ticks'] = args.delay
     if args.max_command_delay is not None:
         loop['max_command_delay'] = float(args.max_command_delay)
     plant = Process(

@@ -18,7 +18,10 @@ Start sequence (``impact_sim_ros.orchestration``: ``start_children``, ``wait_unt
    scene node, whose topics the recorder records too, the plant, the controller. The plant
    starts paused
    (``start_paused:=true``) and, in lockstep, with ``min_subscribers`` = every
-   ``/plant/state`` subscriber of the run, this node and the recorder included. With ``view``
+   ``/plant/state`` subscriber of the run, this node and the recorder included. With a
+   ``delay`` (``--delay``, lockstep) the plant gets it as ``delay_ticks`` and the controller
+   ``answer_every_state:=true``: the plant runs that many states ahead and needs every
+   answer, in order. With ``view``
    (``--view``) the live view's processes (``view_processes``: the Foxglove bridge) start
    after them.
 4. Ready: every process is alive, the endpoints each one lists in ``ready`` are in the ROS
@@ -126,6 +129,9 @@ class RunOptions(NamedTuple):
         Simulated time [s] and the plant's tick rate [Hz].
     mode : str
         ``'lockstep'`` or ``'realtime'``.
+    delay : int
+        Lockstep: the loop delay d [ticks], the plant's ``delay_ticks`` (the controller then
+        answers every state); 0: plain lockstep.
     realtime_priority : int
         SCHED_FIFO priority of the loop threads, 0 for normal scheduling.
     max_command_delay : float or None
@@ -146,6 +152,7 @@ class RunOptions(NamedTuple):
     duration: float
     mode: str
     rate: float
+    delay: int = 0
     realtime_priority: int = 0
     max_command_delay: Optional[float] = None
     verbose: bool = False
@@ -275,7 +282,9 @@ def summary(monitor: Monitor, scenario, options: RunOptions) -> str:
     rows = monitor.rows
     lines = [
         f'scenario:       {scenario.name}',
-        f'mode:           {options.mode} at {options.rate:g} Hz, duration {options.duration:g} s',
+        f'mode:           {options.mode} at {options.rate:g} Hz'
+        f'{f", delay {options.delay} ticks" if options.delay else ""}, '
+        f'duration {options.duration:g} s',
     ]
     count = f'states:         {len(rows)} received'
     if rows:
