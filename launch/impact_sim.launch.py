@@ -3,6 +3,7 @@ Launch the recorder, the plant and the controller of impact_sim_ros (ROS 2 Jazzy
 
     ros2 launch impact_sim_ros impact_sim.launch.py
     ros2 launch impact_sim_ros impact_sim.launch.py mode:=realtime duration:=10.0
+    ros2 launch impact_sim_ros impact_sim.launch.py delay_ticks:=3
     ros2 launch impact_sim_ros impact_sim.launch.py params_file:=/path/to/case5.yaml
     ros2 launch impact_sim_ros impact_sim.launch.py output:=runs/a/recording.mcap
     ros2 launch impact_sim_ros impact_sim.launch.py record:=false
@@ -20,6 +21,10 @@ start parameters come from the plant's and the controller's parameter services a
 answer. Stop it with Ctrl-C: the recorder, stopped with the others, first takes what it has
 received and then finishes its file. (SIGINT to ``ros2 launch`` alone does the same; SIGTERM
 does not: launch then dies at once and leaves the nodes running, ros2/launch#666.)
+
+``delay_ticks`` (lockstep) is the plant's loop delay d: the force held over tick k is the command
+answering the state of tick k - d (f = 0 while k < d); the controller then answers every state
+(``answer_every_state``), as the plant, d states ahead, needs.
 
 ``view:=true`` also starts the scene node (``/plant/markers``, ``/plant/energy`` for RViz or
 Foxglove; it takes the plant's and the controller's parameters from the nodes). The recorder
@@ -46,6 +51,7 @@ def generate_launch_description():
     mode = LaunchConfiguration('mode')
     rate_hz = LaunchConfiguration('rate_hz')
     duration = LaunchConfiguration('duration')
+    delay_ticks = LaunchConfiguration('delay_ticks')
     record = LaunchConfiguration('record')
     output = LaunchConfiguration('output')
     view = LaunchConfiguration('view')
@@ -61,6 +67,10 @@ def generate_launch_description():
         DeclareLaunchArgument(
             'duration', default_value='0.0',
             description='simulation time after which the plant stops [s] (0: never)'),
+        DeclareLaunchArgument(
+            'delay_ticks', default_value='0',
+            description='lockstep: the loop delay d [ticks], the force held over tick k the '
+                        'answer to the state of tick k - d (0: plain lockstep)'),
         DeclareLaunchArgument(
             'record', default_value='true', choices=['true', 'false'],
             description='record the loop with the recorder node'),
@@ -88,10 +98,14 @@ def generate_launch_description():
             'rate_hz': ParameterValue(rate_hz, value_type=float),
             'duration': ParameterValue(duration, value_type=float),
             'min_subscribers': ParameterValue(min_subscribers, value_type=int),
+            'delay_ticks': ParameterValue(delay_ticks, value_type=int),
         }])
+    # A plant with a delay runs d states ahead and needs every one answered, in order.
+    every_state = PythonExpression(['"true" if int("', delay_ticks, '") > 0 else "false"'])
     controller = Node(
         package=PACKAGE, executable='controller', name='controller', output='screen',
-        parameters=[params_file])
+        parameters=[params_file, {
+            'answer_every_state': ParameterValue(every_state, value_type=bool)}])
     # The params file may hold a scene section (display_rate, force_scale).
     scene = Node(
         package=PACKAGE, executable='scene', name='scene', output='screen',
