@@ -241,7 +241,8 @@ class LockstepAnswers(Generic[Payload]):
                 f'the controller answered the state stamped {command.stamp_ns * 1e-9:.6f} s '
                 f'before the state stamped {skipped * 1e-9:.6f} s: with delay_ticks = '
                 f'{self.delay} the plant holds the answer to every state, in order; set the '
-                "controller's answer_every_state:=true")
+                "controller's answer_every_state:=true (and let the plant's min_subscribers "
+                'count the controller, so that it gets the first state)')
         del self.ticks_of[command.stamp_ns]
         del self.payloads[tick]
         self.laws[tick] = command.force
