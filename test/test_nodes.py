@@ -91,6 +91,19 @@ def test_a_controller_that_skips_states_stops_a_delayed_loop_with_a_clear_error(
     ros.spin_for(0.7)  # longer than the plant's re-send period
     assert len(loop.states) == count
 
+    # A reset starts the loop again and the count of ticks afresh, f = 0 for the first 3: up
+    # to the next skipped state the states are the offline loop of that delay from the start.
+    response = ros.call(Trigger, '/plant/reset', Trigger.Request(), idempotent=False)
+    assert response.success, response.message
+    ros.wait_until(lambda: any(text != message for text in stopped()), 20.0,
+                   'the plant reporting a skipped state after the reset')
+    after = states_of(loop.states, count)
+    assert len(after) >= 4, 'the plant did not step the 3 ticks without an answer'
+    sim = offline_simulation(config_file(3), len(after) / RATE, delay=3)
+    for j, state in enumerate(after):
+        assert state.stamp_ns == after[0].stamp_ns + tick_ns(j)
+        assert state.x == (sim.x1[j], sim.v1[j], sim.x2[j], sim.v2[j]), f'state {j}'
+
 
 def test_lockstep_diagnostics_report_the_wall_time_of_a_step(ros):
     diagnostics = ros.record(DiagnosticArray, DIAGNOSTICS_TOPIC, 50)
