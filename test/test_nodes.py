@@ -17,6 +17,7 @@ from impact_sim_ros.model.params import ControllerGains, InitialState
 from impact_sim_ros.model.plant import Plant
 from impact_sim_ros.model.scenario import load_scenario
 from impact_sim_ros.ros.messages import command_message, LOOP_QOS
+import numpy as np
 import pytest
 from rclpy.parameter import Parameter
 from ros_helpers import (
@@ -102,7 +103,10 @@ def test_a_controller_that_skips_states_stops_a_delayed_loop_with_a_clear_error(
     sim = offline_simulation(config_file(3), len(after) / RATE, delay=3)
     for j, state in enumerate(after):
         assert state.stamp_ns == after[0].stamp_ns + tick_ns(j)
-        assert state.x == (sim.x1[j], sim.v1[j], sim.x2[j], sim.v2[j]), f'state {j}'
+        # Not bit for bit: the ticks run over later times, rounded differently (as in
+        # test_pause_and_reset_in_lockstep).
+        np.testing.assert_allclose(state.x, (sim.x1[j], sim.v1[j], sim.x2[j], sim.v2[j]),
+                                   rtol=0.0, atol=1e-9, err_msg=f'state {j} after the reset')
 
 
 def test_lockstep_diagnostics_report_the_wall_time_of_a_step(ros):
