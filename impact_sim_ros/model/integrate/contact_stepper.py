@@ -230,11 +230,23 @@ def write_generated_module() -> None:
 
 
 @njit
+def hertz_force(u, du, H, p):
+    """
+    Return the force law (4), ``H u^(3/2) (1 + p u')`` [N], for a penetration ``u > 0``.
+
+    The kernel's one copy of ``dynamics.hertz_force``, the same operations in the same order
+    (``u sqrt(u)``), so that the plant, the kernel's tick and the analysis agree to the bit.
+    (The generated steppers write it inline, from ``_TIME_RHS``.)
+    """
+    return H * u * math.sqrt(u) * (1.0 + p * du)
+
+
+@njit
 def derivative(x1, v1, x2, v2, c: StepConstants):
     """Return the time derivative at one state: ``(x1', x1'', x2', x2'')``."""
     F0, K1, C1, Kf, inv_m1, k2, c2, inv_m2, H, p = c
     u = x1 - x2
-    fw = H * u * math.sqrt(u) * (1.0 + p * (v1 - v2)) if u > 0.0 else 0.0
+    fw = hertz_force(u, v1 - v2, H, p) if u > 0.0 else 0.0
     return (v1, (F0 - K1 * x1 - C1 * v1 - fw * (1.0 + Kf * v1)) * inv_m1,
             v2, (fw - k2 * x2 - c2 * v2) * inv_m2)
 
