@@ -733,6 +733,12 @@ class Integrator:
             new_events, new_trace = advance_kernel(io, counters, sink.times, sink.states,
                                                    sink.contact, sink.progress,
                                                    trace is not None)
+        self._add_output(new_events, new_trace, events, trace)
+
+    @staticmethod
+    def _add_output(new_events: np.ndarray, new_trace: np.ndarray,
+                    events: Optional[List[ContactEvent]], trace: Optional[list]) -> None:
+        """Append a kernel call's event rows to ``events`` and its trace to ``trace``."""
         if len(new_events) and events is not None:
             events.extend(ContactEvent(t, entering == 1.0, CAUSES[int(cause)], (x1, v1, x2, v2))
                           for t, entering, cause, x1, v1, x2, v2 in new_events.tolist())
