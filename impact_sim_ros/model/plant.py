@@ -24,6 +24,11 @@ def tick_stamp_ns(tick: int, rate_hz: float) -> int:
     return int(round(tick * 1e9 / rate_hz))
 
 
+def _check_force(force: float) -> None:
+    if not math.isfinite(force):
+        raise ParameterError(f'force = {force!r} must be finite')
+
+
 class Plant:
     """
     The manipulator and the wall, advanced in ticks of 1 / ``rate_hz`` with the force held.
@@ -93,8 +98,7 @@ class Plant:
         ``end_time`` shortens the tick (the last one of a simulation whose duration is not a
         whole number of ticks).
         """
-        if not math.isfinite(force):
-            raise ParameterError(f'force = {force!r} must be finite')
+        _check_force(force)
         t0 = self.tick / self.rate_hz
         t1 = (self.tick + 1) / self.rate_hz
         if end_time is not None:
