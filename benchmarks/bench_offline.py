@@ -22,9 +22,10 @@ import sys
 import time
 from typing import Callable, Dict, List, Tuple
 
+from impact_sim_ros.model.control import control_force
 from impact_sim_ros.model.plant import Plant
 from impact_sim_ros.model.scenario import CASES, preset, Scenario
-from impact_sim_ros.model.simulation import control_force, simulate
+from impact_sim_ros.model.simulation import simulate
 import numpy as np
 import scipy_baseline
 

@@ -8,15 +8,20 @@ operation (numba without fastmath neither reorders nor fuses), and call the same
 """
 
 import json
+import math
 import os
 import shutil
 import subprocess
 import sys
 
 import impact_sim_ros
+from impact_sim_ros.model.control import control_force
+from impact_sim_ros.model.dynamics import contact_force_at
 from impact_sim_ros.model.integrate import contact_stepper
 from impact_sim_ros.model.integrate.dense_output import OutputSink
-from impact_sim_ros.model.integrate.integrator import continuous_constants, Integrator
+from impact_sim_ros.model.integrate.integrator import (
+    continuous_constants, Integrator, sampled_constants)
+from impact_sim_ros.model.params import ControllerGains, PlantParams
 from impact_sim_ros.model.plant import Plant
 from impact_sim_ros.model.scenario import preset
 import numpy as np
@@ -45,10 +50,18 @@ def run():
                                         constants, sink=sink, events=events, trace=trace)
     plant = Plant(scenario.plant, scenario.initial, 1000.0)
     ticks = [plant.step(0.5 - 10.0 * plant.state[0]) for _ in range(200)]
+    # The sampled loop in one kernel call: the law with Kf and xd, a delay, through a contact.
+    loop = Plant(scenario.plant, scenario.initial, 1000.0)
+    loop_events = []
+    forces, laws = loop.run(scenario.gains.replace(Kf=0.5, xd=0.01), 500, delay=3,
+                            events=loop_events)
     return {'state': state, 'contact': contact,
             'events': [(e.t, e.entering, e.cause, e.state) for e in events],
             'samples': sink.states.tolist(), 'trace': np.vstack(trace).tolist(),
-            'ticks': ticks, 'stats': list(vars(integrator.stats).values())}
+            'ticks': ticks, 'stats': list(vars(integrator.stats).values()),
+            'loop': [loop.state, forces.tolist(), laws.tolist(),
+                     [(e.t, e.entering, e.cause, e.state) for e in loop_events],
+                     list(vars(loop.integrator.stats).values())]}
 
 
 if __name__ == '__main__':
@@ -89,9 +102,37 @@ def test_the_pure_python_path_agrees_bit_for_bit(tmp_path):
     result = _run(tmp_path, {'NUMBA_DISABLE_JIT': '1'})
     pure = json.loads(result.stdout.strip().splitlines()[-1])
     compiled = _in_process()
-    assert len(compiled['events']) >= 4
+    assert len(compiled['events']) >= 4 and len(compiled['loop'][3]) >= 2
     assert pure['events'] == compiled['events']
     assert pure == compiled
+
+
+def test_the_kernels_law_is_control_force_to_the_bit():
+    # The law (3) and the contact force that the kernel's sampled loop evaluates at a tick's
+    # state (a loop of no ticks: only the law at its start) against the controller's Python.
+    rng = np.random.default_rng(1992)
+    integrator = Integrator()
+    forces, laws = np.empty(1), np.empty(1)
+    compiled, python, cut = [], [], 0
+    for _ in range(2000):
+        p = 0.0 if rng.integers(4) == 0 else rng.uniform(0.0, 2.0)
+        plant = PlantParams(m1=1.0, k1=10.0, c1=0.2, m2=10.0, k2=300.0, c2=0.5,
+                            H=10.0 ** rng.uniform(3.0, 8.0), p=p)
+        gains = ControllerGains(Kp=rng.uniform(0.0, 50.0), Kv=rng.uniform(-1.0, 5.0),
+                                Kf=rng.uniform(0.0, 3.0), xd=rng.uniform(-0.1, 0.3))
+        x = (rng.uniform(-1e-2, 1e-2), rng.uniform(-3.0, 3.0), rng.uniform(-1e-2, 1e-2),
+             rng.uniform(-3.0, 3.0))
+        contact = bool(rng.integers(2))
+        integrator.advance_ticks(x, contact, sampled_constants(plant, 0.0), gains, 1000.0, 0,
+                                 math.inf, 0, forces, laws)
+        compiled.append(laws[0])
+        fw = contact_force_at(x, plant, contact)
+        python.append(control_force(x[0], x[1], fw, gains))
+        cut += contact and x[0] > x[2] and 1.0 + plant.p * (x[1] - x[3]) < 0.0
+    assert cut > 50  # contact states whose force the law (4) cuts at 0
+    compiled, python = np.array(compiled), np.array(python)
+    np.testing.assert_array_equal(compiled, python)
+    np.testing.assert_array_equal(compiled.view(np.int64), python.view(np.int64))
 
 
 def test_the_pure_python_path_has_readable_tracebacks(tmp_path):

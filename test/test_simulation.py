@@ -1,9 +1,11 @@
 """Closed-loop simulations: the paper's cases, the Lyapunov derivative, sampled control."""
 
+import contextlib
 import math
 
 from hypothesis import example, given, HealthCheck, settings, strategies as st
 from impact_sim_ros.analysis.decrease import check_decrease
+from impact_sim_ros.errors import IntegrationError, ParameterError
 from impact_sim_ros.model.control import control_force
 from impact_sim_ros.model.lyapunov import dissipation, equilibrium
 from impact_sim_ros.model.params import ControllerGains, InitialState, PlantParams
@@ -14,6 +16,7 @@ import numpy as np
 from physics_helpers import assert_decreases_but_for_returns
 import pytest
 from scipy.integrate import solve_ivp
+from tick_loop import python_loop
 
 
 @pytest.fixture(scope='module')
@@ -307,3 +310,94 @@ def test_delay_zero_is_todays_sampled_simulation_bit_for_bit():
 def test_invalid_delay(kwargs, message):
     with pytest.raises(ValueError, match=message):
         simulate(preset(3), 0.1, **{'control': 'sampled', **kwargs})
+
+
+def _assert_bits(compiled, reference, name):
+    compiled, reference = np.asarray(compiled), np.asarray(reference)
+    np.testing.assert_array_equal(compiled, reference, err_msg=name)
+    if compiled.dtype == float:
+        # assert_array_equal takes -0.0 for 0.0 and NaN for NaN: the bits themselves.
+        np.testing.assert_array_equal(compiled.view(np.int64), reference.view(np.int64),
+                                      err_msg=name)
+
+
+def _event_rows(result):
+    return np.array([(event.t, event.entering, *event.state) for event in result.events])
+
+
+def assert_same_simulation(compiled, reference):
+    """Check two simulations for the same bits in every array, event and counter."""
+    for name in ('t', 'x1', 'v1', 'x2', 'v2', 'fw', 'f', 'V', 'contact'):
+        _assert_bits(getattr(compiled, name), getattr(reference, name), name)
+    assert (compiled.law is None) == (reference.law is None)
+    if reference.law is not None:
+        _assert_bits(compiled.law, reference.law, 'law')
+    _assert_bits(_event_rows(compiled), _event_rows(reference), 'events')
+    assert [event.cause for event in compiled.events] == [
+        event.cause for event in reference.events]
+    assert compiled.stats == reference.stats
+    assert compiled.contact_intervals == reference.contact_intervals
+
+
+def _both_loops(scenario, duration, **kwargs):
+    compiled = simulate(scenario, duration, control='sampled', **kwargs)
+    with python_loop():
+        reference = simulate(scenario, duration, control='sampled', **kwargs)
+    return compiled, reference
+
+
+@pytest.mark.parametrize('delay', [0, 1, 7])
+@pytest.mark.parametrize('rate', [1000.0, 333.0])  # 0.9 s at 333 Hz: the last tick is cut
+@pytest.mark.parametrize('case', [1, 2, 3, 4, 5])
+def test_the_compiled_loop_is_the_python_tick_loop_bit_for_bit(case, rate, delay):
+    # The tick states themselves (a sweep's points), the dense output and the step ends.
+    for output_rate in (rate, 250.0, None):
+        compiled, reference = _both_loops(preset(case), 0.9, sample_rate=rate,
+                                          output_rate=output_rate, delay=delay)
+        assert compiled.events and compiled.stats.events == len(compiled.events)
+        assert_same_simulation(compiled, reference)
+
+
+@pytest.mark.parametrize('delay', [0, 3])
+def test_the_compiled_loop_is_the_python_tick_loop_for_a_stiff_wall_and_set_point(delay):
+    base = preset(5)
+    scenario = Scenario(base.plant.replace(H=1e8, p=0.5), base.gains.replace(Kf=0.7),
+                        base.initial)
+    compiled, reference = _both_loops(scenario, 2.0, sample_rate=2000.0, output_rate=2000.0,
+                                      delay=delay)
+    assert compiled.stats.contact_steps > 500
+    assert_same_simulation(compiled, reference)
+
+
+@pytest.mark.parametrize('plant_changes, gains_changes, error, words', [
+    ({}, {'Kp': -1e4}, ParameterError, 'force = np.float64(-inf) must be finite'),  # diverges
+    ({'H': 1e50}, {}, IntegrationError, 'the contact step fell to'),
+])
+@pytest.mark.parametrize('delay', [0, 7])
+def test_a_failing_point_fails_as_in_the_python_tick_loop(plant_changes, gains_changes, error,
+                                                          words, delay):
+    base = preset(3)
+    scenario = Scenario(base.plant.replace(**plant_changes), base.gains.replace(**gains_changes),
+                        base.initial)
+    messages = []
+    for loop in (contextlib.nullcontext, python_loop):
+        with loop(), pytest.raises(error) as raised:
+            simulate(scenario, 20.0, control='sampled', sample_rate=1000.0, delay=delay)
+        messages.append((type(raised.value), str(raised.value)))
+    assert messages[0] == messages[1]
+    assert words in messages[0][1]
+
+
+def test_a_failed_run_keeps_the_plants_state_and_tick():
+    scenario = preset(3)
+    plant = Plant(scenario.plant, scenario.initial, 1000.0)
+    plant.run(scenario.gains, 100)
+    before = (plant.state, plant.contact, plant.tick)
+    with pytest.raises(ParameterError, match='force'):
+        plant.run(scenario.gains.replace(Kp=-1e4), 20000)
+    assert (plant.state, plant.contact, plant.tick) == before
+    # It goes on from there as a fresh plant at that state does.
+    fresh = Plant(scenario.plant, scenario.initial, 1000.0)
+    fresh.state, fresh.contact, fresh.tick = before
+    assert plant.run(scenario.gains, 10)[0].tolist() == fresh.run(scenario.gains, 10)[0].tolist()
+    assert plant.state == fresh.state

@@ -6,7 +6,14 @@ from impact_sim_ros.model.params import ControllerGains, PlantParams, violated_c
 
 
 def control_force(x1: float, v1: float, fw: float, gains: ControllerGains) -> float:
-    """Return f = -Kp (x1 - xd) - Kv x1' - Kf fw x1' [N] (3)."""
+    """
+    Return f = -Kp (x1 - xd) - Kv x1' - Kf fw x1' [N] (3).
+
+    The controller node's law. The offline sampled loop evaluates its compiled copy,
+    ``integrate.tick_law.control_law``, in the kernel: the two must stay the same operations in
+    the same order, so that a lockstep run reproduces ``simulate(control='sampled')`` bit for
+    bit (``test/test_kernel.py`` holds them equal).
+    """
     return -gains.Kp * (x1 - gains.xd) - gains.Kv * v1 - gains.Kf * fw * v1
 
 

@@ -31,7 +31,9 @@ def contact_force_at(x: Sequence[float], plant: PlantParams, contact: bool) -> f
     Return the contact force at one state ``x`` = (x1, x1', x2, x2') [N], 0 outside contact.
 
     ``contact`` is the integrator's contact state (7), which carries the phase across a tick;
-    the scalar path of the plant's tick, without NumPy's per-call cost.
+    the scalar path of the plant's tick, without NumPy's per-call cost. The kernel's sampled
+    loop has a compiled copy, ``integrate.tick_law.contact_force_at``: keep the two the same
+    operations.
     """
     u = x[0] - x[2]
     if not contact or u <= 0.0:

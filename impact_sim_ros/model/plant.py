@@ -1,8 +1,10 @@
 """
 The plant as a stateful object advanced tick by tick with a held force.
 
-This is the one code path of sampled control: the offline sampled simulation and the ROS plant
-node both call ``Plant.step``, so a lockstep ROS run reproduces the offline result bit for bit.
+This is the one code path of sampled control: the ROS plant node calls ``Plant.step`` once per
+tick with the controller's force; the offline sampled simulation calls ``Plant.run``, which runs
+all its ticks, the law (3) included, in one call of the compiled kernel and does for each tick
+what ``step`` does, to the bit, so a lockstep ROS run reproduces the offline result bit for bit.
 """
 
 import math
@@ -14,7 +16,9 @@ from impact_sim_ros.model.integrate.dense_output import OutputSink
 from impact_sim_ros.model.integrate.events import ContactEvent, in_contact
 from impact_sim_ros.model.integrate.integrator import (
     DEFAULT_ATOL, DEFAULT_RTOL, Integrator, sampled_constants)
-from impact_sim_ros.model.params import InitialState, PlantParams
+from impact_sim_ros.model.loop import check_delay
+from impact_sim_ros.model.params import ControllerGains, InitialState, PlantParams
+import numpy as np
 
 State = Tuple[float, float, float, float]
 
@@ -107,3 +111,43 @@ class Plant:
             self.state, self.contact, t0, t1, self._constants, sink, events, trace, F0=force)
         self.tick += 1
         return self.state
+
+    def run(self, gains: ControllerGains, ticks: int, delay: int = 0,
+            end_time: Optional[float] = None, sink: Optional[OutputSink] = None,
+            events: Optional[List[ContactEvent]] = None, trace: Optional[list] = None,
+            tick_states=None) -> Tuple[np.ndarray, np.ndarray]:
+        """
+        Run ``ticks`` ticks of the digital loop of ``MODEL.md`` in one call of the kernel.
+
+        Tick k holds the law (3) of ``gains`` at the state of tick k - ``delay`` (0 while
+        k < ``delay``, counted from this call's first tick), as ``step`` would hold it given
+        ``control_force(x1, x1', fw, gains)`` and ``loop.held_force``, and does what ``step``
+        does, to the bit. ``tick_states``: an object whose ``states`` (ticks, 4) and
+        ``contact`` (ticks,) arrays receive each tick's end state and contact flag.
+
+        Returns
+        -------
+        (forces, laws) : numpy.ndarray
+            ticks + 1 each: the force held over each tick and the law at each tick's state,
+            the last ones at the end state.
+
+        Raises
+        ------
+        ParameterError, IntegrationError
+            As ``step`` raises them for the tick that fails; the plant then keeps its state
+            and tick from before the call.
+
+        """
+        if isinstance(ticks, bool) or not isinstance(ticks, int) or ticks < 0:
+            raise ParameterError(f'ticks = {ticks!r} must be a whole number >= 0')
+        delay = check_delay(delay)
+        forces, laws = np.empty(ticks + 1), np.empty(ticks + 1)
+        state, contact, done = self.integrator.advance_ticks(
+            self.state, self.contact, self._constants, gains, self.rate_hz, self.tick,
+            math.inf if end_time is None else end_time, delay, forces, laws, sink, events, trace,
+            tick_states)
+        if done < ticks:
+            _check_force(forces[done])
+        self.state, self.contact = state, contact
+        self.tick += ticks
+        return forces, laws

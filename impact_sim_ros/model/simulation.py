@@ -12,13 +12,12 @@ import os
 from typing import List, Optional, Tuple
 
 from impact_sim_ros.errors import ParameterError
-from impact_sim_ros.model.control import control_force
 from impact_sim_ros.model.dynamics import contact_force
 from impact_sim_ros.model.integrate.dense_output import OutputSink
 from impact_sim_ros.model.integrate.events import ContactEvent, in_contact
 from impact_sim_ros.model.integrate.integrator import (
     continuous_constants, DEFAULT_ATOL, DEFAULT_RTOL, Integrator, IntegratorStats)
-from impact_sim_ros.model.loop import check_delay, held_force
+from impact_sim_ros.model.loop import check_delay
 from impact_sim_ros.model.lyapunov import lyapunov
 from impact_sim_ros.model.plant import Plant
 from impact_sim_ros.model.scenario import Scenario
@@ -192,7 +191,7 @@ def simulate(scenario: Scenario, duration: float = 20.0, control: str = 'continu
             # At the loop's own rate the output is the ticks' end states themselves, as the
             # plant node publishes them: a lockstep run then reproduces this bit for bit (the
             # dense output at the same times may differ in the last bit).
-            tick_states = TickStates()
+            tick_states = TickStates(tick_count(duration, sample_rate))
         else:
             sink = OutputSink(times[1:])
     if control == 'continuous':
@@ -250,39 +249,29 @@ def simulate(scenario: Scenario, duration: float = 20.0, control: str = 'continu
 class TickStates:
     """The state and contact flag at the end of every tick, as the plant node publishes them."""
 
-    def __init__(self):
-        self.states: List[Tuple[float, float, float, float]] = []
-        self.contact: List[bool] = []
+    def __init__(self, ticks: int):
+        self.states = np.empty((ticks, 4))
+        self.contact = np.zeros(ticks, dtype=np.bool_)
 
-    def take(self, plant: Plant) -> None:
-        self.states.append(plant.state)
-        self.contact.append(plant.contact)
+
+def tick_count(duration: float, sample_rate: float) -> int:
+    """Return the ticks of a sampled simulation: the last one is cut at ``duration``."""
+    return int(math.ceil(duration * sample_rate * (1.0 - 1e-12)))
 
 
 def _run_sampled(scenario: Scenario, duration: float, sample_rate: float, delay: int,
                  rtol: float, atol: float, sink, events, trace,
                  tick_states: Optional[TickStates] = None):
     """
-    Zero-order-hold loop of ``delay`` ticks.
+    Zero-order-hold loop of ``delay`` ticks, all of it in one call of the kernel (``Plant.run``).
 
     Returns the stats, the tick times with the force held from each, and the law at each
     tick's state (None for delay 0, where it is the force held).
     """
     plant = Plant(scenario.plant, scenario.initial, sample_rate, rtol=rtol, atol=atol)
-    ticks = int(math.ceil(duration * sample_rate * (1.0 - 1e-12)))
-    forces = np.empty(ticks + 1)
-    # Lockstep holds each tick's own law: one array, and the loop of delay 0 as it always was.
-    laws = forces if delay == 0 else np.empty(ticks + 1)
-    for k in range(ticks):
-        laws[k] = control_force(plant.state[0], plant.state[1], plant.fw, scenario.gains)
-        if delay:
-            forces[k] = held_force(laws, k, delay)
-        plant.step(forces[k], end_time=duration, sink=sink, events=events, trace=trace)
-        if tick_states is not None:
-            tick_states.take(plant)
-    laws[ticks] = control_force(plant.state[0], plant.state[1], plant.fw, scenario.gains)
-    if delay:
-        forces[ticks] = held_force(laws, ticks, delay)
+    ticks = tick_count(duration, sample_rate)
+    forces, laws = plant.run(scenario.gains, ticks, delay, end_time=duration, sink=sink,
+                             events=events, trace=trace, tick_states=tick_states)
     tick_times = np.minimum(np.arange(ticks + 1) / sample_rate, duration)
     return plant.integrator.stats, (tick_times, forces), (laws if delay else None)
 

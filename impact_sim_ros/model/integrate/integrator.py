@@ -38,6 +38,7 @@ from impact_sim_ros.model.integrate.free_flight import (
     expansion_state, first_contact, INTERVAL_PHASE, is_accurate, max_interval, propagate,
     taylor, transition)
 from impact_sim_ros.model.integrate.jit import njit
+from impact_sim_ros.model.integrate.tick_law import contact_force_at, control_law
 from impact_sim_ros.model.params import ControllerGains, PlantParams
 import numpy as np
 
@@ -137,6 +138,7 @@ _COUNTERS = 7
 STATE = slice(0, 4)
 T0, T1 = 4, 5
 CONSTANTS = slice(6, 16)
+H_CONSTANT, P_CONSTANT = 14, 15  # StepConstants' H and p within io
 RTOL, ATOL, STEP_MEMORY, LAYER_STEP_MEMORY = 16, 17, 18, 19
 INFO = 20
 _IO = 32
@@ -578,6 +580,60 @@ def advance_tick_kernel(io, counters, times, states, flags, filled):
 
 
 @njit
+def ticks_kernel(io, counters, gains, rate, first_tick, end_time, delay, max_steps, forces, laws,
+                 tick_states, tick_contact, times, states, flags, filled, want_trace):
+    """
+    Run the ticks of the digital loop (``MODEL.md``) as ``Plant.step`` runs them one by one.
+
+    Tick k (k = 0 .. len(forces) - 2, the plant's tick ``first_tick + k``) holds
+    ``forces[k]``, the law (3) with ``gains`` = (Kp, Kv, Kf, xd) at the state of tick
+    k - ``delay`` (``laws[k - delay]``; 0 while k < delay), over [tick / rate,
+    min((tick + 1) / rate, end_time)], with ``max_steps`` steps, from the state, contact flag,
+    constants and step-size memory in ``io`` and ``counters`` (see ``advance_kernel``). The
+    array of the laws is the delay's buffer. Each tick's end state and contact flag go to
+    ``tick_states`` and ``tick_contact`` (when they are not empty), the output samples as in
+    ``advance_kernel``. The last entries of ``laws`` and ``forces`` are those at the end state.
+
+    Returns
+    -------
+    (events, trace, ticks)
+        As ``advance_kernel``, and the ticks done: fewer than asked when a tick failed
+        (``counters[STATUS]``) or its force is not finite (``forces[ticks]``: not run).
+
+    """
+    events = [(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0) for _ in range(0)]
+    trace = [(0.0, 0.0, 0.0, 0.0, 0.0, 0.0) for _ in range(0)]
+    out = (times, states, flags, filled)
+    ticks = len(forces) - 1
+    counters[STATUS] = OK
+    done = ticks
+    for k in range(ticks + 1):
+        x = (io[0], io[1], io[2], io[3])
+        fw = contact_force_at(x, counters[CONTACT] != 0, io[H_CONSTANT], io[P_CONSTANT])
+        laws[k] = control_law(x[0], x[1], fw, gains)
+        forces[k] = laws[k - delay] if k >= delay else 0.0
+        if k == ticks or not math.isfinite(forces[k]):
+            done = k
+            break
+        tick = first_tick + k
+        t1 = (tick + 1) / rate
+        io[CONSTANTS.start] = forces[k]
+        io[T0] = tick / rate
+        # Python's min(t1, end_time), as Plant.step takes it.
+        io[T1] = end_time if end_time < t1 else t1
+        counters[STEPS_LEFT] = max_steps
+        _advance(io, counters, out, events, trace, want_trace)
+        if counters[STATUS] != OK:
+            done = k
+            break
+        if len(tick_states):
+            tick_states[k, 0], tick_states[k, 1] = io[0], io[1]
+            tick_states[k, 2], tick_states[k, 3] = io[2], io[3]
+            tick_contact[k] = counters[CONTACT] != 0
+    return _rows(events, 7), _rows(trace, 6), done
+
+
+@njit
 def _advance(io, counters, out, events, trace, want_trace):
     x = (io[0], io[1], io[2], io[3])
     t, t1 = io[T0], io[T1]
@@ -721,6 +777,57 @@ class Integrator:
             raise IntegrationError(self._message(int(counters[STATUS])))
         self._state_out = tuple(io[STATE].tolist())
         return self._state_out, bool(counters[CONTACT])
+
+    def advance_ticks(self, x: Sequence[float], contact: bool, c: StepConstants,
+                      gains: ControllerGains, rate: float, first_tick: int, end_time: float,
+                      delay: int, forces: np.ndarray, laws: np.ndarray,
+                      sink: Optional[OutputSink] = None,
+                      events: Optional[List[ContactEvent]] = None, trace: Optional[list] = None,
+                      tick_states=None) -> Tuple[State, bool, int]:
+        """
+        Run the digital loop's ticks in one kernel call (``ticks_kernel``), from ``(x, contact)``.
+
+        Each tick is what ``advance`` with ``F0`` = the held force does for ``Plant.step``, to
+        the bit: the law (3) of ``gains`` at each tick's state, held ``delay`` ticks later
+        (``laws``, ``forces``: one entry per tick and one for the end state, filled), over
+        tick ``first_tick + k`` of ``rate`` [Hz] cut at ``end_time`` [s], with the step-size
+        memory carried from tick to tick. ``tick_states``, if given, has ``states`` (ticks, 4)
+        and ``contact`` (ticks,) arrays that receive each tick's end; ``sink``, ``events`` and
+        ``trace`` (one array for all the ticks) as in ``advance``.
+
+        Returns
+        -------
+        (state, contact, ticks)
+            After the ticks done: all of them, or fewer when the next one's held force is not
+            finite (the caller's error to raise, as ``Plant.step`` raises it).
+
+        Raises
+        ------
+        IntegrationError
+            As ``advance``, for the tick that failed.
+
+        """
+        io, counters = self._io, self._counters
+        if x is not self._state_out:
+            io[STATE] = x
+        self._state_out = None
+        if c is not self._constants_in:
+            io[CONSTANTS] = c
+            self._constants_in = c
+        counters[CONTACT] = 1 if contact else 0
+        out = ((NO_TIMES, NO_STATES, NO_CONTACT, NO_FILLED) if sink is None else
+               (sink.times, sink.states, sink.contact, sink.progress))
+        ends = ((NO_STATES, NO_CONTACT) if tick_states is None else
+                (tick_states.states, tick_states.contact))
+        new_events, new_trace, done = ticks_kernel(
+            io, counters, (gains.Kp, gains.Kv, gains.Kf, gains.xd), float(rate), int(first_tick),
+            float(end_time), int(delay), self.max_steps, forces, laws, *ends, *out,
+            trace is not None)
+        self._add_output(new_events, new_trace, events, trace)
+        if counters[STATUS] != OK:
+            raise IntegrationError(self._message(int(counters[STATUS])))
+        self._state_out = tuple(io[STATE].tolist())
+        return self._state_out, bool(counters[CONTACT]), done
 
     def _advance_with_output(self, sink: Optional[OutputSink],
                              events: Optional[List[ContactEvent]],

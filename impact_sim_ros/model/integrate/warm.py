@@ -10,6 +10,7 @@ cache was empty and the warm start-up time when it was full.
 
 import sys
 import time
+from types import SimpleNamespace
 
 from impact_sim_ros.model.integrate.dense_output import OutputSink
 from impact_sim_ros.model.integrate.events import in_contact
@@ -37,6 +38,12 @@ def warm() -> float:
     ticks = Plant(plant, scenario.initial, 1000.0)
     for _ in range(3):
         ticks.step(0.5)
+    # The offline sampled loop, all its ticks in one call (with and without the tick states).
+    loop = Plant(plant, scenario.initial, 1000.0)
+    tick_states = SimpleNamespace(states=np.empty((400, 4)), contact=np.zeros(400, dtype=bool))
+    loop.run(gains, 400, delay=1, end_time=0.4, events=[], tick_states=tick_states)
+    loop.run(gains, 100, end_time=0.5, sink=OutputSink(np.arange(401, 500) / 1e3), events=[],
+             trace=[])
     return time.perf_counter() - start
 
 
