@@ -4,9 +4,11 @@ import math
 
 from impact_sim_ros.model.integrate.dense_output import OutputSink
 from impact_sim_ros.model.integrate.events import in_contact
+from impact_sim_ros.model.integrate.free_flight import propagate, transition
 from impact_sim_ros.model.integrate.integrator import (
     continuous_constants, EVENT_TIME_TOLERANCE, Integrator, sampled_constants)
-from impact_sim_ros.model.params import ControllerGains, PlantParams
+from impact_sim_ros.model.params import ControllerGains, InitialState, PlantParams
+from impact_sim_ros.model.plant import Plant
 from impact_sim_ros.model.restitution import restitution_coefficient
 import numpy as np
 import pytest
@@ -155,3 +157,35 @@ def test_advance_is_deterministic():
 def test_invalid_tolerances(rtol, atol):
     with pytest.raises(ValueError, match='rtol|atol'):
         Integrator(rtol=rtol, atol=atol)
+
+
+# Far from the wall (it is at 0): every tick is one exact free-flight interval.
+FREE_TICKS_START = InitialState(x1=-0.3, v1=0.5, x2=0.0, v2=0.0)
+
+
+def test_cached_transitions_are_the_transitions_themselves():
+    # A tick's interval t_k+1 - t_k takes a dozen values that the cache keeps: each tick must
+    # still be the exact transition over its own interval, to the bit.
+    plant = PlantParams(m1=1.0, k1=10.0, c1=0.2, m2=10.0, k2=300.0, c2=0.5, H=1e4, p=0.1)
+    ticks = Plant(plant, FREE_TICKS_START, 1000.0)
+    x = FREE_TICKS_START.as_tuple()
+    for k in range(300):
+        force = -5.0 - 0.01 * k
+        ticks.step(force)
+        tau = (k + 1) / 1000.0 - k / 1000.0
+        x = propagate(x, force, transition(10.0, 0.2, 1.0, 300.0, 0.5, 0.1, tau))
+        assert ticks.state == x, k
+    assert ticks.integrator.stats.free_intervals == 300
+
+
+def test_new_plant_parameters_do_not_reuse_the_old_transitions():
+    plant = PlantParams(m1=1.0, k1=10.0, c1=0.2, m2=10.0, k2=300.0, c2=0.5, H=1e4, p=0.1)
+    stiffer = plant.replace(k1=20.0, k2=310.0)
+    ticks = Plant(plant, FREE_TICKS_START, 1000.0)
+    for _ in range(100):
+        ticks.step(-5.0)
+    ticks.set_params(stiffer)
+    fresh = Plant(stiffer, FREE_TICKS_START, 1000.0)
+    fresh.state, fresh.tick = ticks.state, ticks.tick
+    for _ in range(100):
+        assert ticks.step(-5.0) == fresh.step(-5.0)

@@ -141,7 +141,12 @@ CONSTANTS = slice(6, 16)
 H_CONSTANT, P_CONSTANT = 14, 15  # StepConstants' H and p within io
 RTOL, ATOL, STEP_MEMORY, LAYER_STEP_MEMORY = 16, 17, 18, 19
 INFO = 20
-_IO = 32
+# The free flight's transitions of recent interval lengths (``_cached_transition``): the
+# constants they belong to, the next slot to fill, and per slot the length and the entries.
+TRANSITION_SLOTS, _SLOT = 16, 11
+CACHED_CONSTANTS, NEXT_SLOT, SLOTS = 32, 38, 39
+TRANSITION_CACHE = slice(CACHED_CONSTANTS, SLOTS + TRANSITION_SLOTS * _SLOT)
+_IO = TRANSITION_CACHE.stop
 # Failure codes; ``info`` holds the times and states their messages name.
 (OK, NOT_FINITE_AT_START, NOT_FINITE, NO_PROGRESS, BUDGET_SPENT, FREE_FLIGHT_TOO_STIFF,
  NO_TAYLOR_EXPANSION, NO_FINITE_DEPTH, STEP_UNDERFLOW) = range(9)
@@ -178,6 +183,48 @@ def _trace(trace, want_trace, t, x, contact):
 
 
 @njit
+def _same(a: float, b: float) -> bool:
+    """Whether ``a`` and ``b`` are the same float: signed zeros told apart, NaN never."""
+    return a == b and (a != 0.0 or math.copysign(1.0, a) == math.copysign(1.0, b))
+
+
+@njit
+def _cached_transition(memory, lin, tau):
+    """
+    Return ``transition(*lin, tau)``, from the cache in ``memory`` when it holds it.
+
+    The cache holds what ``transition`` returned for the very same inputs, so the entries are
+    the same bits, without the two matrix exponentials, which are most of a free-flight
+    tick's work: a sampled loop's ticks have a dozen distinct lengths (t_k+1 - t_k differs in
+    the last bits), a continuous run's free flight mostly the longest interval.
+    """
+    for i in range(6):
+        if not _same(memory[CACHED_CONSTANTS + i], lin[i]):
+            # Other constants (another plant): none of the cached transitions is theirs.
+            for j in range(6):
+                memory[CACHED_CONSTANTS + j] = lin[j]
+            for slot in range(TRANSITION_SLOTS):
+                memory[SLOTS + slot * _SLOT] = math.nan
+            memory[NEXT_SLOT] = 0.0
+            break
+    for slot in range(TRANSITION_SLOTS):
+        base = SLOTS + slot * _SLOT
+        if _same(memory[base], tau):
+            return (memory[base + 1], memory[base + 2], memory[base + 3], memory[base + 4],
+                    memory[base + 5], memory[base + 6], memory[base + 7], memory[base + 8],
+                    memory[base + 9], memory[base + 10])
+    K1, C1, inv_m1, k2, c2, inv_m2 = lin
+    entries = transition(K1, C1, inv_m1, k2, c2, inv_m2, tau)
+    slot = int(memory[NEXT_SLOT])
+    base = SLOTS + slot * _SLOT
+    memory[base] = tau
+    for j in range(10):
+        memory[base + 1 + j] = entries[j]
+    memory[NEXT_SLOT] = float((slot + 1) % TRANSITION_SLOTS)
+    return entries
+
+
+@njit
 def _free(x, t, t1, c, memory, counters, info, out, events, trace, want_trace):
     """Exact free flight from ``(t, x)`` until contact starts or ``t1``."""
     times, states, flags, filled = out
@@ -196,7 +243,7 @@ def _free(x, t, t1, c, memory, counters, info, out, events, trace, want_trace):
             return x, t, False
         tau = min(longest, t1 - t)
         to_end = tau == t1 - t
-        new = propagate(x, F0, transition(K1, C1, inv_m1, k2, c2, inv_m2, tau))
+        new = propagate(x, F0, _cached_transition(memory, lin, tau))
         if may_touch(x, new):
             expansion = taylor(x, F0, K1, C1, inv_m1, k2, c2, inv_m2)
             halvings = 0
@@ -700,6 +747,7 @@ class Integrator:
         # The next contact step (NaN: none yet) and the first w step as a fraction of the
         # layer, learnt from the last layer crossed.
         self._io[STEP_MEMORY], self._io[LAYER_STEP_MEMORY] = math.nan, 0.25
+        self._io[TRANSITION_CACHE] = math.nan  # empty, for no constants
         # The state the last call returned and the constants it was given (both in ``io``).
         self._state_out: Optional[State] = None
         self._constants_in = None
