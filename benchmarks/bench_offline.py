@@ -11,12 +11,16 @@ Offline benchmark: our integrator against SciPy's DOP853 with events, and the sa
 - case 1: the drift of V, which is constant in that case;
 - the cost of one 1 ms tick of sampled control, ``Plant.step`` (the compiled kernel's tick)
   called once per tick as the ROS plant node calls it, out of contact and in contact;
-- the wall time of a whole 20 s sampled simulation of case 3 at 1 kHz.
+- the wall time of a whole 20 s sampled simulation of case 3 at 1 kHz, and of a sweep's sampled
+  point (output at the ticks, delay 0 and 5) with the loop in the kernel (``Plant.run``) and,
+  timed in the same run, in Python (``Plant.step`` per tick, ``test/tick_loop.py``), and their
+  ratio.
 """
 
 import dataclasses
 import gc
 import math
+import os
 import statistics
 import sys
 import time
@@ -29,6 +33,7 @@ from impact_sim_ros.model.simulation import simulate
 import numpy as np
 import scipy_baseline
 
+TEST_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), 'test')
 DURATION = 20.0
 REPEATS = 5
 TICK_RATE = 1000.0
@@ -41,6 +46,8 @@ BASELINES = {
     'baseline_atol_default': (1e-10, None),
     'baseline_atol_1e-12': (1e-10, 1e-12),
 }
+# The loop delays [ticks] of the sampled sweep point's figures.
+SAMPLED_DELAYS = (0, 5)
 # Case 5 is in permanent contact well before this (MODEL.md: within about 1-2 s).
 CONTACT_TICKS_FROM = 2.0
 # Our tolerances, loosest first, for the comparison at equal accuracy: the loosest whose final
@@ -288,6 +295,40 @@ def run() -> Dict[str, float]:
         lambda: simulate(scenario, DURATION, control='sampled', sample_rate=TICK_RATE),
         repeats=3)
     figures['offline.sampled_case3_1khz_s'] = elapsed
+    figures.update(_sampled_point_figures())
+    return figures
+
+
+def _python_loop():
+    """Return the test helper ``tick_loop.python_loop``: the sampled loop of ``Plant.step``."""
+    if TEST_DIR not in sys.path:
+        sys.path.insert(0, TEST_DIR)
+    import tick_loop
+    return tick_loop.python_loop
+
+
+def _sampled_point_figures() -> Dict[str, float]:
+    """
+    Time a sweep's sampled point with the loop in the kernel and in Python (``Plant.step``).
+
+    Case 3, 20 s at 1 kHz with the output at the ticks (what ``sweeps.points`` simulates), at
+    each delay of ``SAMPLED_DELAYS``; both loops timed here, back to back.
+    """
+    figures: Dict[str, float] = {}
+    scenario = preset(3)
+    for delay in SAMPLED_DELAYS:
+        def point():
+            return simulate(scenario, DURATION, control='sampled', sample_rate=TICK_RATE,
+                            output_rate=TICK_RATE, delay=delay)
+
+        key = f'offline.sampled_point_delay{delay}_'
+        compiled, _ = _median_time(key + 'ms', point)
+        with _python_loop()():
+            python, _ = _median_time(key + 'python_loop_ms', point, repeats=3)
+        figures[key + 'ms'] = 1e3 * compiled
+        figures[key + 'fastest_ms'] = 1e3 * FASTEST[key + 'ms']
+        figures[key + 'python_loop_ms'] = 1e3 * python
+        figures[key + 'speedup_vs_python_loop'] = python / compiled
     return figures
 
 
