@@ -18,8 +18,9 @@ returning NaN.
 The loop is compiled (``jit.njit``): ``advance_kernel`` and its phases run as machine code
 with the state as float tuples; ``Integrator`` checks the input, holds the kernel's memory
 (the step size, the work counters) in small arrays and turns a failure code into an
-``IntegrationError`` with the same message as ever. ``NUMBA_DISABLE_JIT=1`` runs the same
-source as Python.
+``IntegrationError`` with the same message as ever. ``ticks_kernel`` runs all the ticks of a
+sampled loop in one call, each as ``advance`` runs one for ``Plant.step``, with the law (3) of
+``tick_law`` evaluated in between. ``NUMBA_DISABLE_JIT=1`` runs the same source as Python.
 """
 
 from dataclasses import dataclass
@@ -644,8 +645,9 @@ def ticks_kernel(io, counters, gains, rate, first_tick, end_time, delay, max_ste
     Returns
     -------
     (events, trace, ticks)
-        As ``advance_kernel``, and the ticks done: fewer than asked when a tick failed
-        (``counters[STATUS]``) or its force is not finite (``forces[ticks]``: not run).
+        As ``advance_kernel``, and the ticks done: fewer than asked when the next tick
+        failed (``counters[STATUS]``) or would hold a force that is not finite (then it is
+        not run: ``Plant.step`` refuses such a force).
 
     """
     events = [(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0) for _ in range(0)]
