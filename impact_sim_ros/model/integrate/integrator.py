@@ -18,8 +18,9 @@ returning NaN.
 The loop is compiled (``jit.njit``): ``advance_kernel`` and its phases run as machine code
 with the state as float tuples; ``Integrator`` checks the input, holds the kernel's memory
 (the step size, the work counters) in small arrays and turns a failure code into an
-``IntegrationError`` with the same message as ever. ``NUMBA_DISABLE_JIT=1`` runs the same
-source as Python.
+``IntegrationError`` with the same message as ever. ``ticks_kernel`` runs all the ticks of a
+sampled loop in one call, each as ``advance`` runs one for ``Plant.step``, with the law (3) of
+``tick_law`` evaluated in between. ``NUMBA_DISABLE_JIT=1`` runs the same source as Python.
 """
 
 from dataclasses import dataclass
@@ -38,6 +39,7 @@ from impact_sim_ros.model.integrate.free_flight import (
     expansion_state, first_contact, INTERVAL_PHASE, is_accurate, max_interval, propagate,
     taylor, transition)
 from impact_sim_ros.model.integrate.jit import njit
+from impact_sim_ros.model.integrate.tick_law import contact_force_at, control_law
 from impact_sim_ros.model.params import ControllerGains, PlantParams
 import numpy as np
 
@@ -137,9 +139,15 @@ _COUNTERS = 7
 STATE = slice(0, 4)
 T0, T1 = 4, 5
 CONSTANTS = slice(6, 16)
+H_CONSTANT, P_CONSTANT = 14, 15  # StepConstants' H and p within io
 RTOL, ATOL, STEP_MEMORY, LAYER_STEP_MEMORY = 16, 17, 18, 19
 INFO = 20
-_IO = 32
+# The free flight's transitions of recent interval lengths (``_cached_transition``): the
+# constants they belong to, the next slot to fill, and per slot the length and the entries.
+TRANSITION_SLOTS, _SLOT = 16, 11
+CACHED_CONSTANTS, NEXT_SLOT, SLOTS = 32, 38, 39
+TRANSITION_CACHE = slice(CACHED_CONSTANTS, SLOTS + TRANSITION_SLOTS * _SLOT)
+_IO = TRANSITION_CACHE.stop
 # Failure codes; ``info`` holds the times and states their messages name.
 (OK, NOT_FINITE_AT_START, NOT_FINITE, NO_PROGRESS, BUDGET_SPENT, FREE_FLIGHT_TOO_STIFF,
  NO_TAYLOR_EXPANSION, NO_FINITE_DEPTH, STEP_UNDERFLOW) = range(9)
@@ -176,6 +184,48 @@ def _trace(trace, want_trace, t, x, contact):
 
 
 @njit
+def _same(a: float, b: float) -> bool:
+    """Whether ``a`` and ``b`` are the same float: signed zeros told apart, NaN never."""
+    return a == b and (a != 0.0 or math.copysign(1.0, a) == math.copysign(1.0, b))
+
+
+@njit
+def _cached_transition(memory, lin, tau):
+    """
+    Return ``transition(*lin, tau)``, from the cache in ``memory`` when it holds it.
+
+    The cache holds what ``transition`` returned for the very same inputs, so the entries are
+    the same bits, without the two matrix exponentials, which are most of a free-flight
+    tick's work: a sampled loop's ticks have a dozen distinct lengths (t_k+1 - t_k differs in
+    the last bits), a continuous run's free flight mostly the longest interval.
+    """
+    for i in range(6):
+        if not _same(memory[CACHED_CONSTANTS + i], lin[i]):
+            # Other constants (another plant): none of the cached transitions is theirs.
+            for j in range(6):
+                memory[CACHED_CONSTANTS + j] = lin[j]
+            for slot in range(TRANSITION_SLOTS):
+                memory[SLOTS + slot * _SLOT] = math.nan
+            memory[NEXT_SLOT] = 0.0
+            break
+    for slot in range(TRANSITION_SLOTS):
+        base = SLOTS + slot * _SLOT
+        if _same(memory[base], tau):
+            return (memory[base + 1], memory[base + 2], memory[base + 3], memory[base + 4],
+                    memory[base + 5], memory[base + 6], memory[base + 7], memory[base + 8],
+                    memory[base + 9], memory[base + 10])
+    K1, C1, inv_m1, k2, c2, inv_m2 = lin
+    entries = transition(K1, C1, inv_m1, k2, c2, inv_m2, tau)
+    slot = int(memory[NEXT_SLOT])
+    base = SLOTS + slot * _SLOT
+    memory[base] = tau
+    for j in range(10):
+        memory[base + 1 + j] = entries[j]
+    memory[NEXT_SLOT] = float((slot + 1) % TRANSITION_SLOTS)
+    return entries
+
+
+@njit
 def _free(x, t, t1, c, memory, counters, info, out, events, trace, want_trace):
     """Exact free flight from ``(t, x)`` until contact starts or ``t1``."""
     times, states, flags, filled = out
@@ -194,7 +244,7 @@ def _free(x, t, t1, c, memory, counters, info, out, events, trace, want_trace):
             return x, t, False
         tau = min(longest, t1 - t)
         to_end = tau == t1 - t
-        new = propagate(x, F0, transition(K1, C1, inv_m1, k2, c2, inv_m2, tau))
+        new = propagate(x, F0, _cached_transition(memory, lin, tau))
         if may_touch(x, new):
             expansion = taylor(x, F0, K1, C1, inv_m1, k2, c2, inv_m2)
             halvings = 0
@@ -578,6 +628,61 @@ def advance_tick_kernel(io, counters, times, states, flags, filled):
 
 
 @njit
+def ticks_kernel(io, counters, gains, rate, first_tick, end_time, delay, max_steps, forces, laws,
+                 tick_states, tick_contact, times, states, flags, filled, want_trace):
+    """
+    Run the ticks of the digital loop (``MODEL.md``) as ``Plant.step`` runs them one by one.
+
+    Tick k (k = 0 .. len(forces) - 2, the plant's tick ``first_tick + k``) holds
+    ``forces[k]``, the law (3) with ``gains`` = (Kp, Kv, Kf, xd) at the state of tick
+    k - ``delay`` (``laws[k - delay]``; 0 while k < delay), over [tick / rate,
+    min((tick + 1) / rate, end_time)], with ``max_steps`` steps, from the state, contact flag,
+    constants and step-size memory in ``io`` and ``counters`` (see ``advance_kernel``). The
+    array of the laws is the delay's buffer. Each tick's end state and contact flag go to
+    ``tick_states`` and ``tick_contact`` (when they are not empty), the output samples as in
+    ``advance_kernel``. The last entries of ``laws`` and ``forces`` are those at the end state.
+
+    Returns
+    -------
+    (events, trace, ticks)
+        As ``advance_kernel``, and the ticks done: fewer than asked when the next tick
+        failed (``counters[STATUS]``) or would hold a force that is not finite (then it is
+        not run: ``Plant.step`` refuses such a force).
+
+    """
+    events = [(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0) for _ in range(0)]
+    trace = [(0.0, 0.0, 0.0, 0.0, 0.0, 0.0) for _ in range(0)]
+    out = (times, states, flags, filled)
+    ticks = len(forces) - 1
+    counters[STATUS] = OK
+    done = ticks
+    for k in range(ticks + 1):
+        x = (io[0], io[1], io[2], io[3])
+        fw = contact_force_at(x, counters[CONTACT] != 0, io[H_CONSTANT], io[P_CONSTANT])
+        laws[k] = control_law(x[0], x[1], fw, gains)
+        forces[k] = laws[k - delay] if k >= delay else 0.0
+        if k == ticks or not math.isfinite(forces[k]):
+            done = k
+            break
+        tick = first_tick + k
+        t1 = (tick + 1) / rate
+        io[CONSTANTS.start] = forces[k]
+        io[T0] = tick / rate
+        # Python's min(t1, end_time), as Plant.step takes it.
+        io[T1] = end_time if end_time < t1 else t1
+        counters[STEPS_LEFT] = max_steps
+        _advance(io, counters, out, events, trace, want_trace)
+        if counters[STATUS] != OK:
+            done = k
+            break
+        if len(tick_states):
+            tick_states[k, 0], tick_states[k, 1] = io[0], io[1]
+            tick_states[k, 2], tick_states[k, 3] = io[2], io[3]
+            tick_contact[k] = counters[CONTACT] != 0
+    return _rows(events, 7), _rows(trace, 6), done
+
+
+@njit
 def _advance(io, counters, out, events, trace, want_trace):
     x = (io[0], io[1], io[2], io[3])
     t, t1 = io[T0], io[T1]
@@ -644,6 +749,7 @@ class Integrator:
         # The next contact step (NaN: none yet) and the first w step as a fraction of the
         # layer, learnt from the last layer crossed.
         self._io[STEP_MEMORY], self._io[LAYER_STEP_MEMORY] = math.nan, 0.25
+        self._io[TRANSITION_CACHE] = math.nan  # empty, for no constants
         # The state the last call returned and the constants it was given (both in ``io``).
         self._state_out: Optional[State] = None
         self._constants_in = None
@@ -722,6 +828,57 @@ class Integrator:
         self._state_out = tuple(io[STATE].tolist())
         return self._state_out, bool(counters[CONTACT])
 
+    def advance_ticks(self, x: Sequence[float], contact: bool, c: StepConstants,
+                      gains: ControllerGains, rate: float, first_tick: int, end_time: float,
+                      delay: int, forces: np.ndarray, laws: np.ndarray,
+                      sink: Optional[OutputSink] = None,
+                      events: Optional[List[ContactEvent]] = None, trace: Optional[list] = None,
+                      tick_states=None) -> Tuple[State, bool, int]:
+        """
+        Run the digital loop's ticks in one kernel call (``ticks_kernel``), from ``(x, contact)``.
+
+        Each tick is what ``advance`` with ``F0`` = the held force does for ``Plant.step``, to
+        the bit: the law (3) of ``gains`` at each tick's state, held ``delay`` ticks later
+        (``laws``, ``forces``: one entry per tick and one for the end state, filled), over
+        tick ``first_tick + k`` of ``rate`` [Hz] cut at ``end_time`` [s], with the step-size
+        memory carried from tick to tick. ``tick_states``, if given, has ``states`` (ticks, 4)
+        and ``contact`` (ticks,) arrays that receive each tick's end; ``sink``, ``events`` and
+        ``trace`` (one array for all the ticks) as in ``advance``.
+
+        Returns
+        -------
+        (state, contact, ticks)
+            After the ticks done: all of them, or fewer when the next one's held force is not
+            finite (the caller's error to raise, as ``Plant.step`` raises it).
+
+        Raises
+        ------
+        IntegrationError
+            As ``advance``, for the tick that failed.
+
+        """
+        io, counters = self._io, self._counters
+        if x is not self._state_out:
+            io[STATE] = x
+        self._state_out = None
+        if c is not self._constants_in:
+            io[CONSTANTS] = c
+            self._constants_in = c
+        counters[CONTACT] = 1 if contact else 0
+        out = ((NO_TIMES, NO_STATES, NO_CONTACT, NO_FILLED) if sink is None else
+               (sink.times, sink.states, sink.contact, sink.progress))
+        ends = ((NO_STATES, NO_CONTACT) if tick_states is None else
+                (tick_states.states, tick_states.contact))
+        new_events, new_trace, done = ticks_kernel(
+            io, counters, (gains.Kp, gains.Kv, gains.Kf, gains.xd), float(rate), int(first_tick),
+            float(end_time), int(delay), self.max_steps, forces, laws, *ends, *out,
+            trace is not None)
+        self._add_output(new_events, new_trace, events, trace)
+        if counters[STATUS] != OK:
+            raise IntegrationError(self._message(int(counters[STATUS])))
+        self._state_out = tuple(io[STATE].tolist())
+        return self._state_out, bool(counters[CONTACT]), done
+
     def _advance_with_output(self, sink: Optional[OutputSink],
                              events: Optional[List[ContactEvent]],
                              trace: Optional[list]) -> None:
@@ -733,6 +890,12 @@ class Integrator:
             new_events, new_trace = advance_kernel(io, counters, sink.times, sink.states,
                                                    sink.contact, sink.progress,
                                                    trace is not None)
+        self._add_output(new_events, new_trace, events, trace)
+
+    @staticmethod
+    def _add_output(new_events: np.ndarray, new_trace: np.ndarray,
+                    events: Optional[List[ContactEvent]], trace: Optional[list]) -> None:
+        """Append a kernel call's event rows to ``events`` and its trace to ``trace``."""
         if len(new_events) and events is not None:
             events.extend(ContactEvent(t, entering == 1.0, CAUSES[int(cause)], (x1, v1, x2, v2))
                           for t, entering, cause, x1, v1, x2, v2 in new_events.tolist())
