@@ -164,6 +164,8 @@ def test_the_plant_runs_d_states_ahead_of_the_controller():
     # Tick 3 needs the answer to state 0: the plant waits, with states 0-3 unanswered.
     assert rule.held(3 * TICK) is None and rule.awaited_ns == 0
     assert rule.waiting() == ['state 0', 'state 1', 'state 2', 'state 3']
+    # What went out before a given state (a resume re-sends only those, not what it sends).
+    assert rule.waiting(before=2) == ['state 0', 'state 1']
     assert rule.offer(Command(0, 2.0)) and rule.waiting() == ['state 1', 'state 2', 'state 3']
     # An answer that comes before its tick needs it is kept for that tick.
     assert rule.offer(Command(TICK, 3.0))

@@ -208,9 +208,14 @@ class LockstepAnswers(Generic[Payload]):
             return None
         return self.stamps[needed]
 
-    def waiting(self) -> List[Payload]:
-        """Return the messages of the states published and not answered, oldest first."""
-        return [self.payloads[tick] for tick in range(self.answered, self.published)]
+    def waiting(self, before: Optional[int] = None) -> List[Payload]:
+        """
+        Return the messages of the states published and not answered, oldest first.
+
+        ``before``: only those among the first ``before`` states published since the restart.
+        """
+        last = self.published if before is None else min(before, self.published)
+        return [self.payloads[tick] for tick in range(self.answered, last)]
 
     def publish(self, stamp_ns: int, payload: Payload) -> None:
         """Note that the state of the next tick went out, stamped ``stamp_ns``."""

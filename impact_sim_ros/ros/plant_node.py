@@ -358,17 +358,20 @@ class PlantNode(DeclaredTypes, Node):
         """
         Lockstep: publish the current state unless it went out, then step what the plant holds.
 
-        ``resend``: if the plant then still waits for an answer, send the states waiting for
-        one again (after a pause or a finish: a controller may have missed them, or answered
-        them to a finished plant, which ignored the answers).
+        ``resend``: if the plant then still waits for an answer, send the states that went out
+        before this call and wait for one again (after a pause or a finish: a controller may
+        have missed them, or answered them to a finished plant, which ignored the answers).
+        Not the states this call sent: after a reset while paused the initial state would go
+        out twice.
         """
         if self.paused or self.failure is not None:
             return
+        sent_before = self.answers.published
         if self.answers.newest_ns != self.plant.stamp_ns:
             self._publish_state()
         self._lockstep_ticks()
-        if resend and not self.finished and self.answers.awaited_ns is not None:
-            self._resend_waiting()
+        if resend and not self.finished and self.answers.awaited_ns is not None and sent_before:
+            self._resend_waiting(sent_before)
 
     def _lockstep_ticks(self) -> None:
         """Lockstep: step every tick whose force the plant holds (``LockstepAnswers``)."""
@@ -387,12 +390,16 @@ class PlantNode(DeclaredTypes, Node):
             self.answers.stepped()
             self._publish_state()
 
-    def _resend_waiting(self) -> None:
-        """Lockstep: send the states that wait for an answer again (a controller missed them)."""
+    def _resend_waiting(self, before: Optional[int] = None) -> None:
+        """
+        Lockstep: send the states that wait for an answer again (a controller missed them).
+
+        ``before``: only those of the first ``before`` states published since the restart.
+        """
         clock = ClockMessage()
         clock.clock = stamp_from_ns(self.plant.stamp_ns)
         self.clock_publisher.publish(clock)
-        for message in self.answers.waiting():
+        for message in self.answers.waiting(before):
             self.state_publisher.publish(message)
         self.pending_since = time.monotonic()
 
