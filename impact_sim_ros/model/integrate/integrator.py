@@ -765,6 +765,18 @@ class Integrator:
         """Forget the step-size memory, so that a rerun repeats the same steps."""
         self._io[STEP_MEMORY] = math.nan
 
+    def _load(self, x: Sequence[float], c: StepConstants) -> None:
+        """Put the state and the constants of a call into ``io``, unless they are there."""
+        # A tick goes on from the state and with the constants of the last call: those are in
+        # ``io`` already (each write from Python costs as much as the free flight itself).
+        io = self._io
+        if x is not self._state_out:
+            io[STATE] = x
+        self._state_out = None
+        if c is not self._constants_in:
+            io[CONSTANTS] = c
+            self._constants_in = c
+
     def advance(self, x: Sequence[float], contact: bool, t0: float, t1: float,
                 c: StepConstants, sink: Optional[OutputSink] = None,
                 events: Optional[List[ContactEvent]] = None,
@@ -806,14 +818,7 @@ class Integrator:
 
         """
         io, counters = self._io, self._counters
-        # A tick goes on from the state and with the constants of the last call: those are in
-        # ``io`` already (each write from Python costs as much as the free flight itself).
-        if x is not self._state_out:
-            io[STATE] = x
-        self._state_out = None
-        if c is not self._constants_in:
-            io[CONSTANTS] = c
-            self._constants_in = c
+        self._load(x, c)
         io[CONSTANTS.start] = c[0] if F0 is None else F0
         io[T0] = t0
         io[T1] = t1
@@ -858,12 +863,7 @@ class Integrator:
 
         """
         io, counters = self._io, self._counters
-        if x is not self._state_out:
-            io[STATE] = x
-        self._state_out = None
-        if c is not self._constants_in:
-            io[CONSTANTS] = c
-            self._constants_in = c
+        self._load(x, c)
         counters[CONTACT] = 1 if contact else 0
         out = ((NO_TIMES, NO_STATES, NO_CONTACT, NO_FILLED) if sink is None else
                (sink.times, sink.states, sink.contact, sink.progress))
