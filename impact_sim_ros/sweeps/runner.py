@@ -163,7 +163,12 @@ class BatchRunner:
         finished: Dict[int, Batch] = {}
         next_submit = next_yield = 0
         # Not distributed.wait: it needs a default client, and ours is not the default one.
-        self._completed = as_completed(loop=self.client.loop)
+        # The results come with the futures, fetched in the client's loop thread: the main
+        # thread then only waits on as_completed's condition. A Ctrl-C inside distributed's
+        # sync() (future.result()) before its own future existed made its cancel callback
+        # fail with a NameError traceback on stderr.
+        self._completed = as_completed(loop=self.client.loop, with_results=True,
+                                       raise_errors=False)
         try:
             while next_yield < total:
                 while (next_submit < total and len(in_flight) < self.max_in_flight
@@ -171,12 +176,11 @@ class BatchRunner:
                     stop = next_submit + self.sizer.size(total - next_submit)
                     self._submit(in_flight, next_submit, stop, 1)
                     next_submit = stop
-                future = next(self._completed)
+                future, batch = next(self._completed)
                 start, stop, attempt = in_flight.pop(future)
                 if future.status != 'finished':
                     self._failed(future, start, stop, attempt, in_flight)
                     continue
-                batch = future.result()
                 self.sizer.observe(batch)
                 finished[start] = batch
                 if self.on_finished is not None:
