@@ -27,7 +27,8 @@ answering the state of tick k - d (f = 0 while k < d); the controller then answe
 (``answer_every_state``), as the plant, d states ahead, needs.
 
 ``view:=true`` also starts the scene node (``/plant/markers``, ``/plant/energy`` for RViz or
-Foxglove; it takes the plant's and the controller's parameters from the nodes). The recorder
+Foxglove; it takes the plant's and the controller's parameters from the nodes; in realtime its
+threads run with SCHED_IDLE, taking only CPU the loop leaves). The recorder
 here records the loop's topics only: ``impact-sim run --scene`` records the scene's too.
 """
 
@@ -106,8 +107,11 @@ def generate_launch_description():
         package=PACKAGE, executable='controller', name='controller', output='screen',
         parameters=[params_file, {
             'answer_every_state': ParameterValue(every_state, value_type=bool)}])
-    # The params file may hold a scene section (display_rate, force_scale).
+    # The params file may hold a scene section (display_rate, force_scale). SCHED_IDLE only
+    # in realtime: a lockstep loop may leave no CPU spare, and must still show every frame.
+    idle = PythonExpression(['"true" if "', mode, '" == "realtime" else "false"'])
     scene = Node(
         package=PACKAGE, executable='scene', name='scene', output='screen',
-        parameters=[params_file], condition=IfCondition(view))
+        parameters=[params_file, {'idle_scheduling': ParameterValue(idle, value_type=bool)}],
+        condition=IfCondition(view))
     return LaunchDescription([*arguments, recorder, plant, controller, scene])

@@ -150,6 +150,18 @@ class NodeProcess(Child):
                 f'{" ".join(self.argv)}\n--- log ---\n{self.log()}')
 
 
+def thread_scheduling(pid: int) -> Dict[int, tuple]:
+    """Return {thread id: (scheduling policy, nice value)} of every thread of process ``pid``."""
+    found = {}
+    for name in os.listdir(f'/proc/{pid}/task'):
+        try:
+            found[int(name)] = (os.sched_getscheduler(int(name)),
+                                os.getpriority(os.PRIO_PROCESS, int(name)))
+        except (ProcessLookupError, OSError):
+            pass  # the thread ended meanwhile
+    return found
+
+
 # The probe's subscriptions hold this many messages: 20 s of a 1 kHz stream. The probe takes
 # one message per spin in Python, and a loaded machine (CI beside other work) starves it for
 # seconds: with the loop's own depth (1000) the reader's history then overflowed and the

@@ -482,3 +482,14 @@ def test_graph_period_is_checked_when_set(ros):
     assert not refused.successful
     assert ros.set_parameter(client, 'graph_period', 0.25).successful
     assert ros.get_parameter(client, 'graph_period') == 0.25
+
+
+@pytest.mark.parametrize('extra, policy', [
+    ((), os.SCHED_IDLE),
+    (('-p', 'idle_scheduling:=false'), os.SCHED_OTHER),
+])
+def test_every_thread_of_the_bridge_yields_to_the_loop(ros, extra, policy):
+    bridge = start_bridge(ros, 0, *extra)  # ready: its WebSocket server's threads run
+    threads = ros_helpers.thread_scheduling(bridge.pid)
+    assert len(threads) > 3
+    assert {scheduling[0] for scheduling in threads.values()} == {policy}, threads

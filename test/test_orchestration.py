@@ -16,7 +16,8 @@ from impact_sim_ros.cli.replay import replay_options
 from impact_sim_ros.cli.run import run_options
 from impact_sim_ros.errors import CommandError
 from impact_sim_ros.orchestration.closed_loop import (
-    CONTROLLER_ENDPOINTS, Endpoint, missing_endpoints, PLANT_ENDPOINTS, UNKNOWN_NODE)
+    CONTROLLER_ENDPOINTS, Endpoint, loop_processes, missing_endpoints, PLANT_ENDPOINTS,
+    UNKNOWN_NODE)
 from impact_sim_ros.orchestration.processes import Child, cpu_seconds, stop_children
 from impact_sim_ros.orchestration.replay import _checked, DEFAULT_WINDOW
 from impact_sim_ros.signals import ignore, StopSignals
@@ -232,6 +233,16 @@ def test_run_options_are_the_arguments():
         'here', 2.0, 'realtime', 500.0)
     assert (options.realtime_priority, options.max_command_delay, options.verbose) == (
         0, None, True)
+
+
+@pytest.mark.parametrize('mode, idle', [('realtime', 'true'), ('lockstep', 'false')])
+def test_the_scene_yields_the_cpu_only_in_realtime(mode, idle):
+    # A lockstep loop may leave no CPU spare, and its recording must have every frame.
+    args = build_parser().parse_args(['run', '--case', '3', '--mode', mode, '--scene'])
+    options = run_options(args)
+    processes = loop_processes(options, options.scenario, '/nowhere/params.yaml')
+    scene = next(process for process in processes if process.name == 'scene')
+    assert f'idle_scheduling:={idle}' in scene.ros_arguments
 
 
 def test_replay_options_and_their_defaults():

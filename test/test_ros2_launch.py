@@ -297,17 +297,20 @@ def test_launch_testing_test_of_the_launch_file(tmp_path, mode):
     assert log.states.t[-1] >= 1.0
 
 
-def test_view_starts_the_scene_beside_the_loop(ros, tmp_path):
+@pytest.mark.parametrize('mode, idle', [('realtime', True), ('lockstep', False)])
+def test_view_starts_the_scene_beside_the_loop(ros, tmp_path, mode, idle):
     from impact_sim_ros.contract import MARKERS_TOPIC
     from visualization_msgs.msg import MarkerArray
 
     markers = ros.record(MarkerArray, MARKERS_TOPIC, qos=100)
-    launch = Launch(str(tmp_path), ['mode:=realtime', 'record:=false', 'view:=true',
+    launch = Launch(str(tmp_path), [f'mode:={mode}', 'record:=false', 'view:=true',
                                     f'params_file:={config_file(5)}'])
     ros.processes.append(launch)
     ros.wait_until(lambda: len(markers) >= 3, START_TIMEOUT, 'three frames of the scene')
     set_point = {marker.ns: marker for marker in markers.messages[-1].message.markers}
     assert set_point['set_point'].pose.position.x == 0.3  # case 5's xd, from /controller
+    # SCHED_IDLE only in realtime: a lockstep scene must show every frame.
+    assert ros.get_parameter(ros.parameter_client('/scene'), 'idle_scheduling') is idle
     launch.ctrl_c()
     code = launch.stop()
     problems = stop_problems(launch, code)

@@ -1,14 +1,16 @@
 """
 The scene node as a process beside the closed loop (see ros_helpers.py).
 
-It follows the loop's parameters, refuses bad ones with the rule, and shows nothing before the
-nodes it follows have answered.
+It follows the loop's parameters, refuses bad ones with the rule, shows nothing before the
+nodes it follows have answered, and runs every thread with SCHED_IDLE unless told not to.
 """
 
-from impact_sim_ros.contract import ENERGY_FIELDS, ENERGY_TOPIC, MARKERS_TOPIC
+import os
+
+from impact_sim_ros.contract import ENERGY_FIELDS, ENERGY_TOPIC, MARKERS_TOPIC, STATE_TOPIC
 from impact_sim_ros.orchestration.closed_loop import missing_endpoints, SCENE_ENDPOINTS
 import pytest
-from ros_helpers import config_file, start_closed_loop
+from ros_helpers import config_file, start_closed_loop, thread_scheduling
 from std_msgs.msg import Float64MultiArray
 from visualization_msgs.msg import MarkerArray
 
@@ -75,3 +77,20 @@ def test_a_bad_start_parameter_ends_the_scene_with_one_line(ros):
     ros.wait_until(lambda: not scene.alive(), 20.0, 'the scene to exit')
     assert scene.process.returncode == 1
     assert 'scene: error: force_scale = -1.0 must be > 0' in scene.log()
+
+
+@pytest.mark.parametrize('arguments, expected', [
+    ((), {os.SCHED_IDLE}),
+    (('-p', 'idle_scheduling:=false'), {(os.SCHED_OTHER, 10)}),
+])
+def test_every_thread_of_the_scene_yields_to_the_loop(ros, arguments, expected):
+    scene = ros.start('scene', ['--ros-args', *arguments])
+    # Its state subscription is made after the scheduling is set.
+    ros.wait_until(lambda: ros.node.count_subscribers(STATE_TOPIC) >= 1, 20.0,
+                   "the scene's state subscription")
+    threads = thread_scheduling(scene.pid)
+    assert len(threads) > 3  # the middleware's threads too
+    if expected == {os.SCHED_IDLE}:  # a nice value does not count there
+        assert {policy for policy, _ in threads.values()} == expected, threads
+    else:
+        assert set(threads.values()) == expected, threads

@@ -115,8 +115,10 @@ def loop_processes(args, scenario, params_path: str) -> List[Process]:
         ros_arguments(params_path, {'output': recording, **recorded}), RECORDER_ENDPOINTS)
     before_plant: List[Process] = [recorder]
     if scene:
-        # The plant's and the controller's parameters come from the nodes themselves.
-        before_plant.append(Process('scene', 'scene', ros_arguments(params_path, {}),
+        # The plant's and the controller's parameters come from the nodes themselves. SCHED_IDLE
+        # only in realtime: a lockstep loop may leave no CPU spare, and must show every frame.
+        scene_parameters = {'idle_scheduling': args.mode == 'realtime'}
+        before_plant.append(Process('scene', 'scene', ros_arguments(params_path, scene_parameters),
                                     SCENE_ENDPOINTS))
     controller = Process(
         'controller', 'controller',

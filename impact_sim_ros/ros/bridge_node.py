@@ -44,7 +44,8 @@ from impact_sim_ros.ros.bridge_channels import (
 from impact_sim_ros.ros.messages import INTERFACE_KINDS, message_class, qos_profile
 from impact_sim_ros.ros.parameters import (
     declare, DeclaredTypes, ParameterSpec, validate_change)
-from impact_sim_ros.ros.support import diagnostics, PolledGroup, spin_node, take_waiting
+from impact_sim_ros.ros.support import (
+    diagnostics, idle_scheduling, PolledGroup, spin_node, take_waiting)
 from rclpy.clock import Clock, ClockType
 from rclpy.exceptions import InvalidHandle
 from rclpy.node import Node
@@ -68,6 +69,10 @@ SPECS = (
                   rule='> 0', read_only=True),
     ParameterSpec('graph_period', 0.5, 'how often the ROS graph is read for new topics', 's',
                   rule='> 0'),
+    ParameterSpec('idle_scheduling', True,
+                  'run every thread with SCHED_IDLE: the bridge takes only CPU that no other '
+                  'process wants, and drops what it cannot forward (false: normal scheduling)',
+                  rule=None, read_only=True),
 )
 SPEC_BY_NAME = {spec.name: spec for spec in SPECS}
 # Wall-clock periods [s].
@@ -128,6 +133,10 @@ class BridgeNode(DeclaredTypes, Node):
     def __init__(self, **kwargs):
         super().__init__(NODE_NAME, **kwargs)
         values = declare(self, SPECS)
+        if values['idle_scheduling']:
+            refused = idle_scheduling()  # before the server's threads start: they inherit it
+            if refused:
+                self.get_logger().warn(f'idle_scheduling not granted: {refused}')
         self.host = check_host(values['host'])
         self.depth = values['queue_depth']
         self.table = ChannelTable(values['topic_whitelist'], definition=_available)

@@ -13,8 +13,9 @@ The 1 kHz loop pays nothing for it. The state subscription is serialized (``raw`
 (``contract.SCENE_STATE_QOS``: the plant's writer never waits for it) and taken every
 ``POLL_PERIOD`` s by a thread of its own (``support.take_waiting``, outside the executor);
 of the states taken only the stamp is read from the bytes, and only a state that is shown is
-deserialized. The process runs at nice ``NICENESS``. ``benchmarks/bench_scene.py`` measures
-the plant's period and command delay with and without this node.
+deserialized. Every thread of the process runs with SCHED_IDLE (``idle_scheduling``; at nice
+``NICENESS`` without it). ``benchmarks/bench_scene.py`` and ``bench_view.py`` measure the
+plant's period and command delay with and without this node.
 
 Parameters. The plant's physics (m1 ... p) and the controller's gains (Kp ... xd) are the
 node's own parameters, which follow ``plant_node`` and ``controller_node`` (through their
@@ -44,7 +45,8 @@ from impact_sim_ros.ros.messages import parse_state, qos_profile, stamp_from_ns,
 from impact_sim_ros.ros.parameters import declare, DeclaredTypes, ParameterSpec, validate_change
 from impact_sim_ros.ros.plant_parameters import PHYSICS
 from impact_sim_ros.ros.remote_parameters import RemoteParameters
-from impact_sim_ros.ros.support import LoopThread, PolledGroup, spin_node, take_waiting
+from impact_sim_ros.ros.support import (
+    idle_scheduling, LoopThread, PolledGroup, spin_node, take_waiting)
 from rcl_interfaces.msg import ParameterEvent
 from rclpy.exceptions import InvalidHandle
 from rclpy.node import Node
@@ -66,6 +68,10 @@ VIEW = (
     ParameterSpec('controller_node', '/controller',
                   'the node whose Kp, Kv, Kf, xd these parameters follow (empty: none, as '
                   'set)', '', '', None, read_only=True),
+    ParameterSpec('idle_scheduling', True,
+                  'run every thread with SCHED_IDLE, taking only CPU that no other process '
+                  'wants (false: nice 10, so that a lockstep run, which leaves no CPU spare on '
+                  'a busy machine, still shows every frame)', '', '', None, read_only=True),
 )
 SPECS = {spec.name: spec for spec in PHYSICS + GAINS + VIEW}
 PLANT_NAMES = tuple(spec.name for spec in PHYSICS)
@@ -148,6 +154,11 @@ class SceneNode(DeclaredTypes, Node):
         reason = _check(values)
         if reason:
             raise ParameterError(reason)
+        if values['idle_scheduling']:
+            refused = idle_scheduling()  # before the polling thread starts: it inherits it
+            if refused:
+                self.get_logger().warn(
+                    f'idle_scheduling not granted, running at nice {NICENESS}: {refused}')
         self.plant, self.gains, self.rest = _model(values)
         self.force_scale = values['force_scale']
         self.clock = FrameClock(values['display_rate'])
@@ -299,15 +310,19 @@ class StatePolling(LoopThread):
 
 def lower_priority() -> None:
     """
-    Run this thread, and every thread it starts from now on, at ``NICENESS`` (or nicer).
+    Run every thread of the process, and every thread it starts from now on, at ``NICENESS``.
 
     On Linux a nice value is a thread's, inherited by the threads it creates: called before
-    ``rclpy.init``, it covers the middleware's threads too.
+    ``rclpy.init``, it covers the middleware's threads too, and those that importing NumPy
+    started (OpenBLAS's) are set one by one.
     """
-    try:
-        os.setpriority(os.PRIO_PROCESS, 0, max(os.getpriority(os.PRIO_PROCESS, 0), NICENESS))
-    except OSError:
-        pass  # not allowed to change it: the node runs at the priority it was given
+    for name in os.listdir('/proc/self/task'):
+        try:
+            thread = int(name)
+            os.setpriority(os.PRIO_PROCESS, thread,
+                           max(os.getpriority(os.PRIO_PROCESS, thread), NICENESS))
+        except OSError:
+            pass  # ended meanwhile, or not allowed: it runs at the priority it was given
 
 
 def _never_called(data):

@@ -262,16 +262,38 @@ def prepare_realtime(node: Node, priority: int) -> int:
 
 
 def _fifo_all_threads(priority: int) -> Optional[str]:
+    refused = _schedule_all_threads(os.SCHED_FIFO, priority)
+    if refused:
+        return (f'SCHED_FIFO priority {priority}: {refused} (needs root, CAP_SYS_NICE or an '
+                'rtprio limit: ulimit -r)')
+    return None
+
+
+def idle_scheduling() -> Optional[str]:
+    """
+    Run every thread of the process with SCHED_IDLE, as ``chrt -i -a`` would; return why not.
+
+    A viewer of the loop (the scene node, the bridge) takes so only the CPU that no ordinary
+    thread wants. Nice 10 was not enough beside a realtime loop of normal scheduling: a nice
+    thread that runs keeps its slice, and the plant's timer thread waits behind it
+    (``benchmarks/bench_view.py``), while any ordinary thread that wakes preempts an idle
+    one at once. The threads started later inherit it from their creator.
+    """
+    refused = _schedule_all_threads(os.SCHED_IDLE, 0)
+    return f'SCHED_IDLE: {refused}' if refused else None
+
+
+def _schedule_all_threads(policy: int, priority: int) -> Optional[str]:
+    """Give every thread of the process ``policy`` at ``priority``; return why not, or None."""
     try:
         threads = [int(name) for name in os.listdir('/proc/self/task')]
     except OSError:
         threads = [0]
     for thread in threads:
         try:
-            os.sched_setscheduler(thread, os.SCHED_FIFO, os.sched_param(priority))
+            os.sched_setscheduler(thread, policy, os.sched_param(priority))
         except ProcessLookupError:
             pass  # the thread ended meanwhile
         except OSError as error:
-            return (f'SCHED_FIFO priority {priority}: {error.strerror or error} (needs root, '
-                    'CAP_SYS_NICE or an rtprio limit: ulimit -r)')
+            return str(error.strerror or error)
     return None
