@@ -3,7 +3,10 @@ View benchmark: what watching the loop live costs the 1 kHz realtime loop, and t
 
 ``run()`` returns figures named ``view.*``, all from one run of ``impact-sim run --case 3
 --mode realtime --duration DURATION`` per scenario (recorder, plant, controller as processes,
-exactly what a user starts), ``ROUNDS`` times in this order, interleaved:
+exactly what a user starts), ``ROUNDS`` times in this order, interleaved, once with the loop's
+normal scheduling and once with the plant and the controller at SCHED_FIFO (``fifo``:
+``--realtime-priority 80``, as a realtime measurement is run); the view's processes run as
+``impact-sim run`` starts them in both (SCHED_IDLE: ``idle_scheduling``):
 
 - ``none``: the baseline, no view;
 - ``view``: ``--view``, the ``scene`` node and the Foxglove bridge beside the loop, the
@@ -24,12 +27,13 @@ scene node), with the client
 
 Each figure is the median over the rounds. Ratios: each round's figure against the baseline of
 the same round, their median: ``view.<scenario>.period_p99_ms_ratio``,
-``.command_delay_p99_ms_ratio`` and ``.plant_cpu_share_ratio``. The target is no change beyond
-noise: ``view.noise.<figure>_ratio_band`` is how far the baseline itself moved between rounds
-(largest over smallest, at least 1.1), and ``view.<scenario>.<figure>_within_noise`` is 1 when
-the ratio is within it. The load average before each run is reported
+``.command_delay_p99_ms_ratio`` and ``.plant_cpu_share_ratio`` (and ``.late_ticks_ratio``,
+reported only). The FIFO figures are named ``view.fifo.<scenario>.*``. The target is no change
+beyond noise: ``view.noise.<figure>_ratio_band`` is how far the baseline itself moved between
+rounds (largest over smallest, at least 1.1), and ``view.<scenario>.<figure>_within_noise`` is
+1 when the ratio is within it. The load average before each run is reported
 (``view.<scenario>.load_1min``): the 2 cores may be shared. Run alone with
-``.venv/bin/python benchmarks/run_all.py --only view`` (about 3 minutes).
+``.venv/bin/python benchmarks/run_all.py --only view`` (about 7 minutes).
 """
 
 import json
@@ -48,10 +52,17 @@ TESTS = os.path.join(ROOT, 'test')
 DURATION = 15.0
 RUN_TIMEOUT = 120.0
 SCENARIOS = ('none', 'view', 'client')
+# The loop's scheduling: normal, and SCHED_FIFO at FIFO_PRIORITY for the plant and the
+# controller (``--realtime-priority``), as a realtime measurement is run. The view's processes
+# keep normal scheduling in both.
+SCHEDULINGS = ('normal', 'fifo')
+FIFO_PRIORITY = 80
 # Each scenario this often, interleaved (none, view, client, none, ...): the load of a shared
 # machine drifts, and the ratios are taken within a round.
-ROUNDS = 2
+ROUNDS = 3
 RATIO_FIGURES = ('period_p99_ms', 'command_delay_p99_ms', 'plant_cpu_share')
+# Reported as ratios too, but not a target of the issue: a count of a few hundred in 15 s.
+REPORTED_RATIOS = ('late_ticks',)
 SCENE_TOPICS = ('/plant/markers', '/plant/energy')
 CPU_SAMPLE_PERIOD = 0.2
 # The smallest noise band of a ratio: 10 % either way.
@@ -98,7 +109,8 @@ class CpuWatch(threading.Thread):
         return (self.last[1] - self.first[1]) / (self.last[0] - self.first[0])
 
 
-def scenario(folder: str, name: str, round_: int) -> Dict[str, float]:
+def scenario(folder: str, name: str, round_: int, scheduling: str = 'normal'
+             ) -> Dict[str, float]:
     """Measure the scenario ``name`` (one of ``SCENARIOS``) once; return its figures."""
     from bench_realtime import _environment, _impact_sim, _plant_diagnostics
     import numpy as np
@@ -106,10 +118,12 @@ def scenario(folder: str, name: str, round_: int) -> Dict[str, float]:
     from impact_sim_ros.bag.reader import read_log
 
     view = name in ('view', 'client')
-    out = os.path.join(folder, f'{name}-{round_}')
+    out = os.path.join(folder, f'{scheduling}-{name}-{round_}')
     port = _free_port()
     command = [_impact_sim(), 'run', '--case', '3', '--mode', 'realtime', '--duration',
                repr(DURATION), '--out', out, '--verbose']
+    if scheduling == 'fifo':
+        command += ['--realtime-priority', str(FIFO_PRIORITY)]
     if view:
         command += ['--view', '--view-port', str(port)]
     env = _environment()
@@ -195,46 +209,62 @@ def scenario(folder: str, name: str, round_: int) -> Dict[str, float]:
 
 
 def run() -> Dict[str, float]:
-    """Measure every scenario ``ROUNDS`` times, interleaved (about 3 minutes)."""
-    import numpy as np
-
+    """Measure every scenario ``ROUNDS`` times per scheduling, interleaved (about 6 minutes)."""
     if HERE not in sys.path:
         sys.path.insert(0, HERE)
     figures: Dict[str, float] = {'view.rounds': ROUNDS}
-    # rounds[r][name]: the figures of scenario name in round r.
-    rounds: List[Dict[str, Dict[str, float]]] = [{} for _ in range(ROUNDS)]
     with tempfile.TemporaryDirectory(prefix='bench_view-') as folder:
-        for round_ in range(ROUNDS):
-            for name in SCENARIOS:
-                try:
-                    rounds[round_][name] = scenario(folder, name, round_)
-                except Exception as error:  # noqa: B902 - a failed run is reported, not fatal
-                    print(f'bench_view: {name} (round {round_ + 1}) failed: '
-                          f'{type(error).__name__}: {error}', file=sys.stderr)
-                    figures[f'view.{name}.failed'] = figures.get(f'view.{name}.failed', 0) + 1
+        for scheduling in SCHEDULINGS:
+            prefix = 'view.' if scheduling == 'normal' else f'view.{scheduling}.'
+            figures.update(_summary(prefix, _rounds(folder, scheduling, prefix, figures)))
+    return figures
+
+
+def _rounds(folder: str, scheduling: str, prefix: str, figures: Dict[str, float]
+            ) -> List[Dict[str, Dict[str, float]]]:
+    """Return rounds[r][name], the figures of scenario ``name`` in round r; count failures."""
+    rounds: List[Dict[str, Dict[str, float]]] = [{} for _ in range(ROUNDS)]
+    for round_ in range(ROUNDS):
+        for name in SCENARIOS:
+            try:
+                rounds[round_][name] = scenario(folder, name, round_, scheduling)
+            except Exception as error:  # noqa: B902 - a failed run is reported, not fatal
+                print(f'bench_view: {name} ({scheduling}, round {round_ + 1}) failed: '
+                      f'{type(error).__name__}: {error}', file=sys.stderr)
+                failed = f'{prefix}{name}.failed'
+                figures[failed] = figures.get(failed, 0) + 1
+    return rounds
+
+
+def _summary(prefix: str, rounds: List[Dict[str, Dict[str, float]]]) -> Dict[str, float]:
+    """Return the medians, the ratios to the same round's baseline and the noise band."""
+    import numpy as np
+
+    figures: Dict[str, float] = {}
     for name in SCENARIOS:
         measured = [result[name] for result in rounds if name in result]
         for metric in sorted({metric for result in measured for metric in result}):
             values = [result[metric] for result in measured if metric in result]
-            figures[f'view.{name}.{metric}'] = float(np.median(values))
-    for figure in RATIO_FIGURES:
+            figures[f'{prefix}{name}.{metric}'] = float(np.median(values))
+    for figure in RATIO_FIGURES + REPORTED_RATIOS:
         # Each round's figure against the baseline of the same round, then the median.
         for name in SCENARIOS[1:]:
             ratios = [result[name][figure] / result['none'][figure] for result in rounds
                       if figure in result.get(name, {}) and result.get('none', {}).get(figure)]
             if ratios:
-                figures[f'view.{name}.{figure}_ratio'] = float(np.median(ratios))
+                figures[f'{prefix}{name}.{figure}_ratio'] = float(np.median(ratios))
+    for figure in RATIO_FIGURES:
         # The noise band: how far the baseline moved between rounds (at least NOISE_FLOOR).
         baselines = [result['none'][figure] for result in rounds
                      if result.get('none', {}).get(figure)]
         if len(baselines) > 1:
             spread = max(baselines) / min(baselines)
             noise = max(spread, 1.0 + NOISE_FLOOR)
-            figures[f'view.noise.{figure}_ratio_band'] = noise
+            figures[f'{prefix}noise.{figure}_ratio_band'] = noise
             for name in SCENARIOS[1:]:
-                ratio = figures.get(f'view.{name}.{figure}_ratio')
+                ratio = figures.get(f'{prefix}{name}.{figure}_ratio')
                 if ratio is not None:
-                    figures[f'view.{name}.{figure}_within_noise'] = int(ratio <= noise)
+                    figures[f'{prefix}{name}.{figure}_within_noise'] = int(ratio <= noise)
     return figures
 
 
