@@ -301,6 +301,16 @@ def test_delay_zero_is_todays_sampled_simulation_bit_for_bit():
     assert before.contact_intervals == after.contact_intervals
 
 
+@pytest.mark.parametrize('delay, low, high', [
+    (0, 2e-3, 4e-3), (1, 2e-3, 4e-3), (5, 2e-3, 4e-3), (100, 1e-2, 3e-2), (1000, 1.0, math.inf),
+])
+def test_model_md_digital_loop_figures(delay, low, high):
+    # MODEL.md, "The digital loop": case 3 at 1 kHz for 10 s gives V(10)/V(0) of about 3e-3
+    # for d = 0-5, about 2e-2 for d = 100, and diverges for d of about 1,000.
+    result = simulate(preset(3), 10.0, control='sampled', sample_rate=1000.0, delay=delay)
+    assert low <= result.V[-1] / result.V[0] <= high
+
+
 @pytest.mark.parametrize('kwargs, message', [
     ({'delay': -1}, r'delay = -1 must be a whole number of ticks >= 0'),
     ({'delay': 1.5}, r'delay = 1.5 must be a whole number'),
