@@ -36,7 +36,9 @@ def _start_scene(ros, *arguments):
 
 
 def test_the_scene_follows_the_controllers_set_point_live(ros):
-    _, markers, energy, ready = _start_scene(ros)
+    # At nice 10: with SCHED_IDLE a machine whose cores are taken (CI beside other work) leaves
+    # the scene no CPU, and it shows fewer frames, as it should; this test counts them.
+    _, markers, energy, ready = _start_scene(ros, '-p', 'idle_scheduling:=false')
     start_closed_loop(ros, config_file(5), mode='realtime', ready=ready)
     ros.wait_until(lambda: len(markers) >= 3, 20.0, 'three frames')
     assert _set_point(markers.messages[-1].message) == 0.3  # case 5's xd, from /controller
