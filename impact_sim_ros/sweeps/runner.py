@@ -71,16 +71,18 @@ class BatchSizer:
         else:
             self.seconds_per_point += ESTIMATE_WEIGHT * (per_point - self.seconds_per_point)
 
+    def _target(self) -> int:
+        """Return the points of ``TARGET_SECONDS`` (1 before any measurement)."""
+        if self.seconds_per_point is None:
+            return 1
+        return int(round(TARGET_SECONDS / max(self.seconds_per_point, 1e-9)))
+
     def size(self, remaining: int) -> int:
         """Return the size of the next batch when ``remaining`` points are not submitted."""
         if self.fixed is not None:
             return min(self.fixed, remaining)
-        if self.seconds_per_point is None:
-            size = 1
-        else:
-            size = int(round(TARGET_SECONDS / max(self.seconds_per_point, 1e-9)))
         share = math.ceil(remaining / self.threads)
-        return max(1, min(size, MAX_BATCH, share, remaining))
+        return max(1, min(self._target(), MAX_BATCH, share, remaining))
 
 
 class BatchRunner:
