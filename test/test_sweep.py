@@ -298,6 +298,23 @@ def test_batch_sizer_targets_a_second_and_shares_the_end():
         BatchSizer(threads=1, batch_size=0)
 
 
+@pytest.mark.parametrize('threads, remaining, end', [
+    (2, 1000, False),  # 20-point batches of a 50 ms point: the target sizes them
+    (2, 39, False),  # a share of 20 per thread: still the target's size
+    (2, 38, True),  # a share of 19: a batch of the end
+    (2, 1, True),
+    (1, 19, True),
+    (1, 20, False),
+])
+def test_batch_sizer_knows_the_batches_of_the_end(threads, remaining, end):
+    sizer = BatchSizer(threads=threads)
+    assert not sizer.at_the_end(remaining)  # single points until one is measured
+    sizer.observe(points_module.Batch(0, 10, (), 0.5))  # 50 ms per point
+    assert sizer.at_the_end(remaining) == end
+    assert sizer.at_the_end(remaining) == (sizer.size(remaining) < 20)
+    assert not BatchSizer(threads=threads, batch_size=7).at_the_end(remaining)
+
+
 def test_batches_give_the_same_rows_whatever_their_size():
     spec = small_spec('Kv=0:6:3', 'p=0:1:2', duration=0.5)
     one = [row for batch in serial_batches(spec, 1) for row in batch.rows]

@@ -11,7 +11,11 @@ cheap for the scheduler and for memory:
   ``MAX_BATCH`` points and at most an even share of what is left per thread, so that the last
   batches keep every worker busy;
 - at most ``IN_FLIGHT_PER_THREAD`` batches per worker thread are submitted and not finished,
-  enough for a worker never to wait for its next task;
+  enough for a worker never to wait for its next task; but a batch of the end (its size set by
+  the share of what is left, not by the target time) is submitted only into a free thread:
+  the scheduler hands a task to a worker at once, and one queued behind a long batch on a busy
+  worker ran after the others had finished everything (a 400-point grid on 2 workers: the
+  second worker idle for a fifth of the sweep);
 - at most ``AHEAD_PER_THREAD`` batches per thread are submitted and not yet handed back: a
   slow or retried batch holds back the ones after it only up to that many, so the finished
   rows waiting for their turn stay few.
@@ -83,6 +87,17 @@ class BatchSizer:
             return min(self.fixed, remaining)
         share = math.ceil(remaining / self.threads)
         return max(1, min(self._target(), MAX_BATCH, share, remaining))
+
+    def at_the_end(self, remaining: int) -> bool:
+        """
+        Tell whether the next batch is one of the end: sized by the share, not by the target.
+
+        Such a batch is a large part of what is left; queued behind another batch on a busy
+        worker, it would end well after the others.
+        """
+        if self.fixed is not None:
+            return False
+        return math.ceil(remaining / self.threads) < min(self._target(), MAX_BATCH)
 
 
 class BatchRunner:
@@ -157,6 +172,12 @@ class BatchRunner:
         raise SweepError(f'batch of points {start}..{stop - 1} failed{tries}: '
                          f'{" ".join(error.split())}')
 
+    def _in_flight_limit(self, remaining: int) -> int:
+        """Return the batches that may be in flight before the next (see the module docstring)."""
+        if self.sizer.at_the_end(remaining):
+            return self.sizer.threads
+        return self.max_in_flight
+
     def batches(self) -> Iterator[Batch]:
         """Yield every batch of the grid in index order (see the module docstring)."""
         from distributed import as_completed
@@ -173,8 +194,8 @@ class BatchRunner:
                                        raise_errors=False)
         try:
             while next_yield < total:
-                while (next_submit < total and len(in_flight) < self.max_in_flight
-                       and len(in_flight) + len(finished) < self.max_ahead):
+                while (next_submit < total and len(in_flight) < self._in_flight_limit(
+                        total - next_submit) and len(in_flight) + len(finished) < self.max_ahead):
                     stop = next_submit + self.sizer.size(total - next_submit)
                     self._submit(in_flight, next_submit, stop, 1)
                     next_submit = stop
