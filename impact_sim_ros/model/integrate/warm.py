@@ -17,6 +17,7 @@ from impact_sim_ros.model.integrate.events import in_contact
 from impact_sim_ros.model.integrate.integrator import (
     body_rate, continuous_constants, Integrator, sampled_constants)
 from impact_sim_ros.model.integrate.jit import CACHE
+from impact_sim_ros.model.integrate.sample_law import sample_columns
 from impact_sim_ros.model.plant import Plant
 from impact_sim_ros.model.scenario import preset
 import numpy as np
@@ -44,6 +45,10 @@ def warm() -> float:
     loop.run(gains, 400, delay=1, end_time=0.4, events=[], tick_states=tick_states)
     loop.run(gains, 100, end_time=0.5, sink=OutputSink(np.arange(401, 500) / 1e3), events=[],
              trace=[])
+    # The columns of simulate (fw, f, V; an empty f or V has the same type).
+    samples = np.linspace(-0.01, 0.01, 4)
+    sample_columns(samples, samples, 0.0 * samples, samples, samples > 0.0, plant.H, plant.p,
+                   (1.0, 2.0, 3.0, 4.0), (1.0,) * 7, np.empty(4), np.empty(4), np.empty(0))
     return time.perf_counter() - start
 
 
