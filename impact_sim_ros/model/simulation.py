@@ -12,19 +12,21 @@ import os
 from typing import List, Optional, Tuple
 
 from impact_sim_ros.errors import ParameterError
-from impact_sim_ros.model.dynamics import contact_force
 from impact_sim_ros.model.integrate.dense_output import OutputSink
 from impact_sim_ros.model.integrate.events import ContactEvent, in_contact
 from impact_sim_ros.model.integrate.integrator import (
     continuous_constants, DEFAULT_ATOL, DEFAULT_RTOL, Integrator, IntegratorStats)
+from impact_sim_ros.model.integrate.sample_law import sample_columns
 from impact_sim_ros.model.loop import check_delay
-from impact_sim_ros.model.lyapunov import lyapunov
+from impact_sim_ros.model.lyapunov import equilibrium, HERTZ_WEIGHT, lyapunov
 from impact_sim_ros.model.plant import Plant
 from impact_sim_ros.model.scenario import Scenario
 import numpy as np
 
 CONTROL_MODES = ('continuous', 'sampled')
 CSV_COLUMNS = ('t', 'x1', 'v1', 'x2', 'v2', 'fw', 'f', 'V')
+# What ``sample_law.sample_columns`` fills not: an empty column.
+NO_SAMPLES = np.empty(0)
 
 
 @dataclass(frozen=True)
@@ -209,41 +211,68 @@ def simulate(scenario: Scenario, duration: float = 20.0, control: str = 'continu
                                      'outputs')
             sink = tick_states
 
+    # One contiguous array per state component, x0 first: the columns of the (samples, 4)
+    # array are strided, and every pass over them after this (the force, V, the metrics) costs
+    # twice as much as over a contiguous one. One copy, straight from the kernel's samples.
     if sink is not None:
-        states = np.vstack([np.asarray(x0)[None, :], np.asarray(sink.states).reshape(-1, 4)])
-        contact = np.concatenate([[contact0], np.asarray(sink.contact, dtype=bool)])
+        columns = np.empty((4, len(times)))
+        columns[:, 0] = x0
+        columns[:, 1:] = np.asarray(sink.states).reshape(-1, 4).T
+        contact = np.empty(len(times), dtype=bool)
+        contact[0] = contact0
+        contact[1:] = sink.contact
     else:
         rows = np.vstack([[0.0, *x0, float(contact0)], *trace])
-        times, states, contact = rows[:, 0], rows[:, 1:5], rows[:, 5] == 1.0
-    # One contiguous array per state component: the columns of the (samples, 4) array are
-    # strided, and every array pass over them after this (the force, V, the metrics) costs
-    # twice as much as over a contiguous one.
-    x1, v1, x2, v2 = np.ascontiguousarray(states.T)
-    # The force only where the flag says contact: a trajectory is in the wall for a small
-    # share of its samples, and the force law costs a dozen array passes.
-    fw = np.zeros(len(x1))
-    fw[contact] = contact_force(x1[contact], v1[contact], x2[contact], v2[contact], plant)
-    if forces is None:
-        f = -gains.Kp * (x1 - gains.xd) - gains.Kv * v1 - gains.Kf * fw * v1
-    else:
+        times, contact = rows[:, 0], rows[:, 5] == 1.0
+        columns = np.ascontiguousarray(rows[:, 1:5].T)
+    x1, v1, x2, v2 = columns
+    fw, f, V = _columns(x1, v1, x2, v2, contact, scenario, forces is None)
+    if forces is not None:
         ticks, tick_forces = forces
         index = np.clip(np.searchsorted(ticks, times * (1.0 + 1e-12) + 1e-15, side='right') - 1,
                         0, len(tick_forces) - 1)
         f = tick_forces[index]
         if laws is not None:
             laws = laws[index]
-    try:
-        V = lyapunov(x1, v1, x2, v2, contact, plant, gains)
-    except ValueError:
-        # k1 + Kp <= 0: there is no Lyapunov function (13), but the trajectory is still valid.
-        V = np.full(len(x1), np.nan)
     return SimulationResult(
-        t=times, x1=x1, v1=v1, x2=x2, v2=v2, fw=fw, f=np.asarray(f, dtype=float),
-        V=np.asarray(V, dtype=float), contact=contact,
+        t=times, x1=x1, v1=v1, x2=x2, v2=v2, fw=fw, f=f, V=V, contact=contact,
         contact_intervals=contact_intervals(events, contact0, duration),
         scenario=scenario, control=control,
         sample_rate=sample_rate if control == 'sampled' else None, delay=delay, law=laws,
         events=tuple(events), stats=stats)
+
+
+def _columns(x1, v1, x2, v2, contact, scenario: Scenario, with_law: bool):
+    """
+    Return fw (4), f (3) (None unless ``with_law``) and V (8)-(11) at every sample.
+
+    In one pass of ``sample_law.sample_columns``: the same bits as ``dynamics.contact_force``
+    where the flag says contact, ``control.control_force`` and ``lyapunov.lyapunov``, which
+    stays the one for a V with the springs' pre-load (fw* > 0). NaN for V when k1 + Kp <= 0:
+    there is no Lyapunov function (13), but the trajectory is still valid.
+    """
+    plant, gains = scenario.plant, scenario.gains
+    n = len(x1)
+    fw, f = np.empty(n), (np.empty(n) if with_law else NO_SAMPLES)
+    try:
+        rest = equilibrium(plant, gains)
+    except ValueError:
+        rest = None
+    compiled_V = rest is not None and not rest.fw > 0.0
+    V = np.empty(n) if compiled_V else NO_SAMPLES
+    # Without a compiled V the constants are unused; NaN keeps their type.
+    constants = ((plant.k1 + gains.Kp, rest.x1, plant.m1, plant.k2, rest.x2, plant.m2,
+                  HERTZ_WEIGHT * plant.H) if compiled_V else (math.nan,) * 7)
+    # Floats only: an int would compile the loop anew for its type.
+    sample_columns(x1, v1, x2, v2, contact, float(plant.H), float(plant.p),
+                   tuple(map(float, (gains.Kp, gains.Kv, gains.Kf, gains.xd))),
+                   tuple(map(float, constants)), fw, f, V)
+    if rest is None:
+        V = np.full(n, np.nan)
+    elif not compiled_V:
+        V = np.asarray(lyapunov(x1, v1, x2, v2, contact, plant, gains, equilibrium=rest),
+                       dtype=float)
+    return fw, (f if with_law else None), V
 
 
 class TickStates:
