@@ -7,8 +7,8 @@ import sys
 
 from impact_sim_ros.model.control import control_force
 from impact_sim_ros.model.dynamics import contact_force
-from impact_sim_ros.model.integrate.sample_law import sample_columns
-from impact_sim_ros.model.lyapunov import equilibrium, HERTZ_WEIGHT, lyapunov
+from impact_sim_ros.model.integrate.sample_law import dissipation_columns, sample_columns
+from impact_sim_ros.model.lyapunov import dissipation, equilibrium, HERTZ_WEIGHT, lyapunov
 from impact_sim_ros.model.params import ControllerGains, PlantParams
 from impact_sim_ros.model.scenario import CASES, preset
 from impact_sim_ros.model.simulation import simulate
@@ -96,13 +96,41 @@ def test_simulate_columns_are_those_of_the_laws(case, output_rate):
     assert np.any(result.fw > 0.0)
 
 
+def _dissipation_columns(states, fw, contact, plant, gains):
+    n = len(contact)
+    u, w, damping, in_contact = np.empty(n), np.empty(n), np.empty(n), np.empty(n)
+    constants = (2.0 * (plant.c1 + gains.Kv), 2.0 * plant.c2, 2.0 * plant.p * plant.H,
+                 2.0 * gains.Kf)
+    dissipation_columns(*states, fw, contact, plant.p, constants, u, w, damping, in_contact)
+    return u, w, damping, in_contact
+
+
+@pytest.mark.parametrize('seed', [1, 2, 3])
+@pytest.mark.parametrize('p_zero', [False, True])
+def test_dissipation_columns_are_the_numpy_terms_to_the_bit(seed, p_zero):
+    states, contact, plant, gains = _random_trajectory(seed, p_zero)
+    fw, _, _ = _columns(states, contact, plant, gains)
+    u, w, damping, in_contact = _dissipation_columns(states, fw, contact, plant, gains)
+    x1, v1, x2, v2 = states
+    terms = dissipation(v1, v2, x1 - x2, v1 - v2, fw, contact, plant, gains)
+    np.testing.assert_array_equal(_bits(u), _bits(x1 - x2))
+    np.testing.assert_array_equal(_bits(w), _bits(1.0 + plant.p * (v1 - v2)))
+    np.testing.assert_array_equal(
+        _bits(damping), _bits(terms.damping_manipulator + terms.damping_wall))
+    np.testing.assert_array_equal(_bits(in_contact),
+                                  _bits(terms.contact_loss + terms.impact_control))
+    assert np.all(in_contact[~contact] == 0.0) and np.any(in_contact[contact] > 0.0)
+
+
 PURE_PYTHON = r"""
 import json, sys
 sys.path.insert(0, {test_dir!r})
 import numpy as np
-from test_sample_law import _columns, _random_trajectory
+from test_sample_law import _columns, _dissipation_columns, _random_trajectory
 states, contact, plant, gains = _random_trajectory(5, False)
-print(json.dumps([column.tolist() for column in _columns(states, contact, plant, gains)]))
+columns = _columns(states, contact, plant, gains)
+columns += _dissipation_columns(states, columns[0], contact, plant, gains)
+print(json.dumps([column.tolist() for column in columns]))
 """
 
 
@@ -115,5 +143,6 @@ def test_the_pure_python_path_agrees_bit_for_bit(tmp_path):
     assert result.returncode == 0, result.stderr
     pure = json.loads(result.stdout.strip().splitlines()[-1])
     states, contact, plant, gains = _random_trajectory(5, False)
-    compiled = [column.tolist() for column in _columns(states, contact, plant, gains)]
-    assert pure == compiled
+    columns = _columns(states, contact, plant, gains)
+    columns += _dissipation_columns(states, columns[0], contact, plant, gains)
+    assert len(pure) == 7 and pure == [column.tolist() for column in columns]

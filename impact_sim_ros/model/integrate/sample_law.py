@@ -14,6 +14,10 @@ order as those (numba without fastmath neither reorders nor fuses them; ``u ** 2
 same libm ``pow`` as NumPy's, with or without numba), so that the columns are the bits the
 array expressions give; ``test/test_sample_law.py`` holds them equal on random inputs, on
 every case of Table 1 and without numba.
+
+``dissipation_columns`` does the same for the sweep's dissipated energies
+(``sweeps.metrics.dissipated_energies``): the terms of ``model.lyapunov.dissipation`` at every
+sample, summed in the two pairs that metric integrates.
 """
 
 from impact_sim_ros.model.integrate.jit import njit
@@ -57,3 +61,38 @@ def sample_columns(x1, v1, x2, v2, contact, H, p, gains, lyapunov_constants, fw,
             f[i] = control_law(x1[i], v1[i], force, gains)
         if want_V:
             V[i] = lyapunov_at(x1[i], v1[i], x2[i], v2[i], contact[i], lyapunov_constants)
+
+
+@njit
+def dissipation_at(v1, v2, u, du, fw, contact, constants):
+    """
+    Return the dampers' and the contact's terms of -V' (14)/(20) at one sample.
+
+    ``model.lyapunov.dissipation`` summed in pairs: ``damping_manipulator + damping_wall`` =
+    ``2 (c1 + Kv) x1'^2 + 2 c2 x2'^2`` and ``contact_loss + impact_control`` =
+    ``2 p H max(u, 0)^(3/2) u'^2 + 2 Kf fw x1'^2``, the latter 0 outside contact;
+    ``constants`` = (2 (c1 + Kv), 2 c2, 2 p H, 2 Kf), each product as NumPy forms it.
+    """
+    manipulator, wall, loss, control = constants
+    damping = manipulator * (v1 * v1) + wall * (v2 * v2)
+    if not contact:
+        return damping, 0.0
+    power = 0.0 if u <= 0.0 else u ** 1.5
+    return damping, loss * power * (du * du) + control * fw * (v1 * v1)
+
+
+@njit
+def dissipation_columns(x1, v1, x2, v2, fw, contact, p, constants, u, w, damping, in_contact):
+    """
+    Fill the penetration ``u``, the force factor ``w`` = 1 + p u' and ``dissipation_at``.
+
+    At every sample: ``damping`` and ``in_contact`` receive the two terms, ``u`` and ``w`` the
+    switching functions of the contact condition (7) that ``sampled_check.contact_fraction``
+    interpolates.
+    """
+    for i in range(len(x1)):
+        u[i] = x1[i] - x2[i]
+        du = v1[i] - v2[i]
+        w[i] = 1.0 + p * du
+        damping[i], in_contact[i] = dissipation_at(v1[i], v2[i], u[i], du, fw[i], contact[i],
+                                                   constants)
