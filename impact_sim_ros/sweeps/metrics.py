@@ -54,7 +54,7 @@ from impact_sim_ros.analysis.loop_figures import DEGRADED_SHARE
 from impact_sim_ros.analysis.report import finite_or_none
 from impact_sim_ros.analysis.sampled_check import contact_fraction
 from impact_sim_ros.errors import ParameterError
-from impact_sim_ros.model.lyapunov import dissipation
+from impact_sim_ros.model.integrate.sample_law import dissipation_columns
 from impact_sim_ros.model.params import stability_conditions
 import numpy as np
 
@@ -147,21 +147,16 @@ def metric(name: str) -> Metric:
 def dissipated_energies(result) -> Tuple[float, float]:
     """Return ``(E_contact, E_damping)`` of ``result`` [J of V] (see the module docstring)."""
     plant, gains = result.scenario.plant, result.scenario.gains
-    contact = result.contact
-    u = result.x1 - result.x2
-    du = result.v1 - result.v2
     n = result.t.size
-    # The dampers' terms depend on the velocities alone; the contact's vanish outside contact,
-    # so they are evaluated at the contact samples only (a trajectory is in the wall for a
-    # small share of them). The arrays summed are the same as over every sample.
-    free = dissipation(result.v1, result.v2, 0.0, 0.0, 0.0, False, plant, gains)
-    damping = np.broadcast_to(free.damping_manipulator + free.damping_wall, (n,))
-    touching = dissipation(result.v1[contact], result.v2[contact], u[contact], du[contact],
-                           result.fw[contact], True, plant, gains)
-    in_contact = np.zeros(n)
-    in_contact[contact] = touching.contact_loss + touching.impact_control
+    # The terms of lyapunov.dissipation at every sample in one compiled pass (the same bits as
+    # its arrays; 0 outside contact for the contact's), and the switching functions of (7).
+    u, w, damping, in_contact = np.empty(n), np.empty(n), np.empty(n), np.empty(n)
+    constants = (2.0 * (plant.c1 + gains.Kv), 2.0 * plant.c2, 2.0 * plant.p * plant.H,
+                 2.0 * gains.Kf)
+    dissipation_columns(result.x1, result.v1, result.x2, result.v2, result.fw, result.contact,
+                        float(plant.p), tuple(map(float, constants)), u, w, damping, in_contact)
     h = np.diff(result.t)
-    fraction = contact_fraction(contact, u, 1.0 + plant.p * du)
+    fraction = contact_fraction(result.contact, u, w)
     E_contact = float(np.sum(0.5 * h * fraction * (in_contact[:-1] + in_contact[1:])))
     E_damping = float(np.sum(0.5 * h * (damping[:-1] + damping[1:])))
     return E_contact, E_damping
