@@ -12,7 +12,10 @@ for ``xd != 0`` it is the shifted V of MODEL.md. Both satisfy ``V' = -total`` of
 contact ends by the velocity condition (Appendix 2).
 
 The functions here are numpy-vectorised and meant for analysis of logged or computed
-trajectories; the contact law (4), (7) is ``impact_sim_ros.model.dynamics``.
+trajectories; the contact law (4), (7) is ``impact_sim_ros.model.dynamics``. ``simulate`` and
+the sweep's metrics evaluate compiled copies of ``lyapunov`` without pre-load (fw* = 0) and of
+``dissipation`` (``integrate.sample_law``): keep them the same operations in the same order
+(``test/test_sample_law.py`` holds them equal bit for bit).
 """
 
 from dataclasses import dataclass
