@@ -80,9 +80,9 @@ GAIN_NAMES = tuple(spec.name for spec in GAINS)
 # wait in between (1 s at 1 kHz).
 POLL_PERIOD = 0.02
 PUBLISH_QOS = 10
-# The node runs at this nice value: a view must yield the CPU to the loop's processes on a
-# busy machine (benchmarks/bench_scene.py: at nice 0 beside a loaded 2-core machine the
-# plant's period p99 grew several-fold).
+# The node runs at this nice value when not idle (``idle_scheduling`` false, as in lockstep):
+# a view must yield the CPU to the loop's processes on a busy machine (benchmarks/bench_scene.py:
+# at nice 0 beside a loaded 2-core machine the plant's period p99 grew several-fold).
 NICENESS = 10
 
 
