@@ -232,13 +232,16 @@ def assert_law_switch(loop: Loop, start: int, at_response: int, old: ControllerG
     # controller answers the newest state, not every one).
     harness.wait_until(lambda: len(closed.commands) >= at_response + 100, 20.0,
                        '100 commands after the change')
-    answered = [stamp for stamp, _, _ in commands_of(closed.commands, start)]
+    # One snapshot: commands keep coming while the states are waited for, and a command may
+    # reach the probe before the state it answers (two streams; once in CI, 3.34 s).
+    commands = commands_of(closed.commands, start)
+    answered = {stamp for stamp, _, _ in commands}
     harness.wait_until(
-        lambda: set(answered) <= closed.states.stamps(),
+        lambda: answered <= closed.states.stamps(),
         20.0, 'the states of the recorded commands')
     by_stamp = {state.stamp_ns: state for state in states_of(closed.states)}
     laws = []
-    for stamp, force, _ in commands_of(closed.commands, start):
+    for stamp, force, _ in commands:
         state = by_stamp[stamp]
         f_old = control_force(state.x1, state.v1, state.fw, old)
         f_new = control_force(state.x1, state.v1, state.fw, new)

@@ -243,13 +243,15 @@ def test_parameters_at_run_time(ros):
     ros.wait_until(lambda: len(loop.commands) >= after_response + 200, 20.0,
                    '200 commands after the change')
     # The probe's two subscriptions are taken independently: wait until every state that
-    # a recorded command answers has arrived too.
-    answered = [stamp for stamp, _, _ in commands_of(loop.commands, before)]
-    ros.wait_until(lambda: set(answered) <= loop.states.stamps(),
+    # a recorded command answers has arrived too. One snapshot of the commands: more keep
+    # coming meanwhile, and their states may not have arrived yet.
+    commands = commands_of(loop.commands, before)
+    answered = {stamp for stamp, _, _ in commands}
+    ros.wait_until(lambda: answered <= loop.states.stamps(),
                    20.0, 'the states of the recorded commands')
     by_stamp = {state.stamp_ns: state for state in states_of(loop.states)}
     laws = []
-    for stamp, force, _ in commands_of(loop.commands, before):
+    for stamp, force, _ in commands:
         state = by_stamp[stamp]
         f_old = control_force(state.x1, state.v1, state.fw, old)
         f_new = control_force(state.x1, state.v1, state.fw, new)
