@@ -286,11 +286,15 @@ def test_recorded_log_replayed_into_a_fresh_controller(case, ros):
     path = os.path.join(ROOT, 'test', 'data', f'case{case}-lockstep.mcap')
     log = read_log(path)
     controller, commands = _start_controller(ros, case)
+    # Twice the log's speed, not as fast as possible: the pacing follows the replayer's own
+    # reception of the commands, and the controller's writer keeps the last 1000 for the
+    # probe. At 6,500 a second a probe starved for 0.15 s (CI, a loaded machine) lost some.
     process = _start_replay(ros, path, '--topics', STATE_TOPIC, '--wait-timeout', '30',
-                            '--fast', '--pace-topic', COMMAND_TOPIC)
+                            '--rate-scale', '2', '--wait-for', '1',
+                            '--pace-topic', COMMAND_TOPIC)
     assert _wait_for_exit(ros, process) == 0, process.describe()
     ros.wait_until(lambda: len(commands) >= len(log.states), 20.0,
-                   f'{len(log.states)} commands')
+                   lambda: f'{len(log.states)} commands (have {len(commands)})')
     received = ros_helpers.commands_of(commands)
     # One per replayed state; the recording may lack the answer to the last state.
     assert [stamp for stamp, _, _ in received] == log.states.stamp_ns.tolist()
