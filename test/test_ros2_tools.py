@@ -12,6 +12,7 @@ import re
 import shutil
 import subprocess
 import sys
+import time
 
 import pytest
 from ros_helpers import (
@@ -120,10 +121,20 @@ def test_ros2_param_set_takes_effect_from_the_next_state(ros):
     new_gains = gains.replace(Kp=20.0)
     loop = start_closed_loop(ros, config_file(3), mode='realtime')
     ros.wait_until(lambda: len(loop.commands) >= 100, TIMEOUT, 'the realtime loop running')
-    before = len(loop.commands)
+    # The bounds in DDS's reception time (system clock), not in what the probe had taken:
+    # on a loaded machine its Python lags DDS, and commands received before the response
+    # were still waiting to be taken (CI: the switch 36 commands after such a count).
+    set_at_ns = time.time_ns()
     result = ros2_spinning(ros, 'param', 'set', '/controller', 'Kp', '20.0', *SPIN)
+    answered_at_ns = time.time_ns()
     assert 'Set parameter successful' in result.stdout, result.stdout + result.stderr
-    after = len(loop.commands)
+    # Every command DDS received up to the response is taken once a later one is (in order).
+    ros.wait_until(lambda: loop.commands.messages
+                   and loop.commands.messages[-1].received_ns > answered_at_ns,
+                   TIMEOUT, 'a command received after the response')
+    received = [entry.received_ns for entry in loop.commands.messages]
+    before = sum(1 for ns in received if ns <= set_at_ns)
+    after = sum(1 for ns in received if ns <= answered_at_ns)
     ros.wait_until(lambda: len(loop.commands) >= after + 100, TIMEOUT, '100 commands more')
     states = {state.stamp_ns: state for state in states_of(loop.states)}
     laws = []
