@@ -19,6 +19,7 @@ an integer for a double parameter is refused ("Kp must be of type float, got int
 
 import math
 import sys
+import time
 from typing import Dict, List, NamedTuple, Optional, Tuple
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
@@ -224,17 +225,24 @@ def assert_reason(reason: str, violations: List[Violation], what: str) -> None:
     assert False, f'{what}: the reason {reason!r} names none of {violations}'
 
 
-def assert_law_switch(loop: Loop, start: int, at_response: int, old: ControllerGains,
+def assert_law_switch(loop: Loop, start: int, answered_ns: int, old: ControllerGains,
                       new: ControllerGains) -> None:
     """Every command after some switch, within 0.2 s of the response, follows the new gains."""
     harness, closed = loop.harness, loop.closed
+    # Counted in DDS's reception times of the commands (``answered_ns``: when the response
+    # came), not in what the probe had taken: on a loaded machine its Python lags DDS, and the
+    # commands received before the response could fill the 100 awaited (CI: one new command).
     # Enough commands that some are in contact, where a change of Kf shows (a realtime
     # controller answers the newest state, not every one).
-    harness.wait_until(lambda: len(closed.commands) >= at_response + 100, 20.0,
-                       '100 commands after the change')
+    harness.wait_until(
+        lambda: sum(1 for entry in closed.commands.messages[start:]
+                    if entry.received_ns > answered_ns) >= 100,
+        20.0, '100 commands after the change')
     # One snapshot: commands keep coming while the states are waited for, and a command may
     # reach the probe before the state it answers (two streams; once in CI, 3.34 s).
-    commands = commands_of(closed.commands, start)
+    entries = closed.commands.messages[start:]
+    at_response = sum(1 for entry in entries if entry.received_ns <= answered_ns)
+    commands = commands_of(closed.commands, start)[:len(entries)]
     answered = {stamp for stamp, _, _ in commands}
     harness.wait_until(
         lambda: answered <= closed.states.stamps(),
@@ -255,7 +263,7 @@ def assert_law_switch(loop: Loop, start: int, at_response: int, old: ControllerG
     switch = laws.index('new') if 'new' in laws else len(laws)
     assert laws[switch:] == ['new'] * (len(laws) - switch), 'a command went back to the old law'
     assert len(laws) - switch >= 5, f'only {len(laws) - switch} commands with {new}'
-    assert switch <= at_response - start + int(0.2 * RATE)
+    assert switch <= at_response + int(0.2 * RATE)
 
 
 def assert_loop_alive(loop: Loop, what: str) -> None:
@@ -311,7 +319,7 @@ def test_random_parameter_updates(loop, update_set):
     start = len(loop.closed.commands)
     results = harness.set_parameters(
         client, [Parameter(name, value=value) for name, value in updates], atomic)
-    at_response = len(loop.closed.commands)
+    answered_ns = time.time_ns()
     for result, (accepted, violations) in zip(results, expected):
         assert result.successful == accepted, (
             f'{what}: {"accepted" if result.successful else "rejected"}, expected '
@@ -324,7 +332,7 @@ def test_random_parameter_updates(loop, update_set):
     if node == '/controller' and any(not same(original[g], after[g]) for g in GAIN_NAMES):
         old = ControllerGains(**{g: original[g] for g in GAIN_NAMES})
         new = ControllerGains(**{g: after[g] for g in GAIN_NAMES})
-        assert_law_switch(loop, start, at_response, old, new)
+        assert_law_switch(loop, start, answered_ns, old, new)
     if node == '/plant' and any(not same(original[n], after[n]) for n in after):
         # The plant goes on with the new values, or (duration reached, a tick it cannot
         # integrate) stops and says so in its diagnostics.

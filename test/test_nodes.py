@@ -8,6 +8,7 @@ through the same interfaces ``ros2 param``/``ros2 service``/``ros2 topic`` would
 
 import math
 import subprocess
+import time
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import WrenchStamped
@@ -238,14 +239,19 @@ def test_parameters_at_run_time(ros):
     new = ControllerGains(Kp=20.0, Kv=3.0, Kf=0.0, xd=0.0)
     before = len(loop.commands)
     result = ros.set_parameter(controller, 'Kp', 20.0)
+    answered_ns = time.time_ns()
     assert result.successful, result.reason
-    after_response = len(loop.commands)
-    ros.wait_until(lambda: len(loop.commands) >= after_response + 200, 20.0,
+    # Counted in DDS's reception times (system clock), not in what the probe had taken: on a
+    # loaded machine its Python lags DDS, and commands received before the response wait.
+    ros.wait_until(lambda: sum(1 for entry in loop.commands.messages[before:]
+                               if entry.received_ns > answered_ns) >= 200, 20.0,
                    '200 commands after the change')
     # The probe's two subscriptions are taken independently: wait until every state that
     # a recorded command answers has arrived too. One snapshot of the commands: more keep
     # coming meanwhile, and their states may not have arrived yet.
-    commands = commands_of(loop.commands, before)
+    entries = loop.commands.messages[before:]
+    after_response = before + sum(1 for entry in entries if entry.received_ns <= answered_ns)
+    commands = commands_of(loop.commands, before)[:len(entries)]
     answered = {stamp for stamp, _, _ in commands}
     ros.wait_until(lambda: answered <= loop.states.stamps(),
                    20.0, 'the states of the recorded commands')
@@ -267,8 +273,7 @@ def test_parameters_at_run_time(ros):
     switch = laws.index('new') if 'new' in laws else len(laws)
     assert laws[switch:] == ['new'] * (len(laws) - switch), 'a command went back to Kp = 15'
     assert len(laws) - switch >= 150, f'only {len(laws) - switch} commands with Kp = 20'
-    # The change took effect promptly. The probe only takes messages while it waits, so its
-    # count at the response lags the loop by however long the call took: allow 0.2 s of it.
+    # The change took effect promptly: within 0.2 s of commands after the response.
     assert switch <= after_response - before + int(0.2 * RATE)
     assert ros.get_parameter(controller, 'Kp') == 20.0
 
